@@ -1,0 +1,112 @@
+//! `ego_velocity`: RANSAC ego-velocity on 500-point scans with 30 % dynamic
+//! points (0.05 m/s Doppler noise, +-56 deg x +-15 deg field of view), one
+//! scan on one thread, and the rayon batch API over 256 scans.
+//!
+//! Before timing it prints the median error over the benchmark's scans, so
+//! that speed is never quoted without the accuracy it came with.
+
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use std::hint::black_box;
+use tdfa_radar::synthetic::{SyntheticScanConfig, synthetic_scan};
+use tdfa_radar::{EgoVelocityConfig, EgoVelocityEstimator, RadarScan, RefitMethod, scan_rng};
+
+const SCANS: usize = 256;
+
+fn scans() -> (Vec<RadarScan>, Vec<[f64; 3]>) {
+    (0..SCANS)
+        .map(|i| {
+            let t = i as f64;
+            let cfg = SyntheticScanConfig {
+                points: 500,
+                dynamic_fraction: 0.3,
+                ego_velocity: [
+                    3.0 + 12.0 * (0.5 + 0.5 * (1.3 * t).sin()),
+                    (0.7 * t).cos(),
+                    0.2 * (t).sin(),
+                ],
+                ..Default::default()
+            };
+            let s = synthetic_scan(&cfg, &mut scan_rng(2024, i));
+            (s.scan, s.ego_velocity)
+        })
+        .unzip()
+}
+
+fn report_accuracy(
+    name: &str,
+    est: &EgoVelocityEstimator,
+    scans: &[RadarScan],
+    truth: &[[f64; 3]],
+) {
+    let mut errors: Vec<f64> = est
+        .estimate_batch(scans, 7)
+        .iter()
+        .zip(truth)
+        .map(|(r, t)| match r {
+            Ok(e) => (0..3)
+                .map(|k| (e.velocity[k] - t[k]).powi(2))
+                .sum::<f64>()
+                .sqrt(),
+            Err(_) => f64::INFINITY,
+        })
+        .collect();
+    errors.sort_by(f64::total_cmp);
+    let iterations: usize = est
+        .estimate_batch(scans, 7)
+        .iter()
+        .filter_map(|r| r.as_ref().ok().map(|e| e.iterations))
+        .sum();
+    eprintln!(
+        "{name}: median error {:.4} m/s, p95 {:.4} m/s, mean RANSAC iterations {:.1} over {} scans",
+        errors[errors.len() / 2],
+        errors[errors.len() * 95 / 100],
+        iterations as f64 / scans.len() as f64,
+        scans.len()
+    );
+}
+
+fn bench(c: &mut Criterion) {
+    let (scans, truth) = scans();
+    let variants = [
+        (
+            "qr",
+            EgoVelocityEstimator::new(EgoVelocityConfig::default()),
+        ),
+        (
+            "normal_equations",
+            EgoVelocityEstimator::new(EgoVelocityConfig {
+                refit: RefitMethod::NormalEquations,
+                ..Default::default()
+            }),
+        ),
+    ];
+    let mut group = c.benchmark_group("ego_velocity");
+    for (name, est) in &variants {
+        let est = est.as_ref().expect("valid config");
+        report_accuracy(name, est, &scans, &truth);
+        group.throughput(Throughput::Elements(1));
+        group.bench_function(BenchmarkId::new("one_scan", name), |b| {
+            let mut i = 0;
+            b.iter(|| {
+                i = (i + 1) % SCANS;
+                black_box(est.estimate(black_box(&scans[i]), &mut scan_rng(7, i)))
+            })
+        });
+    }
+    let est = EgoVelocityEstimator::new(EgoVelocityConfig::default()).expect("valid config");
+    group.throughput(Throughput::Elements(SCANS as u64));
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("thread pool");
+        group.bench_function(
+            BenchmarkId::new("batch_256", format!("{threads}_threads")),
+            |b| b.iter(|| pool.install(|| black_box(est.estimate_batch(black_box(&scans), 7)))),
+        );
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -1,0 +1,189 @@
+//! Real sensors: View-of-Delft (ZF FRGen21) and aiMotive (two Smartmicro
+//! long-range radars). Small readers live here until tdfa-data has the real ones.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use tdfa_radar::{DynamicSplit, Observability, RadarPoint, RadarScan, RigidTransform, scan_rng};
+
+use crate::vod::read_vod_bin;
+use crate::{check_invariants, estimator, norm_diff};
+
+#[test]
+fn vod_ego_velocity_matches_compensated_doppler_and_dynamic_split_has_f1_above_0_9() -> Result<()> {
+    let Some(dir) = crate::real_data_dir("vod-example/radar/training/velodyne") else {
+        return Ok(());
+    };
+    // The folder's README: least squares on v_r - v_r_compensated gives these.
+    let published = [
+        ("00549", [1.919, 0.030, -0.021]),
+        ("01047", [2.939, -0.536, -0.085]),
+        ("01201", [2.606, 0.135, 0.089]),
+    ];
+    let est = estimator();
+    for (frame, readme_v) in published {
+        let vod = read_vod_bin(&dir.join(format!("{frame}.bin")))?;
+        let truth = vod.ego_velocity_truth().context("degenerate VoD scan")?;
+        assert!(
+            norm_diff(truth, readme_v) < 0.002,
+            "{frame}: ground truth {truth:?}"
+        );
+
+        let got = est.estimate(&vod.scan, &mut scan_rng(0, 0))?;
+        check_invariants(&vod.scan, &got, 0.15);
+        let err = norm_diff(got.velocity, truth);
+        eprintln!(
+            "VoD {frame}: estimate {:?}, truth {truth:.3?}, error {err:.4} m/s, {} of {} inliers, condition {:.1}, {:?}",
+            got.velocity.map(|v| (v * 1000.0).round() / 1000.0),
+            got.inliers.len(),
+            vod.scan.len(),
+            got.condition_number,
+            got.observability
+        );
+        assert!(err < 0.05, "{frame}: error {err} m/s");
+
+        // The labels call a point moving above 0.5 m/s of compensated
+        // Doppler; 8-10 % of each scan lies between 0.15 (the RANSAC inlier
+        // threshold) and 0.5, so the split is scored at the labels' own
+        // threshold, and reported at the estimator's.
+        let f1_at = |threshold: f64| {
+            let split = DynamicSplit::by_velocity(&vod.scan, got.velocity, threshold);
+            let (mut tp, mut fp, mut fneg) = (0, 0, 0);
+            for (i, c) in vod.v_r_compensated.iter().enumerate() {
+                let moving = c.abs() > 0.5;
+                let flagged = split.dynamic_indices.binary_search(&i).is_ok();
+                match (moving, flagged) {
+                    (true, true) => tp += 1,
+                    (false, true) => fp += 1,
+                    (true, false) => fneg += 1,
+                    _ => {}
+                }
+            }
+            2.0 * tp as f64 / (2 * tp + fp + fneg) as f64
+        };
+        let (f1, f1_inlier) = (f1_at(0.5), f1_at(est.config().inlier_threshold_mps));
+        eprintln!(
+            "VoD {frame}: dynamic split F1 {f1:.3} at 0.5 m/s, {f1_inlier:.3} at the inlier threshold"
+        );
+        assert!(f1 >= 0.9, "{frame}: F1 {f1}");
+    }
+    Ok(())
+}
+
+fn json(path: &Path) -> Result<serde_json::Value> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+fn num(v: &serde_json::Value, key: &str, path: &Path) -> Result<f64> {
+    v.get(key)
+        .and_then(serde_json::Value::as_f64)
+        .with_context(|| format!("{}: no number `{key}`", path.display()))
+}
+
+/// aiMotive polar targets to a scan in the sensor frame.
+fn read_aimotive_frame(path: &Path) -> Result<RadarScan> {
+    let doc = json(path)?;
+    let targets = doc
+        .get("targets")
+        .and_then(serde_json::Value::as_array)
+        .with_context(|| format!("{}: no `targets` array", path.display()))?;
+    let mut scan = RadarScan::with_capacity(targets.len(), 0.0);
+    for t in targets {
+        let (az, el, r) = (
+            num(t, "azimuth", path)?,
+            num(t, "elevation", path)?,
+            num(t, "range", path)?,
+        );
+        scan.push(RadarPoint {
+            x: (r * el.cos() * az.cos()) as f32,
+            y: (r * el.cos() * az.sin()) as f32,
+            z: (r * el.sin()) as f32,
+            v_r: num(t, "speed", path)? as f32,
+            rcs: num(t, "rcs", path)? as f32,
+        });
+    }
+    Ok(scan)
+}
+
+fn body_from_sensor(calib: &serde_json::Value, sensor: &str) -> Result<RigidTransform> {
+    let rows = calib[sensor]["RT_body_from_sensor"]
+        .as_array()
+        .with_context(|| format!("no RT_body_from_sensor for {sensor}"))?;
+    let mut m = [[0.0; 4]; 4];
+    for (i, row) in rows.iter().take(4).enumerate() {
+        for (j, v) in row.as_array().context("row")?.iter().take(4).enumerate() {
+            m[i][j] = v.as_f64().context("number")?;
+        }
+    }
+    Ok(RigidTransform::from_matrix4(&m)?)
+}
+
+#[test]
+fn aimotive_front_and_back_radars_agree_in_the_body_frame() -> Result<()> {
+    let Some(dir) = crate::real_data_dir("aimotive-highway-night") else {
+        return Ok(());
+    };
+    let calib = json(&dir.join("sensor/calibration/calibration.json"))?;
+    let front_tf = body_from_sensor(&calib, "F_LRR_C")?;
+    let back_tf = body_from_sensor(&calib, "B_LRR_C")?;
+    let mut frames: Vec<_> = std::fs::read_dir(dir.join("sensor/radar/F_LRR_C"))?
+        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+        .filter(|n| n.ends_with(".json"))
+        .collect();
+    frames.sort();
+    assert_eq!(frames.len(), 50);
+    let est = estimator();
+    let mut diffs = Vec::new();
+    for (k, name) in frames.iter().enumerate() {
+        let id = name.trim_start_matches("F_LRR_C_");
+        let front = read_aimotive_frame(&dir.join("sensor/radar/F_LRR_C").join(name))?;
+        let back = read_aimotive_frame(&dir.join(format!("sensor/radar/B_LRR_C/B_LRR_C_{id}")))?;
+        let f = est.estimate(&front, &mut scan_rng(k as u64, 0))?;
+        let b = est.estimate(&back, &mut scan_rng(k as u64, 1))?;
+        check_invariants(&front, &f, 0.15);
+        check_invariants(&back, &b, 0.15);
+        // No elevation field of view: vz is not observable from either radar.
+        assert!(
+            matches!(f.observability, Observability::Planar { .. }),
+            "{name}: {f:?}"
+        );
+        assert!(
+            matches!(b.observability, Observability::Planar { .. }),
+            "{name}: {b:?}"
+        );
+        let fb = f.to_body(&front_tf, None).velocity;
+        let bb = b.to_body(&back_tf, None).velocity;
+        // Compare what both observe: the horizontal velocity. Forward speed
+        // is well determined by both (points straight ahead and behind).
+        assert!(
+            (fb[0] - bb[0]).abs() < 0.1,
+            "{name}: front {fb:?} vs back {bb:?}"
+        );
+        assert!(fb[0] > 25.0, "{name}: front {fb:?}");
+        diffs.push([fb[0] - bb[0], fb[1] - bb[1]]);
+    }
+    let norm = |d: [f64; 2]| (d[0] * d[0] + d[1] * d[1]).sqrt();
+    let mut sorted: Vec<f64> = diffs.iter().map(|&d| norm(d)).collect();
+    sorted.sort_by(f64::total_cmp);
+    let within = sorted.iter().filter(|&&d| d < 0.3).count();
+    // The mean front-back difference is a constant offset, not per-frame
+    // noise: in vy it is what a yaw rate of about 0.02 rad/s (the radars
+    // are 4.9 m apart; the sample has no IMU) or a 0.2 deg azimuth
+    // calibration error would give at 30 m/s.
+    let mean = [0, 1].map(|c| diffs.iter().map(|d| d[c]).sum::<f64>() / diffs.len() as f64);
+    let worst_centred = diffs
+        .iter()
+        .map(|d| norm([d[0] - mean[0], d[1] - mean[1]]))
+        .fold(0.0, f64::max);
+    eprintln!(
+        "aiMotive, 50 frames: front vs back body-frame horizontal velocity differ by median {:.3}, max {:.3} m/s; {within} of 50 within 0.3; mean offset ({:.3}, {:.3}); max about that offset {worst_centred:.3}",
+        sorted[25], sorted[49], mean[0], mean[1]
+    );
+    assert!(sorted[25] < 0.15, "median {}", sorted[25]);
+    assert!(within >= 45, "only {within} of 50 frames within 0.3 m/s");
+    assert!(sorted[49] < 0.5, "max {}", sorted[49]);
+    assert!(worst_centred < 0.35, "per-frame spread {worst_centred}");
+    Ok(())
+}
