@@ -18,7 +18,7 @@ use crate::error::{Error, Result};
 use crate::linalg::{
     M3, V3, cross3, dot3, inverse_small, lstsq_qr, mat_vec3, solve_small, sym_eigen3,
 };
-use crate::rng::{scan_rng, uniform_index};
+use crate::random::{scan_rng, uniform_index};
 use crate::scan::RadarScan;
 
 /// How the least-squares refit on the inliers is solved.

@@ -14,7 +14,8 @@
 //!   by the estimate.
 //! - [`RigidTransform`], [`body_velocity_from_radar`]: the radar's velocity in
 //!   the body frame, with the lever arm of a yaw rate.
-//! - [`synthetic`]: scans with a known ego-velocity, for tests and benchmarks.
+//! - [`synthetic`]: scans with a known ego-velocity, for tests and benchmarks;
+//!   [`random`]: the seeded draws that every tdfa crate uses.
 //!
 //! Frames: x forward, y left, z up (metres). `v_r` is the range rate,
 //! positive moving away; a static point at unit direction `u` seen by a
@@ -38,7 +39,7 @@ mod ego;
 mod error;
 mod frame;
 mod linalg;
-mod rng;
+pub mod random;
 mod scan;
 pub mod synthetic;
 
@@ -46,7 +47,7 @@ pub use dpr::{Dpr, DynamicSplit, remove_dynamic_points};
 pub use ego::{EgoVelocity, EgoVelocityConfig, EgoVelocityEstimator, Observability, RefitMethod};
 pub use error::{Error, Result};
 pub use frame::{BodyVelocity, RigidTransform, body_velocity_from_radar, radar_velocity_from_body};
-pub use rng::scan_rng;
+pub use random::scan_rng;
 pub use scan::{MIN_RANGE_M, PointDefect, RadarPoint, RadarScan, SanitizeReport};
 
 /// The generator type every seeded function takes.

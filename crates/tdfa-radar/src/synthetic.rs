@@ -9,7 +9,7 @@
 use rand_chacha::ChaCha8Rng;
 
 use crate::linalg::dot3;
-use crate::rng::{gaussian, uniform, uniform_index};
+use crate::random::{gaussian, uniform, uniform_index};
 use crate::scan::{RadarPoint, RadarScan};
 
 /// What [`synthetic_scan`] draws.

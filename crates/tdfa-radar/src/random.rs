@@ -1,4 +1,4 @@
-//! Seeded randomness: every draw in this crate goes through a [`ChaCha8Rng`]
+//! Seeded randomness: every draw in the tdfa crates goes through a [`ChaCha8Rng`]
 //! that the caller passes in, so the same seed gives the same result
 //! whatever the thread count.
 
@@ -20,25 +20,25 @@ pub fn scan_rng(seed: u64, index: usize) -> ChaCha8Rng {
 /// A uniform index in `0..n` (`n > 0`), by Lemire's multiply-shift. Its bias
 /// is at most `n / 2^64`, far below anything a RANSAC can notice.
 #[inline]
-pub(crate) fn uniform_index(rng: &mut ChaCha8Rng, n: usize) -> usize {
+pub fn uniform_index(rng: &mut ChaCha8Rng, n: usize) -> usize {
     ((u128::from(rng.next_u64()) * n as u128) >> 64) as usize
 }
 
 /// A uniform draw in `[0, 1)` with 53 random bits.
 #[inline]
-pub(crate) fn uniform01(rng: &mut ChaCha8Rng) -> f64 {
+pub fn uniform01(rng: &mut ChaCha8Rng) -> f64 {
     (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
 /// A uniform draw in `[lo, hi)`.
 #[inline]
-pub(crate) fn uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
+pub fn uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
     lo + (hi - lo) * uniform01(rng)
 }
 
 /// A standard normal draw (Box-Muller; one of the pair is discarded to keep
 /// the generator stateless).
-pub(crate) fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
+pub fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
     // 1 - u is in (0, 1], so the log is finite.
     let u1 = 1.0 - uniform01(rng);
     let u2 = uniform01(rng);

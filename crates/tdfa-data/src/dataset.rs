@@ -1,0 +1,226 @@
+//! A dataset directory: `manifest.toml` and, per sequence,
+//! `sequences/<name>/scans.bin`, `poses.csv` and optionally
+//! `ego_velocity.csv`.
+
+use std::path::{Path, PathBuf};
+
+use tdfa_radar::RadarScan;
+
+use crate::csv::{read_ego_velocities, read_poses, write_ego_velocities, write_poses};
+use crate::error::{Error, Result};
+use crate::manifest::{Manifest, SequenceInfo};
+use crate::pose::Pose;
+use crate::scanfile::{ScanFile, read_scan_file, write_scan_file};
+
+/// One sequence in memory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sequence {
+    /// Its manifest entry.
+    pub info: SequenceInfo,
+    /// The scans, in time order.
+    pub scans: Vec<RadarScan>,
+    /// One pose per scan.
+    pub poses: Vec<Pose>,
+    /// The radar's ground-truth ego-velocity per scan, if known.
+    pub ego_velocity: Option<Vec<[f64; 3]>>,
+    /// One label byte per point per scan, if known ([`PointLabel`] values).
+    pub labels: Option<Vec<Vec<u8>>>,
+}
+
+/// What a point is, in simulated data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum PointLabel {
+    /// A static reflector of the scene.
+    Static = 0,
+    /// A moving road user.
+    Dynamic = 1,
+    /// A multipath ghost.
+    Ghost = 2,
+    /// Ground clutter or a false alarm.
+    Clutter = 3,
+}
+
+impl PointLabel {
+    /// The label of a stored byte, or `None` for an unknown value.
+    pub fn from_u8(v: u8) -> Option<Self> {
+        match v {
+            0 => Some(Self::Static),
+            1 => Some(Self::Dynamic),
+            2 => Some(Self::Ghost),
+            3 => Some(Self::Clutter),
+            _ => None,
+        }
+    }
+}
+
+impl Sequence {
+    /// Checks that the per-scan arrays agree.
+    pub fn validate(&self) -> Result<()> {
+        let n = self.scans.len();
+        let name = &self.info.name;
+        if self.poses.len() != n {
+            return Err(Error::invalid(format!(
+                "{name}: {} poses for {n} scans",
+                self.poses.len()
+            )));
+        }
+        if let Some(e) = &self.ego_velocity
+            && e.len() != n
+        {
+            return Err(Error::invalid(format!(
+                "{name}: {} ego-velocities for {n} scans",
+                e.len()
+            )));
+        }
+        if let Some(l) = &self.labels
+            && l.len() != n
+        {
+            return Err(Error::invalid(format!(
+                "{name}: {} label arrays for {n} scans",
+                l.len()
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// An open dataset.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    root: PathBuf,
+    manifest: Manifest,
+}
+
+impl Dataset {
+    /// Opens the dataset at `root`, reading its manifest.
+    pub fn open(root: impl Into<PathBuf>) -> Result<Self> {
+        let root = root.into();
+        let manifest = Manifest::read(&root.join("manifest.toml"))?;
+        Ok(Self { root, manifest })
+    }
+
+    /// Writes a dataset: every sequence's files, then the manifest last, so
+    /// that a dataset with a manifest is complete. Each file is written
+    /// atomically.
+    pub fn write(
+        root: impl Into<PathBuf>,
+        mut manifest: Manifest,
+        sequences: &[Sequence],
+    ) -> Result<Self> {
+        let root = root.into();
+        manifest.sequences.clear();
+        for seq in sequences {
+            seq.validate()?;
+            let mut info = seq.info.clone();
+            info.scans = seq.scans.len();
+            info.ego_velocity = seq.ego_velocity.is_some();
+            info.labels = seq.labels.is_some();
+            manifest.sequences.push(info);
+        }
+        manifest.validate(&root.join("manifest.toml"))?;
+        for seq in sequences {
+            let dir = root.join("sequences").join(&seq.info.name);
+            write_scan_file(&dir.join("scans.bin"), &seq.scans, seq.labels.as_deref())?;
+            write_poses(&dir.join("poses.csv"), &seq.poses)?;
+            if let Some(e) = &seq.ego_velocity {
+                let rows: Vec<(f64, [f64; 3])> = seq
+                    .scans
+                    .iter()
+                    .map(|s| s.timestamp_secs())
+                    .zip(e.iter().copied())
+                    .collect();
+                write_ego_velocities(&dir.join("ego_velocity.csv"), &rows)?;
+            }
+        }
+        manifest.write(&root.join("manifest.toml"))?;
+        Ok(Self { root, manifest })
+    }
+
+    /// The folder.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The manifest.
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    fn dir(&self, name: &str) -> PathBuf {
+        self.root.join("sequences").join(name)
+    }
+
+    /// Opens a sequence's scan file for random access.
+    pub fn scan_file(&self, name: &str) -> Result<ScanFile> {
+        self.manifest.sequence(name)?;
+        ScanFile::open(&self.dir(name).join("scans.bin"))
+    }
+
+    /// A sequence's poses.
+    pub fn poses(&self, name: &str) -> Result<Vec<Pose>> {
+        self.manifest.sequence(name)?;
+        read_poses(&self.dir(name).join("poses.csv"))
+    }
+
+    /// Reads a whole sequence and checks it against the manifest: the same
+    /// number of scans, poses (and ego-velocities) everywhere.
+    pub fn read_sequence(&self, name: &str) -> Result<Sequence> {
+        let info = self.manifest.sequence(name)?.clone();
+        let dir = self.dir(name);
+        let scans_path = dir.join("scans.bin");
+        let stored = read_scan_file(&scans_path)?;
+        let mismatch = |path: &Path, what: String| Error::Corrupt {
+            path: path.to_path_buf(),
+            offset: 0,
+            what,
+        };
+        if stored.len() != info.scans {
+            return Err(mismatch(
+                &scans_path,
+                format!("{} scans, the manifest says {}", stored.len(), info.scans),
+            ));
+        }
+        let poses_path = dir.join("poses.csv");
+        let poses = read_poses(&poses_path)?;
+        if poses.len() != stored.len() {
+            return Err(mismatch(
+                &poses_path,
+                format!("{} poses for {} scans", poses.len(), stored.len()),
+            ));
+        }
+        let ego_velocity = if info.ego_velocity {
+            let path = dir.join("ego_velocity.csv");
+            let rows = read_ego_velocities(&path)?;
+            if rows.len() != stored.len() {
+                return Err(mismatch(
+                    &path,
+                    format!("{} rows for {} scans", rows.len(), stored.len()),
+                ));
+            }
+            Some(rows.into_iter().map(|(_, v)| v).collect())
+        } else {
+            None
+        };
+        if info.labels && stored.iter().any(|s| s.labels.is_none()) {
+            return Err(mismatch(
+                &scans_path,
+                "the manifest says labels, the file has none".into(),
+            ));
+        }
+        let labels = info.labels.then(|| {
+            stored
+                .iter()
+                .map(|s| s.labels.clone().unwrap_or_default())
+                .collect()
+        });
+        let scans = stored.into_iter().map(|s| s.scan).collect();
+        Ok(Sequence {
+            info,
+            scans,
+            poses,
+            ego_velocity,
+            labels,
+        })
+    }
+}

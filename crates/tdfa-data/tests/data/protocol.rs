@@ -1,0 +1,187 @@
+use tdfa_data::{
+    FrameRef, NegativeMiner, Radii, SequencePoses, TupleConfig, TupleSampler, WindowConfig,
+    evaluation_sets, windows,
+};
+use tdfa_radar::scan_rng;
+
+use crate::sequence;
+
+/// Scenario 1: database 1-1 along x from 0 to 19 m; query 1-2 along the same
+/// road shifted by 0.5 m; query 1-3 driven the other way. Scenario 2:
+/// database 2-1 far away in its own frame; query 2-2 starting where 2-1 ends
+/// (half its frames have no match). Scenario 9 is a training town.
+fn hand_made() -> Vec<tdfa_data::Sequence> {
+    vec![
+        sequence("1-1", 1, 1, 20, 0.0, 0.0, false),
+        sequence("1-2", 1, 2, 20, 0.5, 0.0, false),
+        sequence("1-3", 1, 3, 20, 19.0, std::f64::consts::PI, false),
+        sequence("2-1", 2, 1, 10, 0.0, 0.0, false),
+        sequence("2-2", 2, 2, 10, 5.0, 0.0, false),
+        sequence("9-1", 9, 1, 10, 0.0, 0.0, false),
+    ]
+}
+
+#[test]
+fn evaluation_sets_follow_the_protocol() {
+    let seqs = hand_made();
+    let views: Vec<SequencePoses<'_>> = seqs
+        .iter()
+        .map(|s| SequencePoses {
+            info: &s.info,
+            poses: &s.poses,
+        })
+        .collect();
+    let sets = evaluation_sets(&views, &[9], Radii::default());
+    let names: Vec<&str> = sets.iter().map(|s| s.name.as_str()).collect();
+    assert_eq!(names, ["1", "2", "All"]);
+
+    let s1 = &sets[0];
+    assert_eq!(s1.database.len(), 20);
+    assert!(s1.database.iter().all(|f| f.sequence == 0));
+    assert_eq!(s1.queries.len(), 40);
+    assert_eq!(s1.left_out, 0);
+    // Query 1-2 scan 3 is at x = 3.5: database scans 0..=8 lie within 5 m,
+    // the nearest (3 and 4, 0.5 m) first.
+    let q = s1
+        .queries
+        .iter()
+        .find(|q| {
+            q.frame
+                == FrameRef {
+                    sequence: 1,
+                    scan: 3,
+                }
+        })
+        .unwrap();
+    let mut got = q.positives.clone();
+    got.sort_unstable();
+    assert_eq!(got, (0..=8).collect::<Vec<_>>());
+    assert!(q.same_direction);
+    // 1-3 drives the other way.
+    assert!(
+        s1.queries
+            .iter()
+            .filter(|q| q.frame.sequence == 2)
+            .all(|q| !q.same_direction)
+    );
+
+    // 2-2 spans x = 5..14 against a database at 0..9: x <= 14 is within 5 m of 9.
+    let s2 = &sets[1];
+    assert_eq!(s2.queries.len() + s2.left_out, 10);
+    assert_eq!(s2.left_out, 0);
+    let far = crate::sequence("2-2", 2, 2, 10, 12.0, 0.0, false);
+    let mut seqs2 = seqs.clone();
+    seqs2[4] = far;
+    let views2: Vec<SequencePoses<'_>> = seqs2
+        .iter()
+        .map(|s| SequencePoses {
+            info: &s.info,
+            poses: &s.poses,
+        })
+        .collect();
+    let s2b = &evaluation_sets(&views2, &[9], Radii::default())[1];
+    // x = 12, 13, 14 match (within 5 m of 9); 15..21 do not.
+    assert_eq!((s2b.queries.len(), s2b.left_out), (3, 7));
+
+    // "All" mixes the databases, but positives never cross scenarios even
+    // where the coordinates coincide (both towns start at the origin).
+    let all = &sets[2];
+    assert_eq!(all.database.len(), 30);
+    assert_eq!(all.queries.len(), s1.queries.len() + s2.queries.len());
+    for q in &all.queries {
+        assert!(
+            q.positives
+                .iter()
+                .all(|&d| all.database_scenario[d] == q.scenario)
+        );
+    }
+}
+
+#[test]
+fn windows_of_a_sequence() {
+    let s = sequence("1-1", 1, 1, 6, 0.0, 0.0, false);
+    let t: Vec<f64> = s.scans.iter().map(|s| s.timestamp_secs()).collect();
+    assert_eq!(windows(&t, WindowConfig::default()), vec![2, 3, 4, 5]);
+}
+
+struct ByIndex;
+
+impl NegativeMiner for ByIndex {
+    fn hardness(&self, _query: FrameRef, candidate: FrameRef) -> f64 {
+        -(candidate.scan as f64) - 100.0 * candidate.sequence as f64
+    }
+}
+
+#[test]
+fn tuples_respect_radii_headings_and_determinism() {
+    // Long enough roads that every frame has negatives beyond 10 m.
+    let seqs = [
+        sequence("1-1", 1, 1, 60, 0.0, 0.0, false),
+        sequence("1-2", 1, 2, 60, 0.5, 0.0, false),
+        sequence("1-3", 1, 3, 60, 59.0, std::f64::consts::PI, false),
+        sequence("2-1", 2, 1, 10, 0.0, 0.0, false),
+        sequence("2-2", 2, 2, 10, 5.0, 0.0, false),
+        sequence("9-1", 9, 1, 40, 0.0, 0.0, false),
+    ];
+    let views: Vec<SequencePoses<'_>> = seqs
+        .iter()
+        .map(|s| SequencePoses {
+            info: &s.info,
+            poses: &s.poses,
+        })
+        .collect();
+    let train = [0, 1, 2, 5];
+    let cfg = TupleConfig::tiny();
+    let sampler = TupleSampler::new(&views, &train, cfg);
+    assert_eq!(sampler.len(), 220);
+    let pose = |f: FrameRef| &seqs[f.sequence].poses[f.scan];
+    let mut rng = scan_rng(5, 0);
+    let mut drawn = Vec::new();
+    for i in 0..sampler.len() {
+        let Some(t) = sampler.sample(i, &mut rng, None) else {
+            continue;
+        };
+        let q = pose(t.query);
+        assert_eq!(t.positives.len(), 2);
+        assert_eq!(t.negatives.len(), 4);
+        for &p in &t.positives {
+            assert_ne!(p, t.query);
+            assert!(pose(p).planar_distance(q) <= 5.0);
+            assert!(tdfa_data::heading_difference(pose(p).yaw(), q.yaw()) < 60f64.to_radians());
+            // Another traversal of the same place exists for every scenario-1
+            // frame (1-1 and 1-2 overlap), so positives come from it.
+            if t.query.sequence <= 1 {
+                assert_ne!(p.sequence, t.query.sequence);
+            }
+        }
+        for &n in &t.negatives {
+            let same_town = seqs[n.sequence].info.scenario == seqs[t.query.sequence].info.scenario;
+            assert!(!same_town || pose(n).planar_distance(q) > 10.0);
+        }
+        drawn.push(t);
+    }
+    // 1-3 drives the other way and has no same-direction partner: its frames
+    // still get positives from their own traversal (nearby frames).
+    assert!(drawn.iter().any(|t| t.query.sequence == 2));
+    assert!(
+        drawn.len() >= 215,
+        "{} of 220 frames gave a tuple",
+        drawn.len()
+    );
+    // Same seed, same tuples.
+    let mut rng = scan_rng(5, 0);
+    let again: Vec<_> = (0..sampler.len())
+        .filter_map(|i| sampler.sample(i, &mut rng, None))
+        .collect();
+    assert_eq!(again, drawn);
+    // A miner picks the hardest of its pool.
+    let mined = sampler
+        .sample(0, &mut scan_rng(1, 1), Some(&ByIndex))
+        .unwrap();
+    let hardness: Vec<f64> = mined
+        .negatives
+        .iter()
+        .map(|&n| ByIndex.hardness(mined.query, n))
+        .collect();
+    assert!(hardness.windows(2).all(|w| w[0] >= w[1]), "{hardness:?}");
+}
