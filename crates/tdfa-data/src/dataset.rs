@@ -23,35 +23,8 @@ pub struct Sequence {
     pub poses: Vec<Pose>,
     /// The radar's ground-truth ego-velocity per scan, if known.
     pub ego_velocity: Option<Vec<[f64; 3]>>,
-    /// One label byte per point per scan, if known ([`PointLabel`] values).
+    /// One label byte per point per scan, if known (`tdfa_radar::PointLabel` values).
     pub labels: Option<Vec<Vec<u8>>>,
-}
-
-/// What a point is, in simulated data.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u8)]
-pub enum PointLabel {
-    /// A static reflector of the scene.
-    Static = 0,
-    /// A moving road user.
-    Dynamic = 1,
-    /// A multipath ghost.
-    Ghost = 2,
-    /// Ground clutter or a false alarm.
-    Clutter = 3,
-}
-
-impl PointLabel {
-    /// The label of a stored byte, or `None` for an unknown value.
-    pub fn from_u8(v: u8) -> Option<Self> {
-        match v {
-            0 => Some(Self::Static),
-            1 => Some(Self::Dynamic),
-            2 => Some(Self::Ghost),
-            3 => Some(Self::Clutter),
-            _ => None,
-        }
-    }
 }
 
 impl Sequence {

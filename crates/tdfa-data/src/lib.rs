@@ -38,11 +38,12 @@ mod window;
 pub use csv::{
     EGO_HEADER, POSES_HEADER, read_ego_velocities, read_poses, write_ego_velocities, write_poses,
 };
-pub use dataset::{Dataset, PointLabel, Sequence};
+pub use dataset::{Dataset, Sequence};
 pub use error::{Error, Result};
 pub use manifest::{MANIFEST_VERSION, Manifest, SensorInfo, SequenceInfo};
 pub use places::PositionIndex;
 pub use pose::{Pose, heading_difference};
 pub use split::{EvalSet, FrameRef, Query, Radii, SequencePoses, evaluation_sets};
+pub use tdfa_radar::PointLabel;
 pub use tuples::{NegativeMiner, Tuple, TupleConfig, TupleSampler};
 pub use window::{WindowConfig, window_frames, windows};

@@ -48,7 +48,7 @@ pub use ego::{EgoVelocity, EgoVelocityConfig, EgoVelocityEstimator, Observabilit
 pub use error::{Error, Result};
 pub use frame::{BodyVelocity, RigidTransform, body_velocity_from_radar, radar_velocity_from_body};
 pub use random::scan_rng;
-pub use scan::{MIN_RANGE_M, PointDefect, RadarPoint, RadarScan, SanitizeReport};
+pub use scan::{MIN_RANGE_M, PointDefect, PointLabel, RadarPoint, RadarScan, SanitizeReport};
 
 /// The generator type every seeded function takes.
 pub use rand_chacha::ChaCha8Rng;

@@ -49,6 +49,34 @@ pub enum PointDefect {
     ZeroRange,
 }
 
+/// What a point is, where ground truth says (simulated data, labelled
+/// datasets). The values are the label bytes of the tdfa dataset format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum PointLabel {
+    /// A static reflector of the scene.
+    Static = 0,
+    /// A moving road user.
+    Dynamic = 1,
+    /// A multipath ghost.
+    Ghost = 2,
+    /// Ground clutter or a false alarm.
+    Clutter = 3,
+}
+
+impl PointLabel {
+    /// The label of a stored byte, or `None` for an unknown value.
+    pub fn from_u8(v: u8) -> Option<Self> {
+        match v {
+            0 => Some(Self::Static),
+            1 => Some(Self::Dynamic),
+            2 => Some(Self::Ghost),
+            3 => Some(Self::Clutter),
+            _ => None,
+        }
+    }
+}
+
 /// What [`RadarScan::sanitize`] dropped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct SanitizeReport {

@@ -1,0 +1,116 @@
+//! The `tdfa` command.
+//!
+//! ```text
+//! tdfa simulate --preset demo --out DIR     # write a simulated dataset
+//! tdfa render --dataset DIR --sequence 1-1 --out view.png [--scan K]
+//! ```
+
+mod render;
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use tdfa::sim::SimConfig;
+
+#[derive(Parser)]
+#[command(
+    name = "tdfa",
+    version,
+    about = "Place recognition from sequential 4D radar scans (TDFANet)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Simulate a dataset of 4D radar traversals (tiny, demo or paper).
+    Simulate {
+        /// The preset: tiny, demo or paper.
+        #[arg(long, default_value = "demo")]
+        preset: String,
+        /// The dataset folder to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Override the preset's seed.
+        #[arg(long)]
+        seed: Option<u64>,
+    },
+    /// Render a top view of a sequence: its points as a map, the route, and
+    /// one scan coloured by Doppler.
+    Render {
+        /// The dataset folder.
+        #[arg(long)]
+        dataset: PathBuf,
+        /// The sequence, e.g. 1-1.
+        #[arg(long)]
+        sequence: String,
+        /// The scan to colour (default: the middle one).
+        #[arg(long)]
+        scan: Option<usize>,
+        /// The PNG to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Width and height of the picture in pixels.
+        #[arg(long, default_value_t = 1200)]
+        size: u32,
+    },
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().command {
+        Command::Simulate { preset, out, seed } => {
+            let Some(mut cfg) = SimConfig::preset(&preset) else {
+                bail!("unknown preset `{preset}` (tiny, demo, paper)");
+            };
+            if let Some(seed) = seed {
+                cfg.seed = seed;
+            }
+            let started = Instant::now();
+            let ds = tdfa::write_simulated_dataset(&cfg, &out)
+                .with_context(|| format!("writing {}", out.display()))?;
+            let m = ds.manifest();
+            let scans: usize = m.sequences.iter().map(|s| s.scans).sum();
+            println!(
+                "wrote {}: preset {preset}, {} sequences, {scans} scans in {:.1} s",
+                out.display(),
+                m.sequences.len(),
+                started.elapsed().as_secs_f64()
+            );
+            for s in &m.sequences {
+                println!("  {}: {} scans", s.name, s.scans);
+            }
+            Ok(())
+        }
+        Command::Render {
+            dataset,
+            sequence,
+            scan,
+            out,
+            size,
+        } => {
+            let ds = tdfa::data::Dataset::open(&dataset)?;
+            let seq = ds.read_sequence(&sequence)?;
+            let k = scan.unwrap_or(seq.scans.len() / 2);
+            if k >= seq.scans.len() {
+                bail!(
+                    "sequence {sequence} has {} scans, no scan {k}",
+                    seq.scans.len()
+                );
+            }
+            let size = size.clamp(200, 8000);
+            let img = render::top_view(&seq, k, size);
+            render::write_png(&out, &img, size)?;
+            println!(
+                "wrote {}: sequence {sequence}, scan {k} of {} ({} points)",
+                out.display(),
+                seq.scans.len(),
+                seq.scans[k].len()
+            );
+            Ok(())
+        }
+    }
+}

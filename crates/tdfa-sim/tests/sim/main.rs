@@ -1,0 +1,129 @@
+//! Integration tests of tdfa-sim: determinism, and that the simulated radar
+//! looks like radar.
+
+use tdfa_radar::EgoVelocityEstimator;
+use tdfa_sim::{Label, SimConfig, SimSequence, simulate};
+
+fn stats(seqs: &[SimSequence]) -> (Vec<usize>, [usize; 4]) {
+    let mut counts = Vec::new();
+    let mut labels = [0usize; 4];
+    for s in seqs {
+        for (scan, l) in s.scans.iter().zip(&s.labels) {
+            counts.push(scan.len());
+            for &b in l {
+                labels[b as usize] += 1;
+            }
+        }
+    }
+    (counts, labels)
+}
+
+#[test]
+fn same_config_gives_the_same_sequences_on_1_and_2_threads() {
+    let cfg = SimConfig::tiny();
+    let a = simulate(&cfg).unwrap();
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let b = one.install(|| simulate(&cfg).unwrap());
+    assert_eq!(a, b);
+    let mut other = cfg.clone();
+    other.seed += 1;
+    assert_ne!(simulate(&other).unwrap()[0].scans, a[0].scans);
+}
+
+#[test]
+fn traversals_revisit_places_with_the_scene_changed() {
+    let seqs = simulate(&SimConfig::tiny()).unwrap();
+    assert_eq!(seqs.len(), 2);
+    let (a, b) = (&seqs[0], &seqs[1]);
+    // Every pose of the second traversal is within a few metres of the first's route.
+    for p in &b.poses {
+        let d = a
+            .poses
+            .iter()
+            .map(|q| ((p.x - q.x).powi(2) + (p.y - q.y).powi(2)).sqrt())
+            .fold(f64::INFINITY, f64::min);
+        assert!(d < 3.0, "{d}");
+    }
+    assert!(
+        b.poses[0].timestamp_secs > a.poses.last().unwrap().timestamp_secs,
+        "later in time"
+    );
+}
+
+#[test]
+fn simulated_radar_looks_like_radar_on_the_demo_preset() {
+    let cfg = SimConfig::demo();
+    let started = std::time::Instant::now();
+    let seqs = simulate(&cfg).unwrap();
+    let secs = started.elapsed().as_secs_f64();
+    let (mut counts, labels) = stats(&seqs);
+    counts.sort_unstable();
+    let total: usize = labels.iter().sum();
+    let frac = |l: Label| labels[l as usize] as f64 / total as f64;
+    eprintln!(
+        "demo: {} sequences, {} scans in {secs:.1} s; points a scan p5 {} median {} p95 {}; static {:.3} dynamic {:.3} ghost {:.3} clutter {:.3}",
+        seqs.len(),
+        counts.len(),
+        counts[counts.len() / 20],
+        counts[counts.len() / 2],
+        counts[counts.len() * 19 / 20],
+        frac(Label::Static),
+        frac(Label::Dynamic),
+        frac(Label::Ghost),
+        frac(Label::Clutter)
+    );
+    assert_eq!(seqs.len(), 12);
+    assert!(counts.len() > 2000, "{} scans", counts.len());
+    // Typical scans hold 200-1000 points; the few at the town's edge that
+    // look out into open country hold fewer.
+    let median = counts[counts.len() / 2];
+    assert!(
+        (200..=1000).contains(&median),
+        "median {median} points a scan"
+    );
+    assert!(
+        counts[counts.len() / 20] >= 40,
+        "p5 {} points a scan",
+        counts[counts.len() / 20]
+    );
+    assert!(*counts.last().unwrap() <= 1000, "at most max_points");
+    assert!(
+        (0.02..0.3).contains(&frac(Label::Dynamic)),
+        "dynamic fraction"
+    );
+    assert!(frac(Label::Ghost) > 0.0 && frac(Label::Ghost) < 0.05);
+
+    // tdfa-radar recovers the ground-truth ego-velocity within 0.1 m/s on
+    // at least 95 % of the scans in the horizontal components. The vertical
+    // one rests on the few degrees of elevation that street scenes span, and
+    // at 10 m/s the angle noise (1 deg azimuth, 2 deg elevation) feeds it an
+    // errors-in-variables error: its share is reported, not asserted at 95 %.
+    let est = EgoVelocityEstimator::new(Default::default()).unwrap();
+    let (mut good_h, mut good_3d, mut failed, mut n) = (0, 0, 0, 0);
+    for s in &seqs {
+        let results = est.estimate_batch(&s.scans, 1);
+        for (r, truth) in results.iter().zip(&s.ego_velocity) {
+            n += 1;
+            match r {
+                Ok(e) => {
+                    let d: Vec<f64> = (0..3).map(|k| e.velocity[k] - truth[k]).collect();
+                    let h = (d[0] * d[0] + d[1] * d[1]).sqrt();
+                    good_h += usize::from(h < 0.1);
+                    good_3d += usize::from((h * h + d[2] * d[2]).sqrt() < 0.1);
+                }
+                Err(_) => failed += 1,
+            }
+        }
+    }
+    let pct = |k: usize| 100.0 * k as f64 / n as f64;
+    eprintln!(
+        "ego-velocity within 0.1 m/s on {:.1} % of {n} demo scans horizontally, {:.1} % in 3D; {failed} estimates failed",
+        pct(good_h),
+        pct(good_3d)
+    );
+    assert!(pct(good_h) >= 95.0);
+    assert!(pct(good_3d) >= 60.0);
+}

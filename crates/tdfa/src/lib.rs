@@ -1,0 +1,95 @@
+//! `tdfa`: place recognition from sequences of 4D radar scans (TDFANet).
+//! This facade wires the crates; each is also usable on its own:
+//!
+//! - [`radar`] (`tdfa-radar`): scans, RANSAC ego-velocity, dynamic point removal.
+//! - [`sim`] (`tdfa-sim`): the built-in synthetic worlds.
+//! - [`data`] (`tdfa-data`): the dataset on disk, splits, windows, tuples.
+//!
+//! The model, training and the online recogniser arrive here with their
+//! issues; so far the facade turns a simulation into a dataset.
+//!
+//! ```
+//! let dir = tempfile::tempdir()?;
+//! let mut cfg = tdfa::sim::SimConfig::tiny();
+//! cfg.scenarios[0].traversals.truncate(1);
+//! let ds = tdfa::write_simulated_dataset(&cfg, dir.path())?;
+//! assert_eq!(ds.manifest().sequences[0].name, "1-1");
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+
+use std::path::Path;
+
+pub use tdfa_data as data;
+pub use tdfa_radar as radar;
+pub use tdfa_sim as sim;
+
+use data::{Dataset, MANIFEST_VERSION, Manifest, Pose, SensorInfo, Sequence, SequenceInfo};
+
+/// Errors of the facade.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// From the simulator.
+    #[error(transparent)]
+    Sim(#[from] sim::Error),
+    /// From the dataset layer.
+    #[error(transparent)]
+    Data(#[from] data::Error),
+}
+
+/// `Result` with the facade's [`Error`].
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// A simulated traversal as a dataset sequence.
+pub fn sequence_from_sim(s: sim::SimSequence, mount_height_m: f64) -> Sequence {
+    let poses = s
+        .poses
+        .iter()
+        .map(|p| Pose::planar(p.timestamp_secs, p.x, p.y, mount_height_m, p.yaw))
+        .collect();
+    Sequence {
+        info: SequenceInfo {
+            name: s.name,
+            scenario: s.scenario,
+            traversal: s.traversal,
+            scans: s.scans.len(),
+            ego_velocity: true,
+            labels: true,
+        },
+        scans: s.scans,
+        poses,
+        ego_velocity: Some(s.ego_velocity),
+        labels: Some(s.labels),
+    }
+}
+
+/// The manifest of a simulation (its sequences are filled in on writing).
+pub fn manifest_for(cfg: &sim::SimConfig) -> Manifest {
+    Manifest {
+        format_version: MANIFEST_VERSION,
+        name: cfg.name.clone(),
+        frame_rate_hz: cfg.sensor.frame_rate_hz,
+        train: cfg.train.clone(),
+        train_only_scenarios: cfg
+            .scenarios
+            .iter()
+            .filter(|s| s.train_only)
+            .map(|s| s.scenario)
+            .collect(),
+        sensor: SensorInfo {
+            name: "tdfa-sim 4D radar".into(),
+            azimuth_fov_deg: 2.0 * cfg.sensor.azimuth_half_fov_rad.to_degrees(),
+            elevation_fov_deg: 2.0 * cfg.sensor.elevation_half_fov_rad.to_degrees(),
+            max_range_m: cfg.sensor.max_range_m,
+        },
+        sequences: Vec::new(),
+    }
+}
+
+/// Simulates `cfg` and writes it as a dataset at `out`.
+pub fn write_simulated_dataset(cfg: &sim::SimConfig, out: &Path) -> Result<Dataset> {
+    let seqs: Vec<Sequence> = sim::simulate(cfg)?
+        .into_iter()
+        .map(|s| sequence_from_sim(s, cfg.sensor.mount_height_m))
+        .collect();
+    Ok(Dataset::write(out, manifest_for(cfg), &seqs)?)
+}
