@@ -56,6 +56,9 @@ pub struct SensorConfig {
     pub azimuth_noise_rad: f64,
     /// Elevation noise (rad).
     pub elevation_noise_rad: f64,
+    /// The SNR (dB) at which the angle noise is as configured; it scales
+    /// with `1 / sqrt(SNR)` around it (clamped to 0.3x-3x).
+    pub angle_noise_snr_db: f64,
     /// Doppler noise (m/s).
     pub doppler_noise_mps: f64,
     /// RCS noise (dB).
@@ -186,6 +189,7 @@ impl Default for SensorConfig {
             range_noise_m: 0.15,
             azimuth_noise_rad: 1f64.to_radians(),
             elevation_noise_rad: 2f64.to_radians(),
+            angle_noise_snr_db: 10.0,
             doppler_noise_mps: 0.05,
             rcs_noise_db: 2.0,
             ghost_probability: 0.03,

@@ -267,9 +267,17 @@ pub(crate) fn scan(
                 rng: &mut ChaCha8Rng,
                 points: &mut Vec<RadarPoint>,
                 labels: &mut Vec<u8>| {
+        // Angle accuracy grows with SNR as an array's angle estimate does
+        // (standard deviation ~ 1 / sqrt(SNR)): the configured noise at
+        // `angle_noise_snr_db`, 3x less at +20 dB, at most 3x more.
+        let snr_db =
+            c.rcs_db + c.incidence_db + 40.0 * (cfg.reference_range_m / c.range.max(0.5)).log10();
+        let f = 10f64
+            .powf(-(snr_db - cfg.angle_noise_snr_db) / 20.0)
+            .clamp(0.3, 3.0);
         let r = c.range + cfg.range_noise_m * gaussian(rng);
-        let az = c.az + cfg.azimuth_noise_rad * gaussian(rng);
-        let el = c.el + cfg.elevation_noise_rad * gaussian(rng);
+        let az = c.az + f * cfg.azimuth_noise_rad * gaussian(rng);
+        let el = c.el + f * cfg.elevation_noise_rad * gaussian(rng);
         points.push(RadarPoint {
             x: (r * el.cos() * az.cos()) as f32,
             y: (r * el.cos() * az.sin()) as f32,

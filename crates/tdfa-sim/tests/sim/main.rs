@@ -99,8 +99,9 @@ fn simulated_radar_looks_like_radar_on_the_demo_preset() {
     // tdfa-radar recovers the ground-truth ego-velocity within 0.1 m/s on
     // at least 95 % of the scans in the horizontal components. The vertical
     // one rests on the few degrees of elevation that street scenes span, and
-    // at 10 m/s the angle noise (1 deg azimuth, 2 deg elevation) feeds it an
-    // errors-in-variables error: its share is reported, not asserted at 95 %.
+    // at 10 m/s the angle noise (1 deg azimuth, 2 deg elevation at 10 dB
+    // SNR) feeds it an errors-in-variables error: in 3D the share is lower
+    // (76 % measured), asserted at 70 % so that a regression shows.
     let est = EgoVelocityEstimator::new(Default::default()).unwrap();
     let (mut good_h, mut good_3d, mut failed, mut n) = (0, 0, 0, 0);
     for s in &seqs {
@@ -125,5 +126,5 @@ fn simulated_radar_looks_like_radar_on_the_demo_preset() {
         pct(good_3d)
     );
     assert!(pct(good_h) >= 95.0);
-    assert!(pct(good_3d) >= 60.0);
+    assert!(pct(good_3d) >= 70.0);
 }

@@ -1,0 +1,106 @@
+//! Evaluation (paper Sec. IV-C): Recall@N, and precision/recall over a
+//! descriptor-distance threshold with its maximum F1.
+
+/// One evaluated query: its retrieved list and its true matches.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QueryResult {
+    /// Retrieved database indices with squared distances, best first.
+    pub retrieved: Vec<(usize, f32)>,
+    /// Database indices that are true matches (e.g. within 5 m).
+    pub positives: Vec<usize>,
+    /// Whether the query faces the same way as its nearest true match.
+    pub same_direction: bool,
+}
+
+/// Recall@N for N = 1..=`max_n`, and the PR curve.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Evaluation {
+    /// Queries evaluated (with at least one positive).
+    pub queries: usize,
+    /// Queries left out by the caller (no positive), carried for the report.
+    pub left_out: usize,
+    /// `recall[n - 1]` is Recall@n in percent.
+    pub recall: Vec<f64>,
+    /// Recall@N of the same-direction queries, and how many there are.
+    pub recall_same: (Vec<f64>, usize),
+    /// Recall@N of the opposite-direction queries, and how many there are.
+    pub recall_opposite: (Vec<f64>, usize),
+    /// (threshold, precision, recall) over the top-1 distance.
+    pub pr_curve: Vec<(f32, f64, f64)>,
+    /// The best F1 on the curve.
+    pub max_f1: f64,
+}
+
+fn recall_at(results: &[&QueryResult], max_n: usize) -> Vec<f64> {
+    let mut hits = vec![0usize; max_n];
+    for r in results {
+        if let Some(first) = r
+            .retrieved
+            .iter()
+            .take(max_n)
+            .position(|(i, _)| r.positives.contains(i))
+        {
+            for h in &mut hits[first..] {
+                *h += 1;
+            }
+        }
+    }
+    hits.iter()
+        .map(|&h| {
+            if results.is_empty() {
+                0.0
+            } else {
+                100.0 * h as f64 / results.len() as f64
+            }
+        })
+        .collect()
+}
+
+/// Evaluates `results` (queries without positives already left out and
+/// counted in `left_out`).
+pub fn evaluate(results: &[QueryResult], left_out: usize, max_n: usize) -> Evaluation {
+    let all: Vec<&QueryResult> = results.iter().collect();
+    let same: Vec<&QueryResult> = results.iter().filter(|r| r.same_direction).collect();
+    let opposite: Vec<&QueryResult> = results.iter().filter(|r| !r.same_direction).collect();
+    // PR over the top-1 distance: a query is "accepted" below the threshold;
+    // precision is the share of accepted top-1 matches that are correct,
+    // recall the share of all queries accepted and correct.
+    let mut top1: Vec<(f32, bool)> = results
+        .iter()
+        .filter_map(|r| {
+            r.retrieved
+                .first()
+                .map(|&(i, d)| (d, r.positives.contains(&i)))
+        })
+        .collect();
+    top1.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut pr_curve = Vec::with_capacity(top1.len());
+    let mut correct = 0usize;
+    let mut max_f1: f64 = 0.0;
+    for (k, &(d, ok)) in top1.iter().enumerate() {
+        correct += usize::from(ok);
+        // Emit a point after the last of equal distances only.
+        if top1.get(k + 1).is_some_and(|n| n.0 == d) {
+            continue;
+        }
+        let precision = correct as f64 / (k + 1) as f64;
+        let recall = if results.is_empty() {
+            0.0
+        } else {
+            correct as f64 / results.len() as f64
+        };
+        if precision + recall > 0.0 {
+            max_f1 = max_f1.max(2.0 * precision * recall / (precision + recall));
+        }
+        pr_curve.push((d, precision, recall));
+    }
+    Evaluation {
+        queries: results.len(),
+        left_out,
+        recall: recall_at(&all, max_n),
+        recall_same: (recall_at(&same, max_n), same.len()),
+        recall_opposite: (recall_at(&opposite, max_n), opposite.len()),
+        pr_curve,
+        max_f1,
+    }
+}
