@@ -6,7 +6,7 @@
 use tdfa_baselines::{ScanContextConfig, ScanContextDatabase};
 use tdfa_data::{Pose, Radii, SequenceInfo, SequencePoses, evaluation_sets};
 use tdfa_radar::{EgoVelocityEstimator, remove_dynamic_points, scan_rng};
-use tdfa_retrieval::{QueryResult, evaluate};
+use tdfa_retrieval::{QueryResult, Report, SetReport, evaluate};
 use tdfa_sim::{SimConfig, simulate};
 
 #[test]
@@ -63,7 +63,11 @@ fn scancontext_recall_on_the_tiny_world() {
         .map(|s| s.scenario)
         .collect();
     let sets = evaluation_sets(&views, &train_only, Radii::default());
-    let mut first = None;
+    let mut report = Report {
+        title: format!("ScanContext on the `{preset}` world"),
+        positive_radius_m: Radii::default().positive_m,
+        sets: Vec::new(),
+    };
     for set in &sets {
         let db_scans: Vec<_> = set
             .database
@@ -98,9 +102,31 @@ fn scancontext_recall_on_the_tiny_world() {
             e.recall_opposite.0[0],
             e.max_f1
         );
-        first.get_or_insert(e);
+        report.sets.push(SetReport {
+            name: set.name.clone(),
+            evaluation: e,
+        });
     }
-    let e = first.expect("a set");
+    if let Some(dir) = std::env::var_os("TDFA_REPORT_DIR") {
+        let dir = std::path::PathBuf::from(dir);
+        std::fs::create_dir_all(&dir).expect("report dir");
+        std::fs::write(
+            dir.join(format!("scancontext-{preset}.md")),
+            report.to_markdown(),
+        )
+        .expect("write md");
+        std::fs::write(
+            dir.join(format!("scancontext-{preset}.json")),
+            report.to_json(),
+        )
+        .expect("write json");
+    }
+    assert!(
+        report
+            .to_markdown()
+            .contains(&format!("| {} |", sets[0].name))
+    );
+    let e = report.sets[0].evaluation.clone();
     if preset != "tiny" {
         return;
     }

@@ -13,7 +13,7 @@ pub struct QueryResult {
 }
 
 /// Recall@N for N = 1..=`max_n`, and the PR curve.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Evaluation {
     /// Queries evaluated (with at least one positive).
     pub queries: usize,
@@ -102,5 +102,76 @@ pub fn evaluate(results: &[QueryResult], left_out: usize, max_n: usize) -> Evalu
         recall_opposite: (recall_at(&opposite, max_n), opposite.len()),
         pr_curve,
         max_f1,
+    }
+}
+
+/// One evaluated set (a sequence's database and queries, or "All").
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct SetReport {
+    /// The set's name.
+    pub name: String,
+    /// Its evaluation.
+    pub evaluation: Evaluation,
+}
+
+/// A report of one method over every set, in markdown and JSON.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Report {
+    /// What was evaluated (method, dataset).
+    pub title: String,
+    /// Radius of a true match (m).
+    pub positive_radius_m: f64,
+    /// The sets.
+    pub sets: Vec<SetReport>,
+}
+
+fn at(v: &[f64], n: usize) -> String {
+    v.get(n - 1)
+        .map_or_else(|| "-".into(), |x| format!("{x:.1}"))
+}
+
+impl Report {
+    /// Markdown: the protocol in words, then one row per set with
+    /// Recall@1/5/10 in total and split by direction, and max F1.
+    pub fn to_markdown(&self) -> String {
+        let r = self.positive_radius_m;
+        let mut s = format!(
+            "## {}\n\nProtocol: for each scenario the earliest traversal is the database and later traversals \
+             are queries; a query is correct at N when any of its top-N database entries lies within {r} m of it; \
+             queries with no database entry within {r} m are left out and counted. \"All\" mixes every \
+             scenario's database. Same/opposite: whether the query faces the way of its nearest true match.\n\n",
+            self.title
+        );
+        s.push_str("| set | queries | left out | R@1 | R@5 | R@10 | same: n, R@1, R@5, R@10 | opposite: n, R@1, R@5, R@10 | max F1 |\n");
+        s.push_str("|---|---|---|---|---|---|---|---|---|\n");
+        for set in &self.sets {
+            let e = &set.evaluation;
+            let (same, ns) = (&e.recall_same.0, e.recall_same.1);
+            let (opp, no) = (&e.recall_opposite.0, e.recall_opposite.1);
+            s.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {} | {ns}, {}, {}, {} | {no}, {}, {}, {} | {:.3} |\n",
+                set.name,
+                e.queries,
+                e.left_out,
+                at(&e.recall, 1),
+                at(&e.recall, 5),
+                at(&e.recall, 10),
+                at(same, 1),
+                at(same, 5),
+                at(same, 10),
+                at(opp, 1),
+                at(opp, 5),
+                at(opp, 10),
+                e.max_f1
+            ));
+        }
+        s
+    }
+
+    /// The whole report, curves included, as JSON.
+    pub fn to_json(&self) -> String {
+        // Serialising plain numbers and strings cannot fail; NaN would be
+        // written as null by serde_json's policy, never an error.
+        serde_json::to_string_pretty(self).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"))
     }
 }

@@ -27,5 +27,5 @@ mod index;
 mod store;
 
 pub use error::{Error, Result};
-pub use eval::{Evaluation, QueryResult, evaluate};
+pub use eval::{Evaluation, QueryResult, Report, SetReport, evaluate};
 pub use index::{Backend, DescriptorIndex, Exclude, MIN_EXPLAINED_VARIANCE, Neighbour};

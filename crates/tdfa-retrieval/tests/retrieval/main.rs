@@ -219,3 +219,32 @@ fn recall_and_f1_on_a_hand_made_case() {
     );
     assert!((e.max_f1 - 0.5).abs() < 1e-12);
 }
+
+#[test]
+fn report_states_the_protocol_and_every_set_in_markdown_and_json() {
+    let r = QueryResult {
+        retrieved: vec![(3, 0.1), (4, 0.2)],
+        positives: vec![4],
+        same_direction: false,
+    };
+    let e = evaluate(&[r], 3, 10);
+    let report = tdfa_retrieval::Report {
+        title: "ScanContext on a hand-made set".into(),
+        positive_radius_m: 5.0,
+        sets: vec![tdfa_retrieval::SetReport {
+            name: "All".into(),
+            evaluation: e,
+        }],
+    };
+    let md = report.to_markdown();
+    assert!(md.contains("within 5 m"), "{md}");
+    assert!(
+        md.contains(
+            "| All | 1 | 3 | 0.0 | 100.0 | 100.0 | 0, 0.0, 0.0, 0.0 | 1, 0.0, 100.0, 100.0 |"
+        ),
+        "{md}"
+    );
+    let json: serde_json::Value = serde_json::from_str(&report.to_json()).unwrap();
+    assert_eq!(json["sets"][0]["evaluation"]["left_out"], 3);
+    assert_eq!(json["sets"][0]["evaluation"]["recall"][1], 100.0);
+}
