@@ -120,6 +120,9 @@ fn scancontext_recall_on_the_tiny_world() {
             report.to_json(),
         )
         .expect("write json");
+        report
+            .write_png(&dir.join(format!("scancontext-{preset}.png")), 1100, 420)
+            .expect("write png");
     }
     assert!(
         report

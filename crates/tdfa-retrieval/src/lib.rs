@@ -8,7 +8,8 @@
 //!   over a PCA projection with exact re-ranking (kiddo is built for low
 //!   dimensions; in 256-d a plain tree is slower than a scan).
 //! - [`evaluate`]: Recall@N (split by same/opposite direction), the
-//!   precision/recall curve over the top-1 distance and its max F1.
+//!   precision/recall curve over the top-1 distance and its max F1;
+//!   [`Report`] writes them as markdown, JSON and a PNG of the curves.
 //!
 //! ```
 //! use tdfa_retrieval::{Backend, DescriptorIndex, Exclude};
@@ -24,6 +25,7 @@
 mod error;
 mod eval;
 mod index;
+mod plot;
 mod store;
 
 pub use error::{Error, Result};

@@ -247,4 +247,8 @@ fn report_states_the_protocol_and_every_set_in_markdown_and_json() {
     let json: serde_json::Value = serde_json::from_str(&report.to_json()).unwrap();
     assert_eq!(json["sets"][0]["evaluation"]["left_out"], 3);
     assert_eq!(json["sets"][0]["evaluation"]["recall"][1], 100.0);
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("curves.png");
+    report.write_png(&png, 900, 360).unwrap();
+    assert_eq!(&std::fs::read(&png).unwrap()[..8], b"\x89PNG\r\n\x1a\n");
 }
