@@ -1,8 +1,9 @@
 //! The evaluation protocol (DESIGN.md, after AutoPlace and TransLoc4D): for
 //! each scenario the earliest traversal is the database and the later ones
-//! are queries; a query's positives are the database frames of its scenario
-//! within a radius (5 m); queries with none are left out and counted. "All"
-//! mixes every scenario's database into one.
+//! are queries, one set per query sequence (`1-2`, `3-3`, ... as in the
+//! paper's tables); a query's positives are the database frames of its
+//! scenario within a radius (5 m); queries with none are left out and
+//! counted. "All" mixes every scenario's database and every query.
 
 use crate::manifest::SequenceInfo;
 use crate::places::PositionIndex;
@@ -62,7 +63,7 @@ pub struct Query {
 /// A database and its queries.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EvalSet {
-    /// What this set is ("1", "2", ... per scenario, or "All").
+    /// What this set is: the query sequence's name, or "All".
     pub name: String,
     /// Database frames.
     pub database: Vec<FrameRef>,
@@ -74,7 +75,7 @@ pub struct EvalSet {
     pub left_out: usize,
 }
 
-/// Builds the per-scenario sets and "All". Sequences of
+/// Builds one set per query sequence and "All". Sequences of
 /// `train_only_scenarios` are skipped.
 pub fn evaluation_sets(
     sequences: &[SequencePoses<'_>],
@@ -111,14 +112,23 @@ pub fn evaluation_sets(
             })
             .collect();
         let scen = vec![scenario; database.len()];
-        sets.push(build_set(
-            scenario.to_string(),
-            sequences,
-            database.clone(),
-            scen.clone(),
-            &queries,
-            radii,
-        ));
+        // One set per query sequence, as the paper's tables report them.
+        for q in (0..sequences.len()).filter(|&i| i != db && sequences[i].info.scenario == scenario)
+        {
+            let frames: Vec<FrameRef> = queries
+                .iter()
+                .copied()
+                .filter(|f| f.sequence == q)
+                .collect();
+            sets.push(build_set(
+                sequences[q].info.name.clone(),
+                sequences,
+                database.clone(),
+                scen.clone(),
+                &frames,
+                radii,
+            ));
+        }
         all_db.extend(database);
         all_db_scenario.extend(scen);
         all_queries.extend(queries);

@@ -33,12 +33,12 @@ fn evaluation_sets_follow_the_protocol() {
         .collect();
     let sets = evaluation_sets(&views, &[9], Radii::default());
     let names: Vec<&str> = sets.iter().map(|s| s.name.as_str()).collect();
-    assert_eq!(names, ["1", "2", "All"]);
+    assert_eq!(names, ["1-2", "1-3", "2-2", "All"]);
 
     let s1 = &sets[0];
     assert_eq!(s1.database.len(), 20);
     assert!(s1.database.iter().all(|f| f.sequence == 0));
-    assert_eq!(s1.queries.len(), 40);
+    assert_eq!(s1.queries.len(), 20);
     assert_eq!(s1.left_out, 0);
     // Query 1-2 scan 3 is at x = 3.5: database scans 0..=8 lie within 5 m,
     // the nearest (3 and 4, 0.5 m) first.
@@ -79,15 +79,18 @@ fn evaluation_sets_follow_the_protocol() {
             poses: &s.poses,
         })
         .collect();
-    let s2b = &evaluation_sets(&views2, &[9], Radii::default())[1];
+    let s2b = &evaluation_sets(&views2, &[9], Radii::default())[2];
     // x = 12, 13, 14 match (within 5 m of 9); 15..21 do not.
     assert_eq!((s2b.queries.len(), s2b.left_out), (3, 7));
 
     // "All" mixes the databases, but positives never cross scenarios even
     // where the coordinates coincide (both towns start at the origin).
-    let all = &sets[2];
+    let all = &sets[3];
     assert_eq!(all.database.len(), 30);
-    assert_eq!(all.queries.len(), s1.queries.len() + s2.queries.len());
+    assert_eq!(
+        all.queries.len(),
+        s1.queries.len() + sets[1].queries.len() + s2.queries.len()
+    );
     for q in &all.queries {
         assert!(
             q.positives
