@@ -21,16 +21,19 @@ fn hand_made() -> Vec<tdfa_data::Sequence> {
     ]
 }
 
-#[test]
-fn evaluation_sets_follow_the_protocol() {
-    let seqs = hand_made();
-    let views: Vec<SequencePoses<'_>> = seqs
-        .iter()
+fn views_of(seqs: &[tdfa_data::Sequence]) -> Vec<SequencePoses<'_>> {
+    seqs.iter()
         .map(|s| SequencePoses {
             info: &s.info,
             poses: &s.poses,
         })
-        .collect();
+        .collect()
+}
+
+#[test]
+fn evaluation_sets_follow_the_protocol() {
+    let seqs = hand_made();
+    let views = views_of(&seqs);
     let sets = evaluation_sets(&views, &[9], Radii::default());
     let names: Vec<&str> = sets.iter().map(|s| s.name.as_str()).collect();
     assert_eq!(names, ["1-2", "1-3", "2-2", "All"]);
@@ -72,13 +75,7 @@ fn evaluation_sets_follow_the_protocol() {
     let far = crate::sequence("2-2", 2, 2, 10, 12.0, 0.0, false);
     let mut seqs2 = seqs.clone();
     seqs2[4] = far;
-    let views2: Vec<SequencePoses<'_>> = seqs2
-        .iter()
-        .map(|s| SequencePoses {
-            info: &s.info,
-            poses: &s.poses,
-        })
-        .collect();
+    let views2 = views_of(&seqs2);
     let s2b = &evaluation_sets(&views2, &[9], Radii::default())[2];
     // x = 12, 13, 14 match (within 5 m of 9); 15..21 do not.
     assert_eq!((s2b.queries.len(), s2b.left_out), (3, 7));
@@ -126,13 +123,7 @@ fn tuples_respect_radii_headings_and_determinism() {
         sequence("2-2", 2, 2, 10, 5.0, 0.0, false),
         sequence("9-1", 9, 1, 40, 0.0, 0.0, false),
     ];
-    let views: Vec<SequencePoses<'_>> = seqs
-        .iter()
-        .map(|s| SequencePoses {
-            info: &s.info,
-            poses: &s.poses,
-        })
-        .collect();
+    let views = views_of(&seqs);
     let train = [0, 1, 2, 5];
     let cfg = TupleConfig::tiny();
     let sampler = TupleSampler::new(&views, &train, cfg);
