@@ -60,16 +60,17 @@ fn evaluation_sets_follow_the_protocol() {
     got.sort_unstable();
     assert_eq!(got, (0..=8).collect::<Vec<_>>());
     assert!(q.same_direction);
-    // 1-3 drives the other way.
+    // 1-3 is its own set, and drives the other way.
+    assert_eq!(sets[1].queries.len(), 20);
     assert!(
-        s1.queries
+        sets[1]
+            .queries
             .iter()
-            .filter(|q| q.frame.sequence == 2)
-            .all(|q| !q.same_direction)
+            .all(|q| q.frame.sequence == 2 && !q.same_direction)
     );
 
     // 2-2 spans x = 5..14 against a database at 0..9: x <= 14 is within 5 m of 9.
-    let s2 = &sets[1];
+    let s2 = &sets[2];
     assert_eq!(s2.queries.len() + s2.left_out, 10);
     assert_eq!(s2.left_out, 0);
     let far = crate::sequence("2-2", 2, 2, 10, 12.0, 0.0, false);
