@@ -1,28 +1,26 @@
 //! The project's own chores, run as `cargo xtask <command>` (an alias in
-//! `.cargo/config.toml`). One module per command as they arrive; for now
-//! there is `help`.
+//! `.cargo/config.toml`). One module per command.
 
-use std::process::ExitCode;
+mod convert;
 
-const HELP: &str = "\
-cargo xtask <command>
+use anyhow::Result;
+use clap::{Parser, Subcommand};
 
-Commands:
-  help    print this message
+#[derive(Parser)]
+#[command(name = "cargo xtask", about = "tdfa's chores")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
 
-Planned: convert (public radar formats to a tdfa dataset), bench, experiment.
-";
+#[derive(Subcommand)]
+enum Command {
+    /// Convert a public radar recording into a tdfa dataset.
+    Convert(convert::Args),
+}
 
-fn main() -> ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    match args.first().map(String::as_str) {
-        None | Some("help" | "--help" | "-h") => {
-            print!("{HELP}");
-            ExitCode::SUCCESS
-        }
-        Some(other) => {
-            eprintln!("unknown command `{other}`\n\n{HELP}");
-            ExitCode::from(2)
-        }
+fn main() -> Result<()> {
+    match Cli::parse().command {
+        Command::Convert(args) => convert::run(&args),
     }
 }

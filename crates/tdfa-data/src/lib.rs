@@ -12,6 +12,8 @@
 //! - [`windows`]: K consecutive scans, never across a time gap.
 //! - [`TupleSampler`]: query, positives (near *and* facing the same way),
 //!   negatives (optionally mined), other negative.
+//! - [`formats`]: readers of public formats (View-of-Delft, aiMotive, TUM,
+//!   KITTI and GPS poses), strict and bounded.
 //!
 //! ```
 //! use tdfa_data::{Pose, PositionIndex, WindowConfig, windows};
@@ -26,6 +28,7 @@
 mod csv;
 mod dataset;
 mod error;
+pub mod formats;
 mod fsutil;
 mod manifest;
 mod places;

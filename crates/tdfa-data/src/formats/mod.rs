@@ -1,0 +1,96 @@
+//! Readers of public radar formats, each strict and bounded: a typed error
+//! with the file and byte offset, and no allocation beyond what the file
+//! holds. So far: View-of-Delft radar scans, KITTI calibration and VoD
+//! poses; aiMotive radar frames and calibration; TUM, KITTI and GPS poses.
+
+pub mod aimotive;
+pub mod poses;
+pub mod vod;
+
+use std::path::Path;
+
+use crate::error::{Error, Result};
+
+/// A file's text, or a typed error (UTF-8 is required).
+pub(crate) fn text(path: &Path) -> Result<String> {
+    let bytes = crate::fsutil::read(path)?;
+    String::from_utf8(bytes)
+        .map_err(|e| Error::corrupt(path, e.utf8_error().valid_up_to() as u64, "not UTF-8"))
+}
+
+/// JSON parsed with the error's position turned into a byte offset.
+pub(crate) fn json(path: &Path, text: &str) -> Result<serde_json::Value> {
+    serde_json::from_str(text).map_err(|e| {
+        let offset: usize = text
+            .split_inclusive('\n')
+            .take(e.line().saturating_sub(1))
+            .map(str::len)
+            .sum::<usize>()
+            + e.column().saturating_sub(1);
+        Error::corrupt(path, offset as u64, format!("JSON: {e}"))
+    })
+}
+
+/// Whitespace-separated finite numbers of one line.
+pub(crate) fn numbers(path: &Path, offset: u64, line: &str) -> Result<Vec<f64>> {
+    line.split_whitespace()
+        .map(|w| {
+            w.parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| {
+                    Error::corrupt(path, offset, format!("`{w}` is not a finite number"))
+                })
+        })
+        .collect()
+}
+
+/// Lines with their byte offsets.
+pub(crate) fn lines(text: &str) -> impl Iterator<Item = (u64, &str)> {
+    let mut offset = 0u64;
+    text.split_inclusive('\n').map(move |l| {
+        let at = offset;
+        offset += l.len() as u64;
+        (at, l.trim_end_matches(['\n', '\r']))
+    })
+}
+
+/// A row-major 3 x 3 rotation to a unit quaternion `[qx, qy, qz, qw]`.
+pub fn quaternion_from_rotation(r: &[[f64; 3]; 3]) -> [f64; 4] {
+    let trace = r[0][0] + r[1][1] + r[2][2];
+    let q = if trace > 0.0 {
+        let s = (trace + 1.0).sqrt() * 2.0;
+        [
+            (r[2][1] - r[1][2]) / s,
+            (r[0][2] - r[2][0]) / s,
+            (r[1][0] - r[0][1]) / s,
+            0.25 * s,
+        ]
+    } else if r[0][0] > r[1][1] && r[0][0] > r[2][2] {
+        let s = (1.0 + r[0][0] - r[1][1] - r[2][2]).sqrt() * 2.0;
+        [
+            0.25 * s,
+            (r[0][1] + r[1][0]) / s,
+            (r[0][2] + r[2][0]) / s,
+            (r[2][1] - r[1][2]) / s,
+        ]
+    } else if r[1][1] > r[2][2] {
+        let s = (1.0 + r[1][1] - r[0][0] - r[2][2]).sqrt() * 2.0;
+        [
+            (r[0][1] + r[1][0]) / s,
+            0.25 * s,
+            (r[1][2] + r[2][1]) / s,
+            (r[0][2] - r[2][0]) / s,
+        ]
+    } else {
+        let s = (1.0 + r[2][2] - r[0][0] - r[1][1]).sqrt() * 2.0;
+        [
+            (r[0][2] + r[2][0]) / s,
+            (r[1][2] + r[2][1]) / s,
+            0.25 * s,
+            (r[1][0] - r[0][1]) / s,
+        ]
+    };
+    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    q.map(|v| v / n)
+}

@@ -1,0 +1,189 @@
+use std::path::{Path, PathBuf};
+
+use tdfa_data::Error;
+use tdfa_data::formats::{aimotive, poses, vod};
+
+/// `../shared/data/real/<sub>` (or `$TDFA_REAL_DATA/<sub>`), or `None` with a message.
+fn real(sub: &str) -> Option<PathBuf> {
+    let base = std::env::var_os("TDFA_REAL_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/real"));
+    let dir = base.join(sub);
+    if dir.exists() {
+        Some(dir)
+    } else {
+        eprintln!("skipping: real radar sample {} not found", dir.display());
+        None
+    }
+}
+
+#[test]
+fn vod_scans_calibration_and_poses() {
+    let Some(dir) = real("vod-example/radar/training") else {
+        return;
+    };
+    for (frame, points) in [("00549", 322), ("01047", 352), ("01201", 242)] {
+        let s = vod::read_radar_bin(&dir.join(format!("velodyne/{frame}.bin")), 0.0).unwrap();
+        assert_eq!(s.scan.len(), points);
+        assert_eq!(s.v_r_compensated.len(), points);
+        // 13-17 % of each scan moves (the folder's README).
+        let moving =
+            s.v_r_compensated.iter().filter(|v| v.abs() > 0.5).count() as f64 / points as f64;
+        assert!((0.1..0.2).contains(&moving), "{frame}: {moving}");
+        let calib = vod::read_kitti_calib(&dir.join(format!("calib/{frame}.txt"))).unwrap();
+        let m = calib.radar_to_camera().unwrap();
+        assert!((m[0][1] + 0.9997468).abs() < 1e-6 || frame != "00549");
+        let pose = vod::read_pose_json(&dir.join(format!("pose/{frame}.json"))).unwrap();
+        assert!(pose.contains_key("odomToCamera") && pose.contains_key("mapToCamera"));
+    }
+}
+
+#[test]
+fn aimotive_frames_and_calibration() {
+    let Some(dir) = real("aimotive-highway-night") else {
+        return;
+    };
+    let calib =
+        aimotive::read_calibration(&dir.join("sensor/calibration/calibration.json")).unwrap();
+    assert!((calib["F_LRR_C"][0][3] - 3.8125999).abs() < 1e-9);
+    assert!(calib.contains_key("B_LRR_C"));
+    for sensor in ["F_LRR_C", "B_LRR_C"] {
+        let mut n = 0;
+        for e in std::fs::read_dir(dir.join("sensor/radar").join(sensor)).unwrap() {
+            let scan = aimotive::read_radar_frame(&e.unwrap().path(), 0.0).unwrap();
+            assert!((20..=60).contains(&scan.len()), "{}", scan.len());
+            n += 1;
+        }
+        assert_eq!(n, 50);
+    }
+}
+
+#[test]
+fn real_samples_cut_or_flipped_never_panic() {
+    let Some(dir) = real("") else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let files = [
+        dir.join("vod-example/radar/training/velodyne/00549.bin"),
+        dir.join("vod-example/radar/training/calib/00549.txt"),
+        dir.join("vod-example/radar/training/pose/00549.json"),
+        dir.join("aimotive-highway-night/sensor/calibration/calibration.json"),
+        dir.join("aimotive-highway-night/sensor/radar/F_LRR_C/F_LRR_C_0033643.json"),
+    ];
+    for f in files {
+        let Ok(good) = std::fs::read(&f) else {
+            continue;
+        };
+        let path = tmp.path().join("x");
+        let step = (good.len() / 97).max(1);
+        for cut in (0..good.len()).step_by(step) {
+            for flip in [None, Some(cut / 2)] {
+                let mut b = good[..cut].to_vec();
+                if let Some(i) = flip.filter(|&i| i < b.len()) {
+                    b[i] ^= 0x5A;
+                }
+                std::fs::write(&path, &b).unwrap();
+                // Ok or a typed error; a panic fails the test.
+                let _ = vod::read_radar_bin(&path, 0.0);
+                let _ = vod::read_kitti_calib(&path);
+                let _ = vod::read_pose_json(&path);
+                let _ = aimotive::read_radar_frame(&path, 0.0);
+                let _ = aimotive::read_calibration(&path);
+            }
+        }
+    }
+    // A VoD file with a partial point names its offset.
+    let path = tmp.path().join("part.bin");
+    std::fs::write(&path, vec![0u8; 28 * 3 + 5]).unwrap();
+    assert!(matches!(
+        vod::read_radar_bin(&path, 0.0),
+        Err(Error::Corrupt { offset: 84, .. })
+    ));
+}
+
+#[test]
+fn tum_kitti_and_gps_poses_from_fixtures() {
+    let tmp = tempfile::tempdir().unwrap();
+    let tum = tmp.path().join("traj.tum");
+    std::fs::write(&tum, "# t x y z qx qy qz qw\n1.0 1 2 3 0 0 0 1\n1.1 2 2 3 0 0 0.7071067811865476 0.7071067811865476\n").unwrap();
+    let p = poses::read_tum(&tum).unwrap();
+    assert_eq!(p.len(), 2);
+    assert!((p[1].yaw() - std::f64::consts::FRAC_PI_2).abs() < 1e-9);
+    std::fs::write(&tum, "1.0 1 2 3 0 0 0\n").unwrap();
+    assert!(matches!(
+        poses::read_tum(&tum),
+        Err(Error::Corrupt { offset: 0, .. })
+    ));
+    std::fs::write(&tum, "1.0 1 2 3 0 0 0 1\n2.0 1 2 NaN 0 0 0 1\n").unwrap();
+    assert!(matches!(
+        poses::read_tum(&tum),
+        Err(Error::Corrupt { offset: 18, .. })
+    ));
+
+    let kitti = tmp.path().join("poses.txt");
+    // A 90 deg yaw: x' = -y, y' = x.
+    std::fs::write(
+        &kitti,
+        "1 0 0 0 0 1 0 0 0 0 1 0\n0 -1 0 5 1 0 0 6 0 0 1 0\n",
+    )
+    .unwrap();
+    let k = poses::read_kitti(&kitti, None, 10.0).unwrap();
+    assert_eq!(k[1].position, [5.0, 6.0, 0.0]);
+    assert!((k[1].yaw() - std::f64::consts::FRAC_PI_2).abs() < 1e-9);
+    assert!((k[1].timestamp_secs - 0.1).abs() < 1e-12);
+    std::fs::write(&kitti, "2 0 0 0 0 1 0 0 0 0 1 0\n").unwrap();
+    assert!(poses::read_kitti(&kitti, None, 10.0).is_err());
+
+    let gps = tmp.path().join("gps.csv");
+    // 0.001 deg of latitude is about 110.6 m north at 52 deg.
+    std::fs::write(
+        &gps,
+        "timestamp,lat,lon,alt\n0,52.0,4.36,0\n1,52.001,4.36,0\n2,52.0,4.361,10\n",
+    )
+    .unwrap();
+    let g = poses::read_gps_csv(&gps).unwrap();
+    assert_eq!(g[0].1, [0.0, 0.0, 0.0]);
+    assert!(
+        (g[1].1[1] - 111.3).abs() < 1.0 && g[1].1[0].abs() < 0.01,
+        "{:?}",
+        g[1]
+    );
+    assert!(
+        (g[2].1[0] - 68.6).abs() < 1.0 && (g[2].1[2] - 10.0).abs() < 0.05,
+        "{:?}",
+        g[2]
+    );
+    std::fs::write(&gps, "timestamp,lat,lon,alt\n0,95.0,4.36,0\n").unwrap();
+    assert!(matches!(
+        poses::read_gps_csv(&gps),
+        Err(Error::Corrupt { .. })
+    ));
+}
+
+#[test]
+fn vod_folder_becomes_a_dataset_that_loads() {
+    let Some(dir) = real("vod-example/radar/training") else {
+        return;
+    };
+    let info = tdfa_data::SequenceInfo {
+        name: "1-1".into(),
+        scenario: 1,
+        traversal: 1,
+        scans: 0,
+        ego_velocity: false,
+        labels: false,
+    };
+    let seq = vod::read_sequence(&dir, info, 10.0).unwrap();
+    assert_eq!(seq.scans.len(), 3);
+    // The three frames (549, 1047, 1201) lie metres apart along the drive.
+    let d = seq.poses[0].planar_distance(&seq.poses[2]);
+    assert!(d > 5.0 && d < 500.0, "{d}");
+    let out = tempfile::tempdir().unwrap();
+    let mut m = crate::manifest("vod");
+    m.train = vec!["1-1".into()];
+    tdfa_data::Dataset::write(out.path(), m, std::slice::from_ref(&seq)).unwrap();
+    let back = tdfa_data::Dataset::open(out.path())
+        .unwrap()
+        .read_sequence("1-1")
+        .unwrap();
+    assert_eq!(back.scans, seq.scans);
+}
