@@ -9,8 +9,8 @@
 //! v_r, v_r_compensated, time); its `v_r - v_r_compensated` is the Doppler of
 //! the radar's own motion, so the example also prints the ground truth.
 
-#[path = "../tests/radar/vod.rs"]
-mod vod;
+#[path = "../tests/radar/truth.rs"]
+mod truth;
 
 use std::time::Instant;
 
@@ -22,8 +22,8 @@ fn main() -> Result<()> {
     let (scan, truth, what) = match std::env::args_os().nth(1) {
         Some(path) => {
             let path = std::path::PathBuf::from(path);
-            let vod = vod::read_vod_bin(&path)?;
-            let truth = vod.ego_velocity_truth();
+            let vod = tdfa_data::formats::vod::read_radar_bin(&path, 0.0)?;
+            let truth = truth::ego_velocity_truth(&vod);
             (vod.scan, truth, path.display().to_string())
         }
         None => {

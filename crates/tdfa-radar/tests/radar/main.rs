@@ -6,7 +6,7 @@ mod bad_input;
 mod props;
 mod real_data;
 mod synthetic;
-mod vod;
+mod truth;
 
 use std::path::PathBuf;
 

@@ -1,12 +1,12 @@
 //! Real sensors: View-of-Delft (ZF FRGen21) and aiMotive (two Smartmicro
-//! long-range radars). Small readers live here until tdfa-data has the real ones.
-
-use std::path::Path;
+//! long-range radars), read by tdfa-data's readers (a dev-dependency).
 
 use anyhow::{Context, Result};
-use tdfa_radar::{DynamicSplit, Observability, RadarPoint, RadarScan, RigidTransform, scan_rng};
+use tdfa_radar::{DynamicSplit, Observability, RigidTransform, scan_rng};
 
-use crate::vod::read_vod_bin;
+use tdfa_data::formats::{aimotive, vod};
+
+use crate::truth::ego_velocity_truth;
 use crate::{check_invariants, estimator, norm_diff};
 
 #[test]
@@ -22,8 +22,8 @@ fn vod_ego_velocity_matches_compensated_doppler_and_dynamic_split_has_f1_above_0
     ];
     let est = estimator();
     for (frame, readme_v) in published {
-        let vod = read_vod_bin(&dir.join(format!("{frame}.bin")))?;
-        let truth = vod.ego_velocity_truth().context("degenerate VoD scan")?;
+        let vod = vod::read_radar_bin(&dir.join(format!("{frame}.bin")), 0.0)?;
+        let truth = ego_velocity_truth(&vod).context("degenerate VoD scan")?;
         assert!(
             norm_diff(truth, readme_v) < 0.002,
             "{frame}: ground truth {truth:?}"
@@ -70,54 +70,14 @@ fn vod_ego_velocity_matches_compensated_doppler_and_dynamic_split_has_f1_above_0
     Ok(())
 }
 
-fn json(path: &Path) -> Result<serde_json::Value> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
-}
-
-fn num(v: &serde_json::Value, key: &str, path: &Path) -> Result<f64> {
-    v.get(key)
-        .and_then(serde_json::Value::as_f64)
-        .with_context(|| format!("{}: no number `{key}`", path.display()))
-}
-
-/// aiMotive polar targets to a scan in the sensor frame.
-fn read_aimotive_frame(path: &Path) -> Result<RadarScan> {
-    let doc = json(path)?;
-    let targets = doc
-        .get("targets")
-        .and_then(serde_json::Value::as_array)
-        .with_context(|| format!("{}: no `targets` array", path.display()))?;
-    let mut scan = RadarScan::with_capacity(targets.len(), 0.0);
-    for t in targets {
-        let (az, el, r) = (
-            num(t, "azimuth", path)?,
-            num(t, "elevation", path)?,
-            num(t, "range", path)?,
-        );
-        scan.push(RadarPoint {
-            x: (r * el.cos() * az.cos()) as f32,
-            y: (r * el.cos() * az.sin()) as f32,
-            z: (r * el.sin()) as f32,
-            v_r: num(t, "speed", path)? as f32,
-            rcs: num(t, "rcs", path)? as f32,
-        });
-    }
-    Ok(scan)
-}
-
-fn body_from_sensor(calib: &serde_json::Value, sensor: &str) -> Result<RigidTransform> {
-    let rows = calib[sensor]["RT_body_from_sensor"]
-        .as_array()
+fn body_from_sensor(
+    calib: &std::collections::BTreeMap<String, [[f64; 4]; 4]>,
+    sensor: &str,
+) -> Result<RigidTransform> {
+    let m = calib
+        .get(sensor)
         .with_context(|| format!("no RT_body_from_sensor for {sensor}"))?;
-    let mut m = [[0.0; 4]; 4];
-    for (i, row) in rows.iter().take(4).enumerate() {
-        for (j, v) in row.as_array().context("row")?.iter().take(4).enumerate() {
-            m[i][j] = v.as_f64().context("number")?;
-        }
-    }
-    Ok(RigidTransform::from_matrix4(&m)?)
+    Ok(RigidTransform::from_matrix4(m)?)
 }
 
 #[test]
@@ -125,7 +85,7 @@ fn aimotive_front_and_back_radars_agree_in_the_body_frame() -> Result<()> {
     let Some(dir) = crate::real_data_dir("aimotive-highway-night") else {
         return Ok(());
     };
-    let calib = json(&dir.join("sensor/calibration/calibration.json"))?;
+    let calib = aimotive::read_calibration(&dir.join("sensor/calibration/calibration.json"))?;
     let front_tf = body_from_sensor(&calib, "F_LRR_C")?;
     let back_tf = body_from_sensor(&calib, "B_LRR_C")?;
     let mut frames: Vec<_> = std::fs::read_dir(dir.join("sensor/radar/F_LRR_C"))?
@@ -138,8 +98,11 @@ fn aimotive_front_and_back_radars_agree_in_the_body_frame() -> Result<()> {
     let mut diffs = Vec::new();
     for (k, name) in frames.iter().enumerate() {
         let id = name.trim_start_matches("F_LRR_C_");
-        let front = read_aimotive_frame(&dir.join("sensor/radar/F_LRR_C").join(name))?;
-        let back = read_aimotive_frame(&dir.join(format!("sensor/radar/B_LRR_C/B_LRR_C_{id}")))?;
+        let front = aimotive::read_radar_frame(&dir.join("sensor/radar/F_LRR_C").join(name), 0.0)?;
+        let back = aimotive::read_radar_frame(
+            &dir.join(format!("sensor/radar/B_LRR_C/B_LRR_C_{id}")),
+            0.0,
+        )?;
         let f = est.estimate(&front, &mut scan_rng(k as u64, 0))?;
         let b = est.estimate(&back, &mut scan_rng(k as u64, 1))?;
         check_invariants(&front, &f, 0.15);
