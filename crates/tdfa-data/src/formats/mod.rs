@@ -1,9 +1,11 @@
 //! Readers of public radar formats, each strict and bounded: a typed error
 //! with the file and byte offset, and no allocation beyond what the file
 //! holds. So far: View-of-Delft radar scans, KITTI calibration and VoD
-//! poses; aiMotive radar frames and calibration; TUM, KITTI and GPS poses.
+//! poses; aiMotive radar frames and calibration; PCD (ascii, binary,
+//! binary_compressed; nuScenes radar fields); TUM, KITTI and GPS poses.
 
 pub mod aimotive;
+pub mod pcd;
 pub mod poses;
 pub mod vod;
 

@@ -187,3 +187,138 @@ fn vod_folder_becomes_a_dataset_that_loads() {
         .unwrap();
     assert_eq!(back.scans, seq.scans);
 }
+
+mod pcd_fixtures {
+    use tdfa_data::Error;
+    use tdfa_data::formats::pcd::{FieldMap, parse_pcd};
+
+    const PTS: [[f32; 5]; 3] = [
+        [3.0, 4.0, 0.5, -1.25, 7.0],
+        [10.0, -2.0, 1.0, 0.5, -3.0],
+        [1.0, 1.0, 0.0, 2.0, 0.0],
+    ];
+
+    fn header(data: &str, n: usize) -> String {
+        format!(
+            "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z velocity rcs\nSIZE 4 4 4 4 4\nTYPE F F F F F\nCOUNT 1 1 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {data}\n"
+        )
+    }
+
+    fn ascii() -> Vec<u8> {
+        let mut s = header("ascii", 3);
+        for p in PTS {
+            s.push_str(&format!("{} {} {} {} {}\n", p[0], p[1], p[2], p[3], p[4]));
+        }
+        s.into_bytes()
+    }
+
+    fn binary() -> Vec<u8> {
+        let mut b = header("binary", 3).into_bytes();
+        for p in PTS {
+            for v in p {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        b
+    }
+
+    /// binary_compressed with LZF literal runs (a valid, if unambitious, stream).
+    fn compressed() -> Vec<u8> {
+        let mut raw = Vec::new();
+        for k in 0..5 {
+            for p in PTS {
+                raw.extend_from_slice(&p[k].to_le_bytes());
+            }
+        }
+        let mut lzf = Vec::new();
+        for chunk in raw.chunks(32) {
+            lzf.push((chunk.len() - 1) as u8);
+            lzf.extend_from_slice(chunk);
+        }
+        let mut b = header("binary_compressed", 3).into_bytes();
+        b.extend_from_slice(&(lzf.len() as u32).to_le_bytes());
+        b.extend_from_slice(&(raw.len() as u32).to_le_bytes());
+        b.extend_from_slice(&lzf);
+        b
+    }
+
+    #[test]
+    fn every_encoding_gives_the_same_points() {
+        let path = std::path::Path::new("fixture.pcd");
+        for (what, bytes) in [
+            ("ascii", ascii()),
+            ("binary", binary()),
+            ("binary_compressed", compressed()),
+        ] {
+            let scan = parse_pcd(path, &bytes, &FieldMap::default(), 1.5).unwrap();
+            assert_eq!(scan.len(), 3, "{what}");
+            for (i, p) in PTS.iter().enumerate() {
+                let q = scan.point(i).unwrap();
+                assert_eq!([q.x, q.y, q.z, q.v_r, q.rcs], *p, "{what}");
+            }
+            // Cut anywhere, or with a byte flipped: Ok or a typed error, never a panic.
+            for cut in 0..bytes.len() {
+                let _ = parse_pcd(path, &bytes[..cut], &FieldMap::default(), 0.0);
+                let mut b = bytes.clone();
+                b[cut] ^= 0xA5;
+                let _ = parse_pcd(path, &b, &FieldMap::default(), 0.0);
+            }
+        }
+    }
+
+    #[test]
+    fn lzf_back_references_decode() {
+        // "abcdefgh" then a reference to all 8 bytes: (len 8 - 2) << 5 | offset-1 high, offset-1 low.
+        let raw: Vec<u8> = b"abcdefghabcdefgh".to_vec();
+        let lzf = [vec![7u8], b"abcdefgh".to_vec(), vec![(6 << 5) as u8, 7]].concat();
+        let mut b = "VERSION 0.7\nFIELDS x y\nSIZE 4 4\nTYPE U U\nCOUNT 1 1\nPOINTS 2\nDATA binary_compressed\n".as_bytes().to_vec();
+        b.extend_from_slice(&(lzf.len() as u32).to_le_bytes());
+        b.extend_from_slice(&(raw.len() as u32).to_le_bytes());
+        b.extend_from_slice(&lzf);
+        let map = FieldMap::Named {
+            doppler: vec!["y".into()],
+            rcs: vec![],
+        };
+        let scan = parse_pcd(std::path::Path::new("lzf.pcd"), &b, &map, 0.0).unwrap();
+        let word = |s: &[u8]| u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as f32;
+        // Column-major: x of both points, then y of both.
+        assert_eq!(scan.x(), &[word(b"abcd"), word(b"efgh")]);
+        assert_eq!(scan.v_r(), &[word(b"abcd"), word(b"efgh")]);
+    }
+
+    #[test]
+    fn nuscenes_radial_velocity_and_bad_headers() {
+        let text = "VERSION 0.7\nFIELDS x y z rcs vx vy vx_comp vy_comp\nSIZE 4 4 4 4 4 4 4 4\nTYPE F F F F F F F F\nCOUNT 1 1 1 1 1 1 1 1\nPOINTS 1\nDATA ascii\n3 4 0 5 30 40 3 4\n";
+        let map = FieldMap::NuScenes {
+            vx: "vx_comp".into(),
+            vy: "vy_comp".into(),
+        };
+        let scan = parse_pcd(std::path::Path::new("nu.pcd"), text.as_bytes(), &map, 0.0).unwrap();
+        // (3, 4) . (3, 4) / 5 = 5.
+        assert_eq!(scan.v_r(), &[5.0]);
+        assert_eq!(scan.rcs(), &[5.0]);
+        // A header that claims a billion points over a few bytes: an error
+        // that names the data offset, before any allocation.
+        let mut huge = header("binary", 1_000_000_000).into_bytes();
+        huge.extend_from_slice(&[0u8; 40]);
+        match parse_pcd(
+            std::path::Path::new("huge.pcd"),
+            &huge,
+            &FieldMap::default(),
+            0.0,
+        ) {
+            Err(Error::Corrupt { what, .. }) => assert!(what.contains("bytes"), "{what}"),
+            other => panic!("{other:?}"),
+        }
+        let no_doppler = text.replace("vx vy", "ax ay");
+        assert!(
+            parse_pcd(
+                std::path::Path::new("x.pcd"),
+                no_doppler.as_bytes(),
+                &FieldMap::default(),
+                0.0
+            )
+            .is_err()
+        );
+    }
+}

@@ -1,0 +1,449 @@
+//! PCD v0.7 point clouds (`DATA ascii`, `binary` and `binary_compressed`),
+//! read with bounds: the header's point count and sizes are checked against
+//! the bytes that follow before anything is allocated from them.
+//!
+//! A [`FieldMap`] says which fields hold the Doppler and the RCS; the
+//! nuScenes radar layout gives `(vx, vy)` instead of a range rate, and the
+//! range rate is their component along the point's direction.
+
+use std::path::Path;
+
+use tdfa_radar::{RadarPoint, RadarScan};
+
+use crate::error::{Error, Result};
+
+/// Which PCD fields become the range rate and the RCS.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FieldMap {
+    /// A range-rate field and an RCS-like field, by name (the first name
+    /// present wins; a missing RCS reads as 0).
+    Named {
+        /// Candidate names of the range rate, e.g. `velocity`, `doppler`.
+        doppler: Vec<String>,
+        /// Candidate names of the RCS, e.g. `rcs`, `intensity`, `power`.
+        rcs: Vec<String>,
+    },
+    /// nuScenes radar: `v_r = (x vx + y vy) / |(x, y)|` from the named
+    /// velocity fields (`vx_comp`/`vy_comp` for ego-compensated, `vx`/`vy`
+    /// for raw), and `rcs`.
+    NuScenes {
+        /// The x velocity field.
+        vx: String,
+        /// The y velocity field.
+        vy: String,
+    },
+}
+
+impl Default for FieldMap {
+    fn default() -> Self {
+        Self::Named {
+            doppler: ["velocity", "doppler", "v_r", "vel", "radial_velocity"]
+                .map(String::from)
+                .to_vec(),
+            rcs: ["rcs", "intensity", "power", "snr"]
+                .map(String::from)
+                .to_vec(),
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Field {
+    name: String,
+    size: usize,
+    kind: u8,
+    count: usize,
+    offset: usize,
+}
+
+#[derive(Debug)]
+struct Header {
+    fields: Vec<Field>,
+    points: usize,
+    point_size: usize,
+    data: String,
+    data_offset: usize,
+}
+
+fn parse_header(path: &Path, bytes: &[u8]) -> Result<Header> {
+    let mut fields: Vec<Field> = Vec::new();
+    let (mut sizes, mut types, mut counts) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut width, mut height, mut points) = (None, None, None);
+    let mut at = 0usize;
+    loop {
+        let rest = &bytes[at..];
+        let Some(nl) = rest.iter().position(|&b| b == b'\n') else {
+            return Err(Error::corrupt(
+                path,
+                at as u64,
+                "the header ends before DATA",
+            ));
+        };
+        let line = std::str::from_utf8(&rest[..nl])
+            .map_err(|_| Error::corrupt(path, at as u64, "a header line that is not UTF-8"))?
+            .trim();
+        let here = at as u64;
+        at += nl + 1;
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let mut words = line.split_whitespace();
+        let key = words.next().unwrap_or("");
+        let vals: Vec<&str> = words.collect();
+        let usizes = |v: &[&str]| -> Result<Vec<usize>> {
+            v.iter()
+                .map(|w| {
+                    w.parse::<usize>().map_err(|_| {
+                        Error::corrupt(path, here, format!("{key}: `{w}` is not a count"))
+                    })
+                })
+                .collect()
+        };
+        match key {
+            "VERSION" | "VIEWPOINT" => {}
+            "FIELDS" => {
+                fields = vals
+                    .iter()
+                    .map(|n| Field {
+                        name: n.to_string(),
+                        size: 0,
+                        kind: b'F',
+                        count: 1,
+                        offset: 0,
+                    })
+                    .collect()
+            }
+            "SIZE" => sizes = usizes(&vals)?,
+            "COUNT" => counts = usizes(&vals)?,
+            "TYPE" => {
+                types = vals
+                    .iter()
+                    .map(|t| t.bytes().next().unwrap_or(b'?'))
+                    .collect()
+            }
+            "WIDTH" => width = usizes(&vals)?.first().copied(),
+            "HEIGHT" => height = usizes(&vals)?.first().copied(),
+            "POINTS" => points = usizes(&vals)?.first().copied(),
+            "DATA" => {
+                let data = vals.first().copied().unwrap_or("").to_string();
+                if fields.is_empty() || sizes.len() != fields.len() || types.len() != fields.len() {
+                    return Err(Error::corrupt(
+                        path,
+                        here,
+                        "FIELDS, SIZE and TYPE do not agree",
+                    ));
+                }
+                if counts.is_empty() {
+                    counts = vec![1; fields.len()];
+                }
+                if counts.len() != fields.len() {
+                    return Err(Error::corrupt(path, here, "COUNT does not match FIELDS"));
+                }
+                let mut offset = 0usize;
+                for (k, f) in fields.iter_mut().enumerate() {
+                    let ok = matches!(
+                        (types[k], sizes[k]),
+                        (b'F', 4 | 8) | (b'I' | b'U', 1 | 2 | 4 | 8)
+                    );
+                    if !ok || counts[k] == 0 || counts[k] > 4096 {
+                        return Err(Error::corrupt(
+                            path,
+                            here,
+                            format!("field {}: unsupported TYPE/SIZE/COUNT", f.name),
+                        ));
+                    }
+                    f.size = sizes[k];
+                    f.kind = types[k];
+                    f.count = counts[k];
+                    f.offset = offset;
+                    offset += f.size * f.count;
+                }
+                let points = points
+                    .or_else(|| width.zip(height).and_then(|(w, h)| w.checked_mul(h)))
+                    .ok_or_else(|| Error::corrupt(path, here, "no POINTS (or WIDTH x HEIGHT)"))?;
+                return Ok(Header {
+                    fields,
+                    points,
+                    point_size: offset,
+                    data,
+                    data_offset: at,
+                });
+            }
+            other => {
+                return Err(Error::corrupt(
+                    path,
+                    here,
+                    format!("unknown header key `{other}`"),
+                ));
+            }
+        }
+    }
+}
+
+fn names(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}
+
+fn value(f: &Field, b: &[u8]) -> f64 {
+    let a = |n: usize| {
+        let mut x = [0u8; 8];
+        x[..n].copy_from_slice(&b[..n]);
+        x
+    };
+    match (f.kind, f.size) {
+        (b'F', 4) => f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+        (b'F', _) => f64::from_le_bytes(a(8)),
+        (b'I', 1) => f64::from(b[0] as i8),
+        (b'I', 2) => f64::from(i16::from_le_bytes([b[0], b[1]])),
+        (b'I', 4) => f64::from(i32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+        (b'I', _) => i64::from_le_bytes(a(8)) as f64,
+        (_, 1) => f64::from(b[0]),
+        (_, 2) => f64::from(u16::from_le_bytes([b[0], b[1]])),
+        (_, 4) => f64::from(u32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+        _ => u64::from_le_bytes(a(8)) as f64,
+    }
+}
+
+/// LZF decompression into exactly `out_len` bytes (PCD's binary_compressed).
+fn lzf(path: &Path, at: u64, input: &[u8], out_len: usize) -> Result<Vec<u8>> {
+    let bad = |what: &str| Error::corrupt(path, at, format!("LZF: {what}"));
+    let mut out = Vec::with_capacity(out_len);
+    let mut i = 0;
+    while i < input.len() {
+        let ctrl = usize::from(input[i]);
+        i += 1;
+        if ctrl < 32 {
+            let n = ctrl + 1;
+            let lit = input
+                .get(i..i + n)
+                .ok_or_else(|| bad("a literal runs past the input"))?;
+            if out.len() + n > out_len {
+                return Err(bad("output longer than declared"));
+            }
+            out.extend_from_slice(lit);
+            i += n;
+        } else {
+            let mut len = ctrl >> 5;
+            if len == 7 {
+                len += usize::from(*input.get(i).ok_or_else(|| bad("a truncated length"))?);
+                i += 1;
+            }
+            len += 2;
+            let low = usize::from(*input.get(i).ok_or_else(|| bad("a truncated offset"))?);
+            i += 1;
+            let back = ((ctrl & 0x1f) << 8) + low + 1;
+            if back > out.len() {
+                return Err(bad("a reference before the start"));
+            }
+            if out.len() + len > out_len {
+                return Err(bad("output longer than declared"));
+            }
+            let start = out.len() - back;
+            for k in 0..len {
+                let b = out[start + k];
+                out.push(b);
+            }
+        }
+    }
+    if out.len() != out_len {
+        return Err(bad("output shorter than declared"));
+    }
+    Ok(out)
+}
+
+/// Reads a PCD file into a scan at `timestamp_secs`.
+pub fn read_pcd(path: &Path, map: &FieldMap, timestamp_secs: f64) -> Result<RadarScan> {
+    let bytes = crate::fsutil::read(path)?;
+    parse_pcd(path, &bytes, map, timestamp_secs)
+}
+
+/// Parses PCD bytes; `path` names them in errors.
+pub fn parse_pcd(
+    path: &Path,
+    bytes: &[u8],
+    map: &FieldMap,
+    timestamp_secs: f64,
+) -> Result<RadarScan> {
+    let h = parse_header(path, bytes)?;
+    let body = &bytes[h.data_offset..];
+    let at = h.data_offset as u64;
+    let find = |names: &[&str]| {
+        h.fields
+            .iter()
+            .position(|f| names.contains(&f.name.as_str()))
+    };
+    let need = |name: &str| {
+        find(&[name]).ok_or_else(|| Error::corrupt(path, 0, format!("no field `{name}`")))
+    };
+    let (ix, iy, iz) = (need("x")?, need("y")?, find(&["z"]));
+    // Point-major values of the fields we use, whatever the encoding.
+    let total = h
+        .points
+        .checked_mul(h.point_size)
+        .ok_or_else(|| Error::corrupt(path, 0, "POINTS x point size overflows"))?;
+    let get: Box<dyn Fn(usize, usize) -> f64> = match h.data.as_str() {
+        "binary" => {
+            if body.len() < total {
+                return Err(Error::corrupt(
+                    path,
+                    at,
+                    format!(
+                        "{} points of {} bytes need {total} bytes, {} follow",
+                        h.points,
+                        h.point_size,
+                        body.len()
+                    ),
+                ));
+            }
+            let body = body[..total].to_vec();
+            let fields = h.fields.clone();
+            let ps = h.point_size;
+            Box::new(move |p, k| value(&fields[k], &body[p * ps + fields[k].offset..]))
+        }
+        "binary_compressed" => {
+            let word = |o: usize| {
+                body.get(o..o + 4)
+                    .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+            };
+            let (Some(csize), Some(usize_)) = (word(0), word(4)) else {
+                return Err(Error::corrupt(path, at, "no compressed sizes"));
+            };
+            if usize_ != total {
+                return Err(Error::corrupt(
+                    path,
+                    at + 4,
+                    format!("uncompressed size {usize_}, the header implies {total}"),
+                ));
+            }
+            let input = body.get(8..8 + csize).ok_or_else(|| {
+                Error::corrupt(
+                    path,
+                    at,
+                    format!("compressed size {csize} runs past the file"),
+                )
+            })?;
+            // LZF expands at most ~ 88x (a 3-byte reference yields 264 bytes):
+            // a larger claim cannot be true, and is refused before allocating.
+            if total > input.len().saturating_mul(88) + 64 {
+                return Err(Error::corrupt(
+                    path,
+                    at + 4,
+                    "uncompressed size larger than LZF can produce",
+                ));
+            }
+            let raw = lzf(path, at + 8, input, total)?;
+            // Column-major: all of field 0 for every point, then field 1, ...
+            let fields = h.fields.clone();
+            let n = h.points;
+            let starts: Vec<usize> = fields
+                .iter()
+                .scan(0usize, |acc, f| {
+                    let s = *acc;
+                    *acc += n * f.size * f.count;
+                    Some(s)
+                })
+                .collect();
+            Box::new(move |p, k| {
+                value(
+                    &fields[k],
+                    &raw[starts[k] + p * fields[k].size * fields[k].count..],
+                )
+            })
+        }
+        "ascii" => {
+            let text = std::str::from_utf8(body).map_err(|e| {
+                Error::corrupt(path, at + e.valid_up_to() as u64, "ASCII data is not UTF-8")
+            })?;
+            let per_point: usize = h.fields.iter().map(|f| f.count).sum();
+            let first_of: Vec<usize> = h
+                .fields
+                .iter()
+                .scan(0usize, |acc, f| {
+                    let s = *acc;
+                    *acc += f.count;
+                    Some(s)
+                })
+                .collect();
+            let mut vals = Vec::new();
+            let mut rows = 0usize;
+            for (off, line) in super::lines(text) {
+                if line.trim().is_empty() {
+                    continue;
+                }
+                if rows == h.points {
+                    return Err(Error::corrupt(path, at + off, "more rows than POINTS"));
+                }
+                let v: Vec<f64> = line
+                    .split_whitespace()
+                    .map(|w| {
+                        w.parse::<f64>().map_err(|_| {
+                            Error::corrupt(path, at + off, format!("`{w}` is not a number"))
+                        })
+                    })
+                    .collect::<Result<_>>()?;
+                if v.len() != per_point {
+                    return Err(Error::corrupt(
+                        path,
+                        at + off,
+                        format!("{} values, expected {per_point}", v.len()),
+                    ));
+                }
+                vals.extend(v);
+                rows += 1;
+            }
+            if rows != h.points {
+                return Err(Error::corrupt(
+                    path,
+                    at + body.len() as u64,
+                    format!("{rows} rows, POINTS says {}", h.points),
+                ));
+            }
+            Box::new(move |p, k| vals[p * per_point + first_of[k]])
+        }
+        other => {
+            return Err(Error::corrupt(
+                path,
+                at,
+                format!("unsupported DATA `{other}`"),
+            ));
+        }
+    };
+    if let FieldMap::Named { doppler, .. } = map
+        && find(&names(doppler)).is_none()
+    {
+        return Err(Error::corrupt(
+            path,
+            0,
+            format!("no Doppler field among {doppler:?}"),
+        ));
+    }
+    let mut scan = RadarScan::with_capacity(h.points, timestamp_secs);
+    for p in 0..h.points {
+        let (x, y) = (get(p, ix), get(p, iy));
+        let z = iz.map_or(0.0, |k| get(p, k));
+        let (v_r, rcs) = match map {
+            FieldMap::Named { doppler, rcs } => (
+                find(&names(doppler)).map_or(f64::NAN, |k| get(p, k)),
+                find(&names(rcs)).map_or(0.0, |k| get(p, k)),
+            ),
+            FieldMap::NuScenes { vx, vy } => {
+                let (kx, ky) = (need(vx)?, need(vy)?);
+                let r = (x * x + y * y).sqrt();
+                let v_r = if r > 0.0 {
+                    (x * get(p, kx) + y * get(p, ky)) / r
+                } else {
+                    f64::NAN
+                };
+                (v_r, find(&["rcs"]).map_or(0.0, |k| get(p, k)))
+            }
+        };
+        scan.push(RadarPoint {
+            x: x as f32,
+            y: y as f32,
+            z: z as f32,
+            v_r: v_r as f32,
+            rcs: rcs as f32,
+        });
+    }
+    Ok(scan)
+}
