@@ -112,6 +112,7 @@ pub fn evaluation_sets(
             })
             .collect();
         let scen = vec![scenario; database.len()];
+        let index = position_index(sequences, &database);
         // One set per query sequence, as the paper's tables report them.
         for q in (0..sequences.len()).filter(|&i| i != db && sequences[i].info.scenario == scenario)
         {
@@ -123,8 +124,7 @@ pub fn evaluation_sets(
             sets.push(build_set(
                 sequences[q].info.name.clone(),
                 sequences,
-                database.clone(),
-                scen.clone(),
+                (database.clone(), scen.clone(), &index),
                 &frames,
                 radii,
             ));
@@ -133,11 +133,11 @@ pub fn evaluation_sets(
         all_db_scenario.extend(scen);
         all_queries.extend(queries);
     }
+    let all_index = position_index(sequences, &all_db);
     sets.push(build_set(
         "All".into(),
         sequences,
-        all_db,
-        all_db_scenario,
+        (all_db, all_db_scenario, &all_index),
         &all_queries,
         radii,
     ));
@@ -148,14 +148,8 @@ fn pose_of<'a>(sequences: &'a [SequencePoses<'_>], f: FrameRef) -> &'a Pose {
     &sequences[f.sequence].poses[f.scan]
 }
 
-fn build_set(
-    name: String,
-    sequences: &[SequencePoses<'_>],
-    database: Vec<FrameRef>,
-    database_scenario: Vec<u32>,
-    queries: &[FrameRef],
-    radii: Radii,
-) -> EvalSet {
+/// A kiddo tree over the ground positions of `database`.
+fn position_index(sequences: &[SequencePoses<'_>], database: &[FrameRef]) -> PositionIndex {
     let positions: Vec<[f64; 2]> = database
         .iter()
         .map(|&f| {
@@ -163,7 +157,18 @@ fn build_set(
             [p[0], p[1]]
         })
         .collect();
-    let index = PositionIndex::new(&positions);
+    PositionIndex::new(&positions)
+}
+
+/// One set: its database (frames, their scenarios, and a tree over them,
+/// built once per database) and queries.
+fn build_set(
+    name: String,
+    sequences: &[SequencePoses<'_>],
+    (database, database_scenario, index): (Vec<FrameRef>, Vec<u32>, &PositionIndex),
+    queries: &[FrameRef],
+    radii: Radii,
+) -> EvalSet {
     let mut out = Vec::new();
     let mut left_out = 0;
     for &q in queries {

@@ -3,10 +3,10 @@
 
 use rand_chacha::ChaCha8Rng;
 
-use crate::ego::{EgoVelocity, EgoVelocityEstimator, unit_direction};
+use crate::ego::{EgoVelocity, EgoVelocityEstimator};
 use crate::error::Result;
 use crate::linalg::dot3;
-use crate::scan::RadarScan;
+use crate::scan::{RadarScan, usable_range};
 
 /// A scan split into static and dynamic points by an ego-velocity.
 ///
@@ -30,8 +30,15 @@ impl DynamicSplit {
         let mut split = Self::default();
         let (xs, ys, zs, vs, rcs) = (scan.x(), scan.y(), scan.z(), scan.v_r(), scan.rcs());
         for i in 0..scan.len() {
-            let u = unit_direction(xs[i], ys[i], zs[i])
-                .filter(|_| vs[i].is_finite() && rcs[i].is_finite());
+            let u = usable_range(xs[i], ys[i], zs[i], vs[i], rcs[i])
+                .ok()
+                .map(|r| {
+                    [
+                        f64::from(xs[i]) / r,
+                        f64::from(ys[i]) / r,
+                        f64::from(zs[i]) / r,
+                    ]
+                });
             match u {
                 None => split.invalid_indices.push(i),
                 Some(u) => {

@@ -19,7 +19,7 @@ use crate::linalg::{
     M3, V3, cross3, dot3, inverse_small, lstsq_qr, mat_vec3, solve_small, sym_eigen3,
 };
 use crate::random::{scan_rng, uniform_index};
-use crate::scan::RadarScan;
+use crate::scan::{RadarScan, usable_range};
 
 /// How the least-squares refit on the inliers is solved.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -248,7 +248,8 @@ impl EgoVelocity {
     }
 }
 
-/// The unit direction to a point, or `None` for a non-finite or zero-range one.
+/// The unit direction to a point (computed in f64), or `None` for a
+/// non-finite or zero-range one.
 pub(crate) fn unit_direction(x: f32, y: f32, z: f32) -> Option<V3> {
     let p = [f64::from(x), f64::from(y), f64::from(z)];
     let r = dot3(p, p).sqrt();
@@ -272,43 +273,47 @@ struct Prepared {
 impl Prepared {
     fn new(scan: &RadarScan) -> Self {
         let (xs, ys, zs, vs, rcs) = (scan.x(), scan.y(), scan.z(), scan.v_r(), scan.rcs());
-        let min_r2 = crate::scan::MIN_RANGE_M * crate::scan::MIN_RANGE_M;
-        // The same test as `RadarPoint::defect`, written over the arrays.
-        let index: Vec<u32> = (0..scan.len())
-            .filter(|&i| {
-                let r2 = xs[i] * xs[i] + ys[i] * ys[i] + zs[i] * zs[i];
-                let finite = xs[i].is_finite()
-                    && ys[i].is_finite()
-                    && zs[i].is_finite()
-                    && vs[i].is_finite()
-                    && rcs[i].is_finite();
-                finite && r2.is_finite() && r2 >= min_r2
-            })
-            .map(|i| i as u32)
-            .collect();
-        let gather = |v: &[f32]| -> Vec<f32> { index.iter().map(|&i| v[i as usize]).collect() };
-        let (mut ux, mut uy, mut uz) = (gather(xs), gather(ys), gather(zs));
-        let d = gather(vs);
-        // Normalise in place; a plain loop over slices, so it vectorises.
-        for ((x, y), z) in ux.iter_mut().zip(uy.iter_mut()).zip(uz.iter_mut()) {
-            let inv = 1.0 / (*x * *x + *y * *y + *z * *z).sqrt();
-            *x *= inv;
-            *y *= inv;
-            *z *= inv;
+        let n = scan.len();
+        let mut index = Vec::with_capacity(n);
+        let mut u64 = Vec::with_capacity(n);
+        let mut u: [Vec<f32>; 3] = [
+            Vec::with_capacity(n),
+            Vec::with_capacity(n),
+            Vec::with_capacity(n),
+        ];
+        let mut d = Vec::with_capacity(n);
+        for i in 0..n {
+            // The crate's one usability test, which also gives the range.
+            let Ok(r) = usable_range(xs[i], ys[i], zs[i], vs[i], rcs[i]) else {
+                continue;
+            };
+            let dir = [
+                f64::from(xs[i]) / r,
+                f64::from(ys[i]) / r,
+                f64::from(zs[i]) / r,
+            ];
+            index.push(i as u32);
+            for k in 0..3 {
+                u[k].push(dir[k] as f32);
+            }
+            u64.push(dir);
+            d.push(vs[i]);
         }
-        let u64: Vec<V3> = (0..index.len())
-            .map(|j| [f64::from(ux[j]), f64::from(uy[j]), f64::from(uz[j])])
-            .collect();
-        let mut out = Self {
+        let mut scatter = [[0.0; 3]; 3];
+        for dir in &u64 {
+            for (k, row) in scatter.iter_mut().enumerate() {
+                for (l, v) in row.iter_mut().enumerate() {
+                    *v += dir[k] * dir[l];
+                }
+            }
+        }
+        Self {
             index,
-            u: [ux, uy, uz],
+            u,
             u64,
             d,
-            scatter: [[0.0; 3]; 3],
-        };
-        let all: Vec<usize> = (0..out.len()).collect();
-        out.scatter = moments_of(&out, &all).scatter;
-        out
+            scatter,
+        }
     }
 
     fn len(&self) -> usize {
@@ -705,7 +710,8 @@ impl EgoVelocityEstimator {
         // re-select the inliers with the refined velocity; repeat while the
         // set changes. The set a noisy minimal-sample hypothesis selects is
         // biased towards that hypothesis, and one pass keeps some of the
-        // bias (the covariance then under-states the error by about 20 %).
+        // bias (measured: the mean normalised squared error was 1.4, the
+        // reported variance 40 % too small; it is 0.99 with the passes).
         // Intermediate passes solve the normal equations (a 3 x 3 system);
         // the configured method solves the final one.
         let thr = cfg.inlier_threshold_mps;

@@ -29,14 +29,30 @@ impl RadarPoint {
 
     /// Why this point is unusable, or `None` when it is usable.
     pub fn defect(&self) -> Option<PointDefect> {
-        let fields = [self.x, self.y, self.z, self.v_r, self.rcs];
-        if fields.iter().any(|v| !v.is_finite()) {
-            Some(PointDefect::NonFinite)
-        } else if self.range_m() < MIN_RANGE_M {
-            Some(PointDefect::ZeroRange)
-        } else {
-            None
-        }
+        defect_of(self.x, self.y, self.z, self.v_r, self.rcs)
+    }
+}
+
+/// The one usability test of the crate (sanitising, estimation and the
+/// dynamic split all use it): every field finite and the range, computed
+/// in f64 so that huge coordinates cannot overflow, at least [`MIN_RANGE_M`].
+#[inline]
+pub(crate) fn defect_of(x: f32, y: f32, z: f32, v_r: f32, rcs: f32) -> Option<PointDefect> {
+    usable_range(x, y, z, v_r, rcs).err()
+}
+
+/// The f64 range of a usable point, or why it is not usable.
+#[inline]
+pub(crate) fn usable_range(x: f32, y: f32, z: f32, v_r: f32, rcs: f32) -> Result<f64, PointDefect> {
+    if !(x.is_finite() && y.is_finite() && z.is_finite() && v_r.is_finite() && rcs.is_finite()) {
+        return Err(PointDefect::NonFinite);
+    }
+    let (x, y, z) = (f64::from(x), f64::from(y), f64::from(z));
+    let r = (x * x + y * y + z * z).sqrt();
+    if r < f64::from(MIN_RANGE_M) {
+        Err(PointDefect::ZeroRange)
+    } else {
+        Ok(r)
     }
 }
 

@@ -5,7 +5,7 @@ use rand_chacha::ChaCha8Rng;
 use tdfa_radar::random::{uniform, uniform_index};
 
 use crate::config::{Direction, DrivingConfig, TrafficConfig, TraversalSpec, WorldConfig};
-use crate::world::{Polyline, World};
+use crate::world::{Polyline, World, left_normal};
 
 /// The ego vehicle at one instant.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -18,10 +18,6 @@ pub struct EgoState {
     pub yaw: f64,
     /// Forward speed (m/s).
     pub speed: f64,
-}
-
-fn left_normal(t: [f64; 2]) -> [f64; 2] {
-    [-t[1], t[0]]
 }
 
 /// The ego vehicle's lane line for a traversal: the route (reversed for a

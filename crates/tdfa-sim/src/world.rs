@@ -158,7 +158,8 @@ pub(crate) fn hash01(parts: &[u64]) -> f64 {
     (h >> 11) as f64 / (1u64 << 53) as f64
 }
 
-fn left_normal(t: [f64; 2]) -> [f64; 2] {
+/// The unit normal to the left of a unit tangent.
+pub(crate) fn left_normal(t: [f64; 2]) -> [f64; 2] {
     [-t[1], t[0]]
 }
 
