@@ -14,6 +14,12 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use tdfa::sim::SimConfig;
 
+// mimalloc keeps freed memory for reuse; glibc's malloc returns blocks of
+// the size of BEV maps to the system and pays a page fault per 4 KiB the
+// next time (docs/benchmarks.md, "Allocation").
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(
     name = "tdfa",

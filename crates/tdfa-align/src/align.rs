@@ -1,0 +1,107 @@
+//! Trajectory-guided alignment of a window's BEV maps (paper Sec. III-B).
+
+use candle::Tensor;
+
+use crate::error::{Error, Result};
+use crate::trajectory::{AlignConfig, FrameOffset, Grid, MotionSample, Trajectory};
+use crate::warp::{WarpPath, sample_bilinear, translate};
+
+/// Aligns the older BEV maps of a window to its newest.
+#[derive(Debug, Clone)]
+pub struct Aligner {
+    cfg: AlignConfig,
+    grid: Grid,
+    path: WarpPath,
+}
+
+impl Aligner {
+    /// An aligner for maps on `grid`, checked.
+    pub fn new(cfg: AlignConfig, grid: Grid) -> Result<Self> {
+        cfg.validate()?;
+        grid.validate()?;
+        Ok(Self {
+            cfg,
+            grid,
+            path: WarpPath::Auto,
+        })
+    }
+
+    /// The same aligner with another translation path (for tests and
+    /// benchmarks; [`WarpPath::Auto`] is the default).
+    pub fn with_path(mut self, path: WarpPath) -> Self {
+        self.path = path;
+        self
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &AlignConfig {
+        &self.cfg
+    }
+
+    /// The grid.
+    pub fn grid(&self) -> &Grid {
+        &self.grid
+    }
+
+    /// The trajectory of a window's motion, oldest sample first.
+    pub fn trajectory(&self, motion: &[MotionSample]) -> Result<Trajectory> {
+        Trajectory::from_motion(motion, &self.cfg, &self.grid)
+    }
+
+    /// Warps a batch of one frame's maps `[N, C, H, W]`, each item by its
+    /// own offset: the fast translation when every offset is one, the
+    /// general sampler when any rotates.
+    pub fn warp(&self, maps: &Tensor, offsets: &[FrameOffset]) -> Result<Tensor> {
+        let (n, _, h, w) = maps.dims4()?;
+        if (h, w) != (self.grid.rows, self.grid.cols) || offsets.len() != n {
+            return Err(Error::Mismatch(format!(
+                "maps {:?} with {} offsets on a {} x {} grid",
+                maps.dims(),
+                offsets.len(),
+                self.grid.rows,
+                self.grid.cols
+            )));
+        }
+        if offsets.iter().all(FrameOffset::is_translation) {
+            let shifts: Vec<[f64; 2]> = offsets.iter().map(|o| o.shift_cells).collect();
+            return translate(maps, &shifts, self.path);
+        }
+        let coords: Vec<Vec<[f64; 2]>> = offsets
+            .iter()
+            .map(|o| {
+                (0..h * w)
+                    .map(|c| Trajectory::source_cell(o, &self.grid, c / w, c % w))
+                    .collect()
+            })
+            .collect();
+        sample_bilinear(maps, &coords)
+    }
+
+    /// Aligns one window: `maps[k]` is frame k's map `[1, C, H, W]` (or a
+    /// batch of windows' frame k, `[N, C, H, W]`, with one trajectory per
+    /// window), oldest first. Returns the maps with every older frame
+    /// warped to the newest, which is returned as it is.
+    pub fn align(&self, maps: &[Tensor], trajectories: &[Trajectory]) -> Result<Vec<Tensor>> {
+        let k = maps.len();
+        if trajectories.iter().any(|t| t.offsets.len() != k) {
+            return Err(Error::Mismatch(format!(
+                "{k} maps but trajectories of {:?} frames",
+                trajectories
+                    .iter()
+                    .map(|t| t.offsets.len())
+                    .collect::<Vec<_>>()
+            )));
+        }
+        maps.iter()
+            .enumerate()
+            .map(|(frame, map)| {
+                if frame + 1 == k {
+                    return Ok(map.clone());
+                }
+                let offsets: Vec<FrameOffset> =
+                    trajectories.iter().map(|t| t.offsets[frame]).collect();
+                self.warp(map, &offsets)
+            })
+            .collect()
+    }
+}
