@@ -1,0 +1,123 @@
+//! `stpdfa`: the deformable sampling op, forward and forward + backward,
+//! the CPU kernel against the reference (candle primitives), at the shapes
+//! of `tiny`'s level 0 and `paper`'s level 1 (B = 1, 4 points); the kernel
+//! alone at `paper`'s level 0; and the aggregator's forward (pyramid, DFA
+//! layers, head) for a window of K = 3 maps of `tiny` and `paper`, with
+//! frozen weights as inference runs.
+
+use std::collections::HashMap;
+
+use candle::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use std::hint::black_box;
+use tdfa_stpdfa::{OpPath, Stpdfa, StpdfaConfig, deformable_sample};
+
+// As the `tdfa` binary: see docs/benchmarks.md, "Allocation".
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+struct OpInputs {
+    value: Var,
+    loc: Var,
+    attn: Var,
+}
+
+fn op_inputs(heads: usize, dh: usize, h: usize, w: usize) -> OpInputs {
+    let dev = &Device::Cpu;
+    let q = h * w;
+    let rand = |dims: &[usize], lo: f32, hi: f32| {
+        Var::from_tensor(&Tensor::rand(lo, hi, dims, dev).expect("rand")).expect("var")
+    };
+    // Locations within a few cells of every query, as trained offsets are.
+    let refs: Vec<f32> = (0..q)
+        .flat_map(|k| [(k / w) as f32, (k % w) as f32])
+        .collect();
+    let refs = Tensor::from_vec(refs, (1, q, 1, 1, 2), dev).expect("refs");
+    let jitter = Tensor::rand(-4f32, 4.0, (1, q, heads, 4, 2), dev).expect("rand");
+    OpInputs {
+        value: rand(&[1, heads, h, w, dh], -1.0, 1.0),
+        loc: Var::from_tensor(&jitter.broadcast_add(&refs).expect("loc")).expect("var"),
+        attn: rand(&[1, q, heads, 4], 0.0, 0.25),
+    }
+}
+
+fn bench_op(c: &mut Criterion) {
+    let mut group = c.benchmark_group("deformable_op");
+    group.sample_size(10);
+    for (name, heads, dh, h, w, reference) in [
+        ("tiny_level0", 4, 4, 108, 124, true),
+        ("paper_level1", 8, 16, 108, 124, true),
+        ("paper_level0", 8, 8, 216, 248, false),
+    ] {
+        let x = op_inputs(heads, dh, h, w);
+        let paths: &[(&str, OpPath)] = if reference {
+            &[("kernel", OpPath::Auto), ("reference", OpPath::Reference)]
+        } else {
+            &[("kernel", OpPath::Auto)]
+        };
+        for &(path_name, path) in paths {
+            let run = || {
+                deformable_sample(
+                    x.value.as_tensor(),
+                    x.loc.as_tensor(),
+                    x.attn.as_tensor(),
+                    path,
+                )
+                .expect("op")
+            };
+            group.bench_function(
+                BenchmarkId::new(format!("forward_{path_name}"), name),
+                |b| b.iter(|| black_box(run())),
+            );
+            group.bench_function(
+                BenchmarkId::new(format!("backward_{path_name}"), name),
+                |b| {
+                    b.iter(|| {
+                        black_box(run().sum_all().expect("sum").backward().expect("backward"))
+                    })
+                },
+            );
+        }
+    }
+    group.finish();
+}
+
+/// An aggregator whose weights are plain tensors: no autograd graph is
+/// kept, as in inference.
+fn frozen(cfg: StpdfaConfig) -> Stpdfa {
+    let vars = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+    Stpdfa::new(cfg.clone(), vb).expect("net");
+    let tensors: HashMap<String, Tensor> = vars
+        .data()
+        .lock()
+        .expect("lock")
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .collect();
+    let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
+    Stpdfa::new(cfg, vb).expect("net")
+}
+
+fn bench_aggregator(c: &mut Criterion) {
+    let mut group = c.benchmark_group("aggregator");
+    group.sample_size(10);
+    for (preset, ch, h, w) in [("tiny", 16, 108, 124), ("paper", 64, 216, 248)] {
+        let net = frozen(StpdfaConfig::preset(preset).expect("preset"));
+        let frames: Vec<Tensor> = (0..3)
+            .map(|_| {
+                Tensor::rand(-2f32, 1.0, (1, ch, h, w), &Device::Cpu)
+                    .and_then(|t| t.relu())
+                    .expect("map")
+            })
+            .collect();
+        group.bench_function(BenchmarkId::new("forward_k3", preset), |b| {
+            b.iter(|| black_box(net.forward(&frames, false).expect("forward")))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_op, bench_aggregator);
+criterion_main!(benches);

@@ -1,0 +1,123 @@
+//! [`Stpdfa`]: the pyramid, the DFA layers from coarse to fine, the head.
+
+use candle::Tensor;
+use candle_nn::VarBuilder;
+
+use crate::config::{LEVELS, StpdfaConfig};
+use crate::dfa::DfaLayer;
+use crate::error::{Error, Result};
+use crate::head::GemHead;
+use crate::nn::{from_tokens, to_tokens, upsample_bilinear};
+use crate::op::OpPath;
+use crate::pyramid::Pyramid;
+
+/// Spatio-temporal pyramid deformable feature aggregation and the head:
+/// K aligned BEV maps in, one descriptor out.
+///
+/// With the pyramid, every frame goes through the shared residual stages
+/// (the K frames as one batch) to levels 0..3; DFA layers run from level 3
+/// (`Q_3 = F_{t,3}`) to level 0, each query `Q_l = Linear([F_{t,l},
+/// Upsample(A_{l+1})])`; the head pools `A_0`. Without the pyramid one
+/// DFA layer aggregates at the input's scale. Variables: `pyramid.*`,
+/// `dfa{l}.*`, `head.*`.
+#[derive(Debug, Clone)]
+pub struct Stpdfa {
+    cfg: StpdfaConfig,
+    pyramid: Option<Pyramid>,
+    /// Coarsest first.
+    layers: Vec<(usize, DfaLayer)>,
+    head: GemHead,
+}
+
+impl Stpdfa {
+    /// The aggregator for `cfg`.
+    pub fn new(cfg: StpdfaConfig, vb: VarBuilder<'_>) -> Result<Self> {
+        cfg.validate()?;
+        let (pyramid, levels): (Option<Pyramid>, Vec<usize>) = if cfg.pyramid {
+            (
+                Some(Pyramid::new(&cfg, vb.pp("pyramid"))?),
+                (0..LEVELS).rev().collect(),
+            )
+        } else {
+            (None, vec![0])
+        };
+        let mut layers = Vec::with_capacity(levels.len());
+        let mut coarser = None;
+        for &l in &levels {
+            let c = cfg.level_channels(l);
+            layers.push((
+                l,
+                DfaLayer::new(c, coarser, &cfg, vb.pp(format!("dfa{l}")))?,
+            ));
+            coarser = Some(c);
+        }
+        let head = GemHead::new(cfg.channels, &cfg, vb.pp("head"))?;
+        Ok(Self {
+            cfg,
+            pyramid,
+            layers,
+            head,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &StpdfaConfig {
+        &self.cfg
+    }
+
+    /// The head (for GeM's exponent).
+    pub fn head(&self) -> &GemHead {
+        &self.head
+    }
+
+    /// The same aggregator with another deformable-attention op path.
+    pub fn with_path(mut self, path: OpPath) -> Self {
+        for (_, layer) in &mut self.layers {
+            layer.set_path(path);
+        }
+        self
+    }
+
+    /// The descriptors `[B, d]` of windows of aligned maps: `frames[k]` is
+    /// frame k's map `[B, C, H, W]`, oldest first, the newest last.
+    pub fn forward(&self, frames: &[Tensor], train: bool) -> Result<Tensor> {
+        let Some(newest) = frames.last() else {
+            return Err(Error::Mismatch("a window of no frames".into()));
+        };
+        let (b, c, _, _) = newest.dims4()?;
+        if c != self.cfg.channels || frames.iter().any(|f| f.dims() != newest.dims()) {
+            return Err(Error::Mismatch(format!(
+                "frames of {:?}, expected equal [B, {}, H, W]",
+                frames.iter().map(|f| f.dims().to_vec()).collect::<Vec<_>>(),
+                self.cfg.channels
+            )));
+        }
+        let k = frames.len();
+        let batch = Tensor::cat(frames, 0)?;
+        let levels = match &self.pyramid {
+            Some(p) => p.forward(&batch, train)?,
+            None => vec![batch],
+        };
+        let mut above: Option<(Tensor, (usize, usize))> = None;
+        for (l, layer) in &self.layers {
+            let level = &levels[*l];
+            let (_, _, h, w) = level.dims4()?;
+            let tokens = to_tokens(level)?;
+            let current = tokens.narrow(0, (k - 1) * b, b)?;
+            let older: Vec<Tensor> = (0..k - 1)
+                .map(|f| tokens.narrow(0, f * b, b))
+                .collect::<candle::Result<_>>()?;
+            let coarser = match &above {
+                Some((a, (ah, aw))) => {
+                    let up = upsample_bilinear(&from_tokens(a, *ah, *aw)?, h, w)?;
+                    Some(to_tokens(&up)?)
+                }
+                None => None,
+            };
+            let a = layer.forward(&current, &older, coarser.as_ref(), (h, w), train)?;
+            above = Some((a, (h, w)));
+        }
+        let (a, _) = above.ok_or_else(|| Error::Mismatch("no DFA layer".into()))?;
+        self.head.forward(&a)
+    }
+}

@@ -1,0 +1,138 @@
+//! [`StpdfaConfig`]: the aggregator's sizes and switches.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// Levels of the pyramid: the input and three stride-2 stages.
+pub const LEVELS: usize = 4;
+
+/// The aggregator and the head (DESIGN.md's defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StpdfaConfig {
+    /// Channels `C` of the BEV maps; level `l` has `2^l C`.
+    pub channels: usize,
+    /// Attention heads; must divide `C`.
+    pub heads: usize,
+    /// Sampling points per head.
+    pub points: usize,
+    /// FFN width as a multiple of the level's channels.
+    pub ffn_ratio: usize,
+    /// Dropout after the attention and in the FFN.
+    pub dropout: f32,
+    /// Size of the descriptor.
+    pub descriptor_dim: usize,
+    /// GeM's initial exponent (learnable).
+    pub gem_p: f64,
+    /// GeM's clamp.
+    pub gem_eps: f64,
+    /// LayerNorm epsilon.
+    pub ln_eps: f64,
+    /// BatchNorm epsilon of the pyramid.
+    pub bn_eps: f64,
+    /// BatchNorm momentum of the pyramid (PyTorch's convention).
+    pub bn_momentum: f64,
+    /// The spatio-temporal pyramid (Table II's TSP); off: one DFA layer at
+    /// the input's scale.
+    pub pyramid: bool,
+    /// Deformable attention (Table II's DA); off: the older frames' maps
+    /// are summed at each level instead of sampled.
+    pub deformable: bool,
+}
+
+impl StpdfaConfig {
+    /// `paper`: C = 64, 8 heads, 4 points.
+    pub fn paper() -> Self {
+        Self {
+            channels: 64,
+            heads: 8,
+            points: 4,
+            ffn_ratio: 4,
+            dropout: 0.1,
+            descriptor_dim: 256,
+            gem_p: 3.0,
+            gem_eps: 1e-6,
+            ln_eps: 1e-5,
+            bn_eps: 1e-5,
+            bn_momentum: 0.1,
+            pyramid: true,
+            deformable: true,
+        }
+    }
+
+    /// `tiny`: C = 16, 4 heads, 4 points.
+    pub fn tiny() -> Self {
+        Self {
+            channels: 16,
+            heads: 4,
+            ..Self::paper()
+        }
+    }
+
+    /// A preset by name (`paper`, `tiny`).
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "paper" => Some(Self::paper()),
+            "tiny" => Some(Self::tiny()),
+            _ => None,
+        }
+    }
+
+    /// Channels of level `l`.
+    pub fn level_channels(&self, l: usize) -> usize {
+        self.channels << l
+    }
+
+    /// Checks every value.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |key, reason: String| Err(Error::InvalidConfig { key, reason });
+        if self.channels == 0 {
+            return bad("channels", "must be at least 1".into());
+        }
+        if self.heads == 0 || !self.channels.is_multiple_of(self.heads) {
+            return bad(
+                "heads",
+                format!(
+                    "{} heads do not divide {} channels",
+                    self.heads, self.channels
+                ),
+            );
+        }
+        for (key, v) in [
+            ("points", self.points),
+            ("ffn_ratio", self.ffn_ratio),
+            ("descriptor_dim", self.descriptor_dim),
+        ] {
+            if v == 0 {
+                return bad(key, "must be at least 1".into());
+            }
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return bad("dropout", format!("{} is not in [0, 1)", self.dropout));
+        }
+        for (key, v) in [
+            ("gem_p", self.gem_p),
+            ("gem_eps", self.gem_eps),
+            ("ln_eps", self.ln_eps),
+            ("bn_eps", self.bn_eps),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(key, format!("{v} must be positive"));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.bn_momentum) {
+            return bad(
+                "bn_momentum",
+                format!("{} is not in [0, 1]", self.bn_momentum),
+            );
+        }
+        Ok(())
+    }
+}
+
+impl Default for StpdfaConfig {
+    fn default() -> Self {
+        Self::paper()
+    }
+}

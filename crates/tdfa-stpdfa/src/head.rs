@@ -1,0 +1,47 @@
+//! The descriptor head: a 1x1 MLP to the descriptor size, GeM, L2.
+
+use candle::{D, Tensor};
+use candle_nn::{Init, Linear, Module, VarBuilder};
+
+use crate::config::StpdfaConfig;
+use crate::error::Result;
+
+/// `[B, n, C]` tokens to a unit-norm descriptor `[B, d]`: Linear(C -> d),
+/// ReLU, Linear(d -> d) per cell, then generalised mean pooling
+/// `(mean max(x, eps)^p)^(1/p)` with a learnable `p`, then L2
+/// normalisation.
+#[derive(Debug, Clone)]
+pub struct GemHead {
+    fc1: Linear,
+    fc2: Linear,
+    p: Tensor,
+    eps: f64,
+}
+
+impl GemHead {
+    /// The head (`fc1`, `fc2`, `gem_p`).
+    pub fn new(channels: usize, cfg: &StpdfaConfig, vb: VarBuilder<'_>) -> Result<Self> {
+        Ok(Self {
+            fc1: candle_nn::linear(channels, cfg.descriptor_dim, vb.pp("fc1"))?,
+            fc2: candle_nn::linear(cfg.descriptor_dim, cfg.descriptor_dim, vb.pp("fc2"))?,
+            p: vb.get_with_hints(1, "gem_p", Init::Const(cfg.gem_p))?,
+            eps: cfg.gem_eps,
+        })
+    }
+
+    /// GeM's current exponent.
+    pub fn p(&self) -> Result<f64> {
+        Ok(self.p.to_dtype(candle::DType::F64)?.to_vec1::<f64>()?[0])
+    }
+
+    /// The descriptors of tokens `[B, n, C]`.
+    pub fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
+        let x = self.fc2.forward(&self.fc1.forward(tokens)?.relu()?)?;
+        // x^p = exp(p ln x), differentiable in p.
+        let logs = x.clamp(self.eps, f64::INFINITY)?.log()?;
+        let pooled = logs.broadcast_mul(&self.p)?.exp()?.mean(1)?;
+        let gem = pooled.log()?.broadcast_div(&self.p)?.exp()?;
+        let norm = gem.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?;
+        Ok(gem.broadcast_div(&norm)?)
+    }
+}

@@ -1,0 +1,52 @@
+//! Spatio-temporal pyramid deformable feature aggregation (TDFANet Sec.
+//! III-C) and the descriptor head (Sec. III-D): K aligned BEV maps in, a
+//! unit-norm descriptor out.
+//!
+//! - [`Pyramid`]: three residual stages (BasicBlock, stride 2) shared by
+//!   the frames: levels 0..3 with C, 2C, 4C, 8C channels.
+//! - [`deformable_sample`]: the deformable attention op, twice: a
+//!   reference from candle primitives that any backend runs, and a CPU
+//!   kernel (a custom op with its own backward, rayon, no allocation per
+//!   sample) checked against it.
+//! - [`DfaLayer`]: eq. 6-9 with Deformable DETR's post-LN block and FFN,
+//!   with a LayerNorm that trains ([`LayerNorm`]) and a bilinear upsample
+//!   built from matrix products ([`upsample_bilinear`]).
+//! - [`GemHead`]: 1x1 MLP to 256 channels, GeM with a learnable `p`, L2.
+//! - [`Stpdfa`]: all of it, with the ablation switches of Table II
+//!   (`pyramid`, `deformable` in [`StpdfaConfig`]).
+//!
+//! ```
+//! use candle::{DType, Device, Tensor};
+//! use candle_nn::{VarBuilder, VarMap};
+//! use tdfa_stpdfa::{Stpdfa, StpdfaConfig};
+//!
+//! let vars = VarMap::new();
+//! let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+//! let net = Stpdfa::new(StpdfaConfig::tiny(), vb)?;
+//! let frames: Vec<Tensor> = (0..3)
+//!     .map(|_| Tensor::rand(0f32, 1.0, (1, 16, 24, 20), &Device::Cpu))
+//!     .collect::<candle::Result<_>>()?;
+//! let descriptor = net.forward(&frames, false)?;
+//! assert_eq!(descriptor.dims(), &[1, 256]);
+//! # Ok::<(), tdfa_stpdfa::Error>(())
+//! ```
+
+mod aggregator;
+mod config;
+mod conv;
+mod dfa;
+mod error;
+mod head;
+mod nn;
+mod op;
+mod pyramid;
+
+pub use aggregator::Stpdfa;
+pub use config::{LEVELS, StpdfaConfig};
+pub use conv::Conv;
+pub use dfa::{DeformableAttention, DfaLayer, reference_points};
+pub use error::{Error, Result};
+pub use head::GemHead;
+pub use nn::{LayerNorm, from_tokens, linear_xavier, to_tokens, upsample_bilinear};
+pub use op::{OpPath, deformable_sample, deformable_sample_reference};
+pub use pyramid::{BasicBlock, Pyramid};

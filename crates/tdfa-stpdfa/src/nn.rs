@@ -1,0 +1,88 @@
+//! Layers built from candle primitives whose gradients are all there
+//! (CANDLE-NOTES.md: the fused LayerNorm has none, nor does
+//! `upsample_bilinear2d`).
+
+use candle::{D, Device, Tensor};
+use candle_nn::{Init, Linear, Module, VarBuilder};
+
+use crate::error::Result;
+
+/// LayerNorm over the last dimension, from primitive ops.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm {
+    /// `weight` 1 and `bias` 0, or the values in `vb`.
+    pub fn new(dim: usize, eps: f64, vb: VarBuilder<'_>) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(dim, "bias", Init::Const(0.0))?,
+            eps,
+        })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        centred
+            .broadcast_div(&(var + self.eps)?.sqrt()?)?
+            .broadcast_mul(&self.weight)?
+            .broadcast_add(&self.bias)
+    }
+}
+
+/// A linear layer with Xavier-uniform weights and zero bias (Deformable
+/// DETR's value and output projections).
+pub fn linear_xavier(inp: usize, out: usize, vb: VarBuilder<'_>) -> Result<Linear> {
+    let a = (6.0 / (inp + out) as f64).sqrt();
+    let w = vb.get_with_hints((out, inp), "weight", Init::Uniform { lo: -a, up: a })?;
+    let b = vb.get_with_hints(out, "bias", Init::Const(0.0))?;
+    Ok(Linear::new(w, Some(b)))
+}
+
+/// The `[n_out, n_in]` matrix of 1-D bilinear resampling with PyTorch's
+/// `align_corners = False` (pixel centres at `i + 0.5`, edges clamped).
+fn resample_matrix(n_in: usize, n_out: usize) -> Vec<f64> {
+    let mut m = vec![0.0; n_out * n_in];
+    let scale = n_in as f64 / n_out as f64;
+    for o in 0..n_out {
+        let src = ((o as f64 + 0.5) * scale - 0.5).max(0.0);
+        let i0 = (src.floor() as usize).min(n_in - 1);
+        let i1 = (i0 + 1).min(n_in - 1);
+        let f = src - i0 as f64;
+        m[o * n_in + i0] += 1.0 - f;
+        m[o * n_in + i1] += f;
+    }
+    m
+}
+
+/// Bilinear resize of `[B, C, H, W]` to `(h, w)` as two matrix products,
+/// so that the backward is matmul's.
+pub fn upsample_bilinear(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+    let (_, _, h_in, w_in) = x.dims4()?;
+    let dev: &Device = x.device();
+    let rw = Tensor::from_vec(resample_matrix(w_in, w), (w, w_in), dev)?
+        .to_dtype(x.dtype())?
+        .t()?;
+    let rh = Tensor::from_vec(resample_matrix(h_in, h), (h, h_in), dev)?.to_dtype(x.dtype())?;
+    let x = x.broadcast_matmul(&rw.contiguous()?)?;
+    Ok(rh.broadcast_matmul(&x)?)
+}
+
+/// `[B, C, H, W]` to tokens `[B, H * W, C]`.
+pub fn to_tokens(x: &Tensor) -> Result<Tensor> {
+    Ok(x.flatten_from(2)?.transpose(1, 2)?.contiguous()?)
+}
+
+/// Tokens `[B, H * W, C]` to `[B, C, H, W]`.
+pub fn from_tokens(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+    let (b, _, c) = x.dims3()?;
+    Ok(x.transpose(1, 2)?.contiguous()?.reshape((b, c, h, w))?)
+}

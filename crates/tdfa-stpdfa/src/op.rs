@@ -1,0 +1,435 @@
+//! The deformable attention sampling op (Deformable DETR, single scale):
+//! for each query, head and sampling point, a bilinear sample of that
+//! head's value map at a fractional location (zero outside), weighted by
+//! an attention weight, summed over the points.
+//!
+//! - `value`: `[B, heads, H, W, Dh]`
+//! - `locations`: `[B, Q, heads, points, 2]`, `(row, column)` in cells of
+//!   the value map (cell `(i, j)` itself is `[i, j]`)
+//! - `weights`: `[B, Q, heads, points]`
+//! - out: `[B, Q, heads, Dh]`
+//!
+//! Two implementations: [`OpPath::Reference`], from candle primitives
+//! (`floor`, `index_select`, corner weights) and differentiated by
+//! autograd, which any backend runs; and the CPU kernel, a candle custom op
+//! with its own backward (gradients for the values, the locations and the
+//! weights), parallel with rayon over queries (forward, location and
+//! weight gradients) and over heads (value gradient, so that no two tasks
+//! write one value), with no allocation per sample.
+
+use candle::{CpuStorage, CustomOp3, DType, Layout, Shape, Storage, Tensor, WithDType};
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+
+/// Which implementation [`deformable_sample`] runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum OpPath {
+    /// The CPU kernel on the CPU (f32, f64), the reference elsewhere.
+    #[default]
+    Auto,
+    /// Candle primitives and autograd, on any backend.
+    Reference,
+}
+
+/// The sizes of one call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Dims {
+    b: usize,
+    q: usize,
+    heads: usize,
+    points: usize,
+    h: usize,
+    w: usize,
+    dh: usize,
+}
+
+impl Dims {
+    fn of(value: &Tensor, locations: &Tensor, weights: &Tensor) -> Result<Self> {
+        let bad = || {
+            Error::Mismatch(format!(
+                "deformable sampling takes value [B, heads, H, W, Dh], locations [B, Q, heads, \
+                 points, 2] and weights [B, Q, heads, points]; got {:?}, {:?}, {:?}",
+                value.dims(),
+                locations.dims(),
+                weights.dims()
+            ))
+        };
+        let (b, heads, h, w, dh) = value.dims5().map_err(|_| bad())?;
+        let (lb, q, lh, points, two) = locations.dims5().map_err(|_| bad())?;
+        let (wb, wq, wh, wp) = weights.dims4().map_err(|_| bad())?;
+        if lb != b || lh != heads || two != 2 || (wb, wq, wh, wp) != (b, q, heads, points) {
+            return Err(bad());
+        }
+        if value.dtype() != locations.dtype() || value.dtype() != weights.dtype() {
+            return Err(Error::Mismatch(format!(
+                "dtypes {:?}, {:?}, {:?} differ",
+                value.dtype(),
+                locations.dtype(),
+                weights.dtype()
+            )));
+        }
+        Ok(Self {
+            b,
+            q,
+            heads,
+            points,
+            h,
+            w,
+            dh,
+        })
+    }
+}
+
+/// Samples the value maps at the locations and sums them with the weights.
+pub fn deformable_sample(
+    value: &Tensor,
+    locations: &Tensor,
+    weights: &Tensor,
+    path: OpPath,
+) -> Result<Tensor> {
+    let dims = Dims::of(value, locations, weights)?;
+    let fast = path == OpPath::Auto
+        && value.device().is_cpu()
+        && matches!(value.dtype(), DType::F32 | DType::F64);
+    if fast {
+        Ok(value.contiguous()?.apply_op3(
+            &locations.contiguous()?,
+            &weights.contiguous()?,
+            DeformableSample { dims },
+        )?)
+    } else {
+        reference(value, locations, weights, dims)
+    }
+}
+
+fn reference(value: &Tensor, locations: &Tensor, weights: &Tensor, d: Dims) -> Result<Tensor> {
+    let device = value.device();
+    let dtype = value.dtype();
+    let flat = value.reshape((d.b * d.heads * d.h * d.w, d.dh))?;
+    let r = locations.narrow(4, 0, 1)?.squeeze(4)?;
+    let c = locations.narrow(4, 1, 1)?.squeeze(4)?;
+    // Index arithmetic in f64: exact for any map that fits in memory.
+    let r0 = r.floor()?;
+    let c0 = c.floor()?;
+    let fr = (&r - &r0)?;
+    let fc = (&c - &c0)?;
+    let (r0, c0) = (r0.to_dtype(DType::F64)?, c0.to_dtype(DType::F64)?);
+    // Offset of each (item, head) map in `flat`.
+    let base: Vec<f64> = (0..d.b)
+        .flat_map(|b| (0..d.heads).map(move |h| ((b * d.heads + h) * d.h * d.w) as f64))
+        .collect();
+    let base = Tensor::from_vec(base, (d.b, 1, d.heads, 1), device)?;
+    let mut out: Option<Tensor> = None;
+    for (dr, dc) in [(0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)] {
+        let rr = (&r0 + dr)?;
+        let cc = (&c0 + dc)?;
+        let inside = rr
+            .ge(0.0)?
+            .mul(&rr.lt(d.h as f64)?)?
+            .mul(&cc.ge(0.0)?)?
+            .mul(&cc.lt(d.w as f64)?)?
+            .to_dtype(dtype)?;
+        let index = (rr.clamp(0.0, (d.h - 1) as f64)? * d.w as f64)?
+            .add(&cc.clamp(0.0, (d.w - 1) as f64)?)?
+            .broadcast_add(&base)?
+            .flatten_all()?
+            .to_dtype(DType::U32)?;
+        let wr = if dr == 0.0 {
+            fr.affine(-1.0, 1.0)?
+        } else {
+            fr.clone()
+        };
+        let wc = if dc == 0.0 {
+            fc.affine(-1.0, 1.0)?
+        } else {
+            fc.clone()
+        };
+        let w = wr.mul(&wc)?.mul(&inside)?.mul(weights)?;
+        let sampled = flat
+            .index_select(&index, 0)?
+            .reshape((d.b, d.q, d.heads, d.points, d.dh))?;
+        let term = sampled.broadcast_mul(&w.unsqueeze(4)?)?.sum(3)?;
+        out = Some(match out {
+            None => term,
+            Some(acc) => (acc + term)?,
+        });
+    }
+    out.ok_or_else(|| Error::Mismatch("no corners".into()))
+}
+
+/// One bilinear corner: its flat index in a head's map, its weight and the
+/// weight's derivatives along the row and the column.
+#[derive(Debug, Clone, Copy, Default)]
+struct Corner {
+    idx: usize,
+    w: f64,
+    dr: f64,
+    dc: f64,
+}
+
+/// The corners of `(r, c)` that lie on an `h x w` map (up to four).
+#[inline]
+fn corners(r: f64, c: f64, h: usize, w: usize, out: &mut [Corner; 4]) -> usize {
+    // Also false for NaN.
+    if !(r > -1.0 && r < h as f64 && c > -1.0 && c < w as f64) {
+        return 0;
+    }
+    let (r0, c0) = (r.floor(), c.floor());
+    let (fr, fc) = (r - r0, c - c0);
+    let (r0, c0) = (r0 as isize, c0 as isize);
+    let mut n = 0;
+    for (dr, dc) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+        let (rr, cc) = (r0 + dr, c0 + dc);
+        if rr < 0 || cc < 0 || rr >= h as isize || cc >= w as isize {
+            continue;
+        }
+        let (wr, dwr) = if dr == 0 { (1.0 - fr, -1.0) } else { (fr, 1.0) };
+        let (wc, dwc) = if dc == 0 { (1.0 - fc, -1.0) } else { (fc, 1.0) };
+        out[n] = Corner {
+            idx: rr as usize * w + cc as usize,
+            w: wr * wc,
+            dr: dwr * wc,
+            dc: wr * dwc,
+        };
+        n += 1;
+    }
+    n
+}
+
+struct DeformableSample {
+    dims: Dims,
+}
+
+/// Sample `s`'s attention weight and its corners on the map.
+#[inline]
+fn sample<T: WithDType>(
+    d: &Dims,
+    loc: &[T],
+    attn: &[T],
+    s: usize,
+    cs: &mut [Corner; 4],
+) -> (f64, usize) {
+    let n = corners(loc[2 * s].to_f64(), loc[2 * s + 1].to_f64(), d.h, d.w, cs);
+    (attn[s].to_f64(), n)
+}
+
+/// `y += k x`.
+#[inline]
+fn axpy<T: WithDType>(y: &mut [T], k: T, x: &[T]) {
+    for (y, &x) in y.iter_mut().zip(x) {
+        *y += k * x;
+    }
+}
+
+fn forward<T: WithDType>(d: Dims, value: &[T], loc: &[T], attn: &[T]) -> Vec<T> {
+    let plane = d.h * d.w * d.dh;
+    let mut out = vec![T::zero(); d.b * d.q * d.heads * d.dh];
+    out.par_chunks_mut(d.heads * d.dh)
+        .enumerate()
+        .for_each(|(bq, o)| {
+            let b = bq / d.q;
+            let mut cs = [Corner::default(); 4];
+            for h in 0..d.heads {
+                let v = &value[(b * d.heads + h) * plane..(b * d.heads + h + 1) * plane];
+                let o = &mut o[h * d.dh..(h + 1) * d.dh];
+                for p in 0..d.points {
+                    let s = (bq * d.heads + h) * d.points + p;
+                    let (a, n) = sample(&d, loc, attn, s, &mut cs);
+                    for c in &cs[..n] {
+                        axpy(
+                            o,
+                            T::from_f64(a * c.w),
+                            &v[c.idx * d.dh..(c.idx + 1) * d.dh],
+                        );
+                    }
+                }
+            }
+        });
+    out
+}
+
+#[inline]
+fn dot<T: WithDType>(a: &[T], b: &[T]) -> f64 {
+    let mut s = T::zero();
+    for (&x, &y) in a.iter().zip(b) {
+        s += x * y;
+    }
+    s.to_f64()
+}
+
+/// Gradients for the locations and the weights, per query.
+fn backward_samples<T: WithDType>(
+    d: Dims,
+    value: &[T],
+    loc: &[T],
+    attn: &[T],
+    grad: &[T],
+) -> (Vec<T>, Vec<T>) {
+    let plane = d.h * d.w * d.dh;
+    let per_q = d.heads * d.points;
+    let mut g_loc = vec![T::zero(); d.b * d.q * per_q * 2];
+    let mut g_attn = vec![T::zero(); d.b * d.q * per_q];
+    g_loc
+        .par_chunks_mut(per_q * 2)
+        .zip(g_attn.par_chunks_mut(per_q))
+        .enumerate()
+        .for_each(|(bq, (gl, ga))| {
+            let b = bq / d.q;
+            let mut cs = [Corner::default(); 4];
+            for h in 0..d.heads {
+                let v = &value[(b * d.heads + h) * plane..(b * d.heads + h + 1) * plane];
+                let g = &grad[(bq * d.heads + h) * d.dh..(bq * d.heads + h + 1) * d.dh];
+                for p in 0..d.points {
+                    let s = (bq * d.heads + h) * d.points + p;
+                    let (a, n) = sample(&d, loc, attn, s, &mut cs);
+                    let (mut sa, mut sr, mut sc) = (0.0, 0.0, 0.0);
+                    for c in &cs[..n] {
+                        let x = dot(&v[c.idx * d.dh..(c.idx + 1) * d.dh], g);
+                        sa += c.w * x;
+                        sr += c.dr * x;
+                        sc += c.dc * x;
+                    }
+                    let k = h * d.points + p;
+                    ga[k] = T::from_f64(sa);
+                    gl[2 * k] = T::from_f64(a * sr);
+                    gl[2 * k + 1] = T::from_f64(a * sc);
+                }
+            }
+        });
+    (g_loc, g_attn)
+}
+
+/// The gradient for the values, one (item, head) map per task.
+fn backward_values<T: WithDType>(d: Dims, loc: &[T], attn: &[T], grad: &[T]) -> Vec<T> {
+    let plane = d.h * d.w * d.dh;
+    let mut g_value = vec![T::zero(); d.b * d.heads * plane];
+    g_value
+        .par_chunks_mut(plane)
+        .enumerate()
+        .for_each(|(bh, gv)| {
+            let (b, h) = (bh / d.heads, bh % d.heads);
+            let mut cs = [Corner::default(); 4];
+            for q in 0..d.q {
+                let bq = b * d.q + q;
+                let g = &grad[(bq * d.heads + h) * d.dh..(bq * d.heads + h + 1) * d.dh];
+                for p in 0..d.points {
+                    let s = (bq * d.heads + h) * d.points + p;
+                    let (a, n) = sample(&d, loc, attn, s, &mut cs);
+                    for c in &cs[..n] {
+                        axpy(
+                            &mut gv[c.idx * d.dh..(c.idx + 1) * d.dh],
+                            T::from_f64(a * c.w),
+                            g,
+                        );
+                    }
+                }
+            }
+        });
+    g_value
+}
+
+fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> candle::Result<&'a [T]> {
+    let data = s.as_slice::<T>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => Err(candle::Error::RequiresContiguous {
+            op: "deformable-sample",
+        }),
+    }
+}
+
+impl CustomOp3 for DeformableSample {
+    fn name(&self) -> &'static str {
+        "deformable-sample"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        let d = self.dims;
+        let shape = Shape::from((d.b, d.q, d.heads, d.dh));
+        let out = match s1 {
+            CpuStorage::F32(_) => {
+                CpuStorage::F32(forward(d, slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?))
+            }
+            CpuStorage::F64(_) => {
+                CpuStorage::F64(forward(d, slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?))
+            }
+            _ => {
+                return Err(candle::Error::Msg(format!(
+                    "{} takes f32 or f64",
+                    self.name()
+                )));
+            }
+        };
+        Ok((out, shape))
+    }
+
+    fn bwd(
+        &self,
+        value: &Tensor,
+        locations: &Tensor,
+        weights: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = self.dims;
+        let grad = grad.contiguous()?;
+        let (sv, lv) = value.storage_and_layout();
+        let (sl, ll) = locations.storage_and_layout();
+        let (sa, la) = weights.storage_and_layout();
+        let (sg, lg) = grad.storage_and_layout();
+        let (Storage::Cpu(sv), Storage::Cpu(sl), Storage::Cpu(sa), Storage::Cpu(sg)) =
+            (&*sv, &*sl, &*sa, &*sg)
+        else {
+            return Err(candle::Error::Msg(
+                "deformable-sample backward on the CPU only".into(),
+            ));
+        };
+        let device = value.device();
+        macro_rules! run {
+            ($t:ty) => {{
+                let (v, l, a, g) = (
+                    slice::<$t>(sv, lv)?,
+                    slice::<$t>(sl, ll)?,
+                    slice::<$t>(sa, la)?,
+                    slice::<$t>(sg, lg)?,
+                );
+                let (gl, ga) = backward_samples(d, v, l, a, g);
+                let gv = backward_values(d, l, a, g);
+                (
+                    Tensor::from_vec(gv, value.shape(), device)?,
+                    Tensor::from_vec(gl, locations.shape(), device)?,
+                    Tensor::from_vec(ga, weights.shape(), device)?,
+                )
+            }};
+        }
+        let (gv, gl, ga) = match value.dtype() {
+            DType::F32 => run!(f32),
+            DType::F64 => run!(f64),
+            other => {
+                return Err(candle::Error::Msg(format!(
+                    "deformable-sample takes f32 or f64, not {other:?}"
+                )));
+            }
+        };
+        Ok((Some(gv), Some(gl), Some(ga)))
+    }
+}
+
+/// The reference op as a function of its shapes, for benchmarks and tests
+/// that want it on the CPU too.
+pub fn deformable_sample_reference(
+    value: &Tensor,
+    locations: &Tensor,
+    weights: &Tensor,
+) -> Result<Tensor> {
+    deformable_sample(value, locations, weights, OpPath::Reference)
+}

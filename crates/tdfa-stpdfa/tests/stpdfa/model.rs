@@ -1,0 +1,289 @@
+//! The aggregator: gradients to every variable, shapes, the layers' parts,
+//! and an overfitting run.
+
+use candle::{DType, Device, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use tdfa_stpdfa::{OpPath, Stpdfa, StpdfaConfig, upsample_bilinear};
+
+use crate::{max_diff, uniform, values};
+
+fn build(cfg: StpdfaConfig) -> (VarMap, Stpdfa) {
+    let vars = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+    let net = Stpdfa::new(cfg, vb).unwrap();
+    (vars, net)
+}
+
+fn is_buffer(name: &str) -> bool {
+    name.ends_with("running_mean") || name.ends_with("running_var")
+}
+
+/// Every variable but the BatchNorm statistics.
+fn trainable(vars: &VarMap) -> Vec<Var> {
+    let data = vars.data().lock().unwrap();
+    data.iter()
+        .filter(|(name, _)| !is_buffer(name))
+        .map(|(_, v)| v.clone())
+        .collect()
+}
+
+/// K = 3 sparse, non-negative maps like a PFN's.
+fn window(b: usize, c: usize, h: usize, w: usize, seed: u64) -> Vec<Tensor> {
+    (0..3)
+        .map(|k| {
+            let x = uniform(&[b, c, h, w], -3.0, 1.0, seed + k, DType::F32);
+            x.relu().unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn every_trainable_variable_gets_a_gradient() {
+    for (pyramid, deformable) in [(true, true), (false, true), (true, false)] {
+        let cfg = StpdfaConfig {
+            pyramid,
+            deformable,
+            ..StpdfaConfig::tiny()
+        };
+        let (vars, net) = build(cfg);
+        // 24 x 20: level 2 is 6 x 5, where candle's own conv backward fails.
+        let frames = window(2, 16, 24, 20, 1);
+        let probe = uniform(&[2, 256], -1.0, 1.0, 9, DType::F32);
+        let loss = || {
+            let d = net.forward(&frames, true).unwrap();
+            (&d * &probe).unwrap().sum_all().unwrap()
+        };
+        // At Deformable DETR's initialisation the offset and weight
+        // projections have zero weights, so nothing flows back through them
+        // to the query projections yet; one Adam step makes them non-zero.
+        let trainable = trainable(&vars);
+        let mut opt = AdamW::new(trainable, ParamsAdamW::default()).unwrap();
+        opt.backward_step(&loss()).unwrap();
+        let grads = loss().backward().unwrap();
+        let data = vars.data().lock().unwrap();
+        let mut trainable = 0;
+        for (name, v) in data.iter() {
+            if is_buffer(name) {
+                continue;
+            }
+            trainable += 1;
+            let g = grads
+                .get(v.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no gradient ({pyramid}, {deformable})"));
+            let max = g
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(max > 0.0, "{name}: zero gradient ({pyramid}, {deformable})");
+        }
+        assert!(trainable > 20, "{trainable} variables");
+        if deformable {
+            assert!(data.keys().any(|k| k.contains("attention.offsets.weight")));
+        } else {
+            assert!(!data.keys().any(|k| k.contains("attention")));
+        }
+    }
+}
+
+#[test]
+fn k3_maps_give_a_unit_norm_256_d_descriptor_for_both_presets() {
+    for (cfg, c, h, w) in [
+        (StpdfaConfig::tiny(), 16, 108, 124),
+        (StpdfaConfig::paper(), 64, 216, 248),
+    ] {
+        let (_vars, net) = build(cfg);
+        let d = net.forward(&window(1, c, h, w, 3), false).unwrap();
+        assert_eq!(d.dims(), &[1, 256]);
+        let n: f64 = values(&d).iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!((n - 1.0).abs() < 1e-5, "norm {n}");
+    }
+}
+
+#[test]
+fn the_aggregator_runs_the_same_on_the_reference_op() {
+    let (_vars, net) = build(StpdfaConfig::tiny());
+    let frames = window(2, 16, 20, 18, 5);
+    let fast = values(&net.forward(&frames, false).unwrap());
+    let slow = values(
+        &net.with_path(OpPath::Reference)
+            .forward(&frames, false)
+            .unwrap(),
+    );
+    assert!(max_diff(&fast, &slow) < 1e-5);
+}
+
+#[test]
+fn upsampling_matches_pytorchs_bilinear_without_aligned_corners() {
+    // F.interpolate([[0, 1], [2, 3]], size=(4, 4), mode="bilinear").
+    let x = Tensor::new(&[0f32, 1.0, 2.0, 3.0], &Device::Cpu)
+        .unwrap()
+        .reshape((1, 1, 2, 2))
+        .unwrap();
+    let up = values(&upsample_bilinear(&x, 4, 4).unwrap());
+    let want = [
+        0.0, 0.25, 0.75, 1.0, 0.5, 0.75, 1.25, 1.5, 1.5, 1.75, 2.25, 2.5, 2.0, 2.25, 2.75, 3.0,
+    ];
+    assert!(max_diff(&up, &want) < 1e-6, "{up:?}");
+    // An odd size (tiny's 14 x 16 level 3 to 27 x 31) keeps constants.
+    let ones = Tensor::ones((1, 2, 14, 16), DType::F32, &Device::Cpu).unwrap();
+    let up = values(&upsample_bilinear(&ones, 27, 31).unwrap());
+    assert!(up.iter().all(|v| (v - 1.0).abs() < 1e-6));
+}
+
+#[test]
+fn a_few_hundred_adam_steps_overfit_a_handful_of_windows() {
+    // Four places; each seen twice (the second a noisy copy). A triplet
+    // loss pulls a place's two windows together and pushes the others away.
+    let cfg = StpdfaConfig {
+        dropout: 0.0,
+        ..StpdfaConfig::tiny()
+    };
+    let (vars, net) = build(cfg);
+    let (h, w) = (12, 12);
+    let places: Vec<Vec<Tensor>> = (0..4).map(|p| window(1, 16, h, w, 100 * p)).collect();
+    let noisy: Vec<Vec<Tensor>> = places
+        .iter()
+        .enumerate()
+        .map(|(p, win)| {
+            win.iter()
+                .enumerate()
+                .map(|(k, m)| {
+                    let n = uniform(
+                        m.dims(),
+                        -0.3,
+                        0.3,
+                        7 + 10 * p as u64 + k as u64,
+                        DType::F32,
+                    );
+                    (m + n).unwrap().relu().unwrap()
+                })
+                .collect()
+        })
+        .collect();
+    // Each step: all eight windows in one batch.
+    let batch: Vec<Tensor> = (0..3)
+        .map(|k| {
+            let items: Vec<&Tensor> = places.iter().chain(&noisy).map(|win| &win[k]).collect();
+            Tensor::cat(&items, 0).unwrap()
+        })
+        .collect();
+    let loss_of = |d: &Tensor| -> Tensor {
+        let a = d.narrow(0, 0, 4).unwrap();
+        let p = d.narrow(0, 4, 4).unwrap();
+        let dist = |x: &Tensor, y: &Tensor| (x - y).unwrap().sqr().unwrap().sum(1).unwrap();
+        let pos = dist(&a, &p);
+        // The next place is each anchor's negative.
+        let n = Tensor::cat(&[p.narrow(0, 1, 3).unwrap(), p.narrow(0, 0, 1).unwrap()], 0).unwrap();
+        let neg = dist(&a, &n);
+        ((pos - neg).unwrap() + 0.5)
+            .unwrap()
+            .relu()
+            .unwrap()
+            .mean_all()
+            .unwrap()
+    };
+    let offsets_before = {
+        let data = vars.data().lock().unwrap();
+        data["dfa0.attention.offsets.weight"]
+            .as_tensor()
+            .copy()
+            .unwrap()
+    };
+    let params = ParamsAdamW {
+        lr: 2e-3,
+        weight_decay: 0.0,
+        ..Default::default()
+    };
+    let trainable = trainable(&vars);
+    let mut opt = AdamW::new(trainable, params).unwrap();
+    let first = loss_of(&net.forward(&batch, true).unwrap())
+        .to_scalar::<f32>()
+        .unwrap();
+    let mut last = first;
+    for _ in 0..150 {
+        let loss = loss_of(&net.forward(&batch, true).unwrap());
+        last = loss.to_scalar::<f32>().unwrap();
+        opt.backward_step(&loss).unwrap();
+    }
+    eprintln!("triplet loss {first:.4} -> {last:.4}");
+    assert!(first > 0.1, "{first}");
+    assert!(last < first / 10.0, "loss {first} -> {last}");
+    let data = vars.data().lock().unwrap();
+    let after = data["dfa0.attention.offsets.weight"].as_tensor();
+    let moved = values(&(after - &offsets_before).unwrap().abs().unwrap())
+        .into_iter()
+        .fold(0.0, f64::max);
+    assert!(moved > 1e-4, "the offsets' weights moved by {moved}");
+}
+
+#[test]
+fn the_im2col_conv_equals_candles_and_has_a_backward_for_every_size() {
+    use tdfa_stpdfa::Conv;
+    let vars = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vars, DType::F64, &Device::Cpu);
+    for (k, stride, padding, h, w) in [
+        (3, 2, 1, 12, 10),
+        (3, 1, 1, 7, 5),
+        (1, 2, 0, 9, 8),
+        (3, 2, 1, 6, 6),
+    ] {
+        let conv = Conv::new(
+            3,
+            4,
+            k,
+            stride,
+            padding,
+            vb.pp(format!("c{k}{stride}{h}{w}")),
+        )
+        .unwrap();
+        let x = Var::from_tensor(&uniform(&[2, 3, h, w], -1.0, 1.0, 4, DType::F64)).unwrap();
+        let ours = conv.forward(x.as_tensor()).unwrap();
+        let theirs = conv.forward_candle(x.as_tensor()).unwrap();
+        assert_eq!(ours.dims(), theirs.dims());
+        assert!(max_diff(&values(&ours), &values(&theirs)) < 1e-12);
+        let probe = uniform(ours.dims(), -1.0, 1.0, 5, DType::F64);
+        let g_ours = (&ours * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        // candle's own backward, where it works (equal parities).
+        if h % 2 == w % 2 {
+            let g_theirs = (&theirs * &probe)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let a = values(g_ours.get(x.as_tensor()).unwrap());
+            let b = values(g_theirs.get(x.as_tensor()).unwrap());
+            assert!(
+                max_diff(&a, &b) < 1e-12,
+                "input gradient, {k} {stride} {h}x{w}"
+            );
+        }
+        // Finite differences of the input gradient at a few entries.
+        let analytic = values(g_ours.get(x.as_tensor()).unwrap());
+        let base = values(x.as_tensor());
+        for e in (0..base.len()).step_by(17) {
+            let at = |d: f64| {
+                let mut v = base.clone();
+                v[e] += d;
+                let t = Tensor::from_vec(v, (2, 3, h, w), &Device::Cpu).unwrap();
+                let y = conv.forward(&t).unwrap();
+                (&y * &probe)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f64>()
+                    .unwrap()
+            };
+            let fd = (at(1e-6) - at(-1e-6)) / 2e-6;
+            assert!((fd - analytic[e]).abs() < 1e-7, "{fd} vs {}", analytic[e]);
+        }
+    }
+}
