@@ -3,7 +3,8 @@
 //! of `tiny`'s level 0 and `paper`'s level 1 (B = 1, 4 points); the kernel
 //! alone at `paper`'s level 0; and the aggregator's forward (pyramid, DFA
 //! layers, head) for a window of K = 3 maps of `tiny` and `paper`, with
-//! frozen weights as inference runs.
+//! frozen weights as inference runs, and two of its parts: the pyramid
+//! over the three frames and the head on the newest frame's level 0.
 
 use std::collections::HashMap;
 
@@ -11,7 +12,7 @@ use candle::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use std::hint::black_box;
-use tdfa_stpdfa::{OpPath, Stpdfa, StpdfaConfig, deformable_sample};
+use tdfa_stpdfa::{GemHead, OpPath, Pyramid, Stpdfa, StpdfaConfig, deformable_sample, to_tokens};
 
 // As the `tdfa` binary: see docs/benchmarks.md, "Allocation".
 #[global_allocator]
@@ -83,20 +84,20 @@ fn bench_op(c: &mut Criterion) {
     group.finish();
 }
 
-/// An aggregator whose weights are plain tensors: no autograd graph is
+/// Freshly initialised weights as plain tensors: no autograd graph is
 /// kept, as in inference.
-fn frozen(cfg: StpdfaConfig) -> Stpdfa {
+fn frozen_tensors(cfg: &StpdfaConfig) -> HashMap<String, Tensor> {
     let vars = VarMap::new();
     let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
     Stpdfa::new(cfg.clone(), vb).expect("net");
-    let tensors: HashMap<String, Tensor> = vars
-        .data()
-        .lock()
-        .expect("lock")
-        .iter()
+    let data = vars.data().lock().expect("lock");
+    data.iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-        .collect();
-    let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
+        .collect()
+}
+
+fn frozen(cfg: StpdfaConfig) -> Stpdfa {
+    let vb = VarBuilder::from_tensors(frozen_tensors(&cfg), DType::F32, &Device::Cpu);
     Stpdfa::new(cfg, vb).expect("net")
 }
 
@@ -114,6 +115,20 @@ fn bench_aggregator(c: &mut Criterion) {
             .collect();
         group.bench_function(BenchmarkId::new("forward_k3", preset), |b| {
             b.iter(|| black_box(net.forward(&frames, false).expect("forward")))
+        });
+        // Its parts: the pyramid over the three frames, the head on level 0.
+        let cfg = net.config().clone();
+        let tensors = frozen_tensors(&cfg);
+        let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
+        let pyramid = Pyramid::new(&cfg, vb.pp("pyramid")).expect("pyramid");
+        let head = GemHead::new(ch, &cfg, vb.pp("head")).expect("head");
+        let batch = Tensor::cat(&frames, 0).expect("cat");
+        group.bench_function(BenchmarkId::new("pyramid_k3", preset), |b| {
+            b.iter(|| black_box(pyramid.forward(&batch, false).expect("pyramid")))
+        });
+        let tokens = to_tokens(&frames[2]).expect("tokens");
+        group.bench_function(BenchmarkId::new("head", preset), |b| {
+            b.iter(|| black_box(head.forward(&tokens).expect("head")))
         });
     }
     group.finish();

@@ -5,6 +5,7 @@ use candle_nn::{Init, Linear, Module, VarBuilder};
 
 use crate::config::StpdfaConfig;
 use crate::error::Result;
+use crate::gem::gem;
 
 /// `[B, n, C]` tokens to a unit-norm descriptor `[B, d]`: Linear(C -> d),
 /// ReLU, Linear(d -> d) per cell, then generalised mean pooling
@@ -37,10 +38,7 @@ impl GemHead {
     /// The descriptors of tokens `[B, n, C]`.
     pub fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
         let x = self.fc2.forward(&self.fc1.forward(tokens)?.relu()?)?;
-        // x^p = exp(p ln x), differentiable in p.
-        let logs = x.clamp(self.eps, f64::INFINITY)?.log()?;
-        let pooled = logs.broadcast_mul(&self.p)?.exp()?.mean(1)?;
-        let gem = pooled.log()?.broadcast_div(&self.p)?.exp()?;
+        let gem = gem(&x, &self.p, self.eps, false)?;
         let norm = gem.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?;
         Ok(gem.broadcast_div(&norm)?)
     }

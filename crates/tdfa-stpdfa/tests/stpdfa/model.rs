@@ -287,3 +287,41 @@ fn the_im2col_conv_equals_candles_and_has_a_backward_for_every_size() {
         }
     }
 }
+
+#[test]
+fn the_fused_gem_equals_the_composed_ops_in_values_and_gradients() {
+    use tdfa_stpdfa::gem;
+    for dtype in [DType::F32, DType::F64] {
+        // Some tokens below eps: clamped, with no gradient.
+        let x = Var::from_tensor(&uniform(&[2, 1100, 5], -0.2, 2.0, 3, dtype)).unwrap();
+        let p = Var::from_tensor(
+            &Tensor::new(&[2.7f64], &Device::Cpu)
+                .unwrap()
+                .to_dtype(dtype)
+                .unwrap(),
+        )
+        .unwrap();
+        let probe = uniform(&[2, 5], -1.0, 1.0, 4, dtype);
+        let mut results = Vec::new();
+        for composed in [false, true] {
+            let out = gem(x.as_tensor(), p.as_tensor(), 1e-6, composed).unwrap();
+            let grads = (&out * &probe)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            results.push([
+                values(&out),
+                values(grads.get(x.as_tensor()).unwrap()),
+                values(grads.get(p.as_tensor()).unwrap()),
+            ]);
+        }
+        let tol = if dtype == DType::F32 { 2e-5 } else { 1e-10 };
+        for k in 0..3 {
+            let d = max_diff(&results[0][k], &results[1][k]);
+            assert!(d < tol, "{dtype:?} part {k}: {d:e}");
+        }
+        assert!(results[0][2][0].abs() > 1e-6, "p has a gradient");
+    }
+}
