@@ -4,9 +4,14 @@
 //! - [`radar`] (`tdfa-radar`): scans, RANSAC ego-velocity, dynamic point removal.
 //! - [`sim`] (`tdfa-sim`): the built-in synthetic worlds.
 //! - [`data`] (`tdfa-data`): the dataset on disk, splits, windows, tuples.
+//! - [`bev`], [`align`], [`stpdfa`]: the model's stages.
 //!
-//! The model, training and the online recogniser arrive here with their
-//! issues; so far the facade turns a simulation into a dataset.
+//! [`TdfaNet`] wires the model from a [`ModelConfig`] (presets and
+//! `configs/*.toml`): [`TdfaNet::front_end`] per scan (ego-velocity, DPR),
+//! [`TdfaNet::describe`] per batch of windows (BEV, alignment, aggregation,
+//! head), and [`lazy_quadruplet_loss`] to train it. Training loops,
+//! checkpoints and the online recogniser arrive with their issue. The
+//! facade also turns a simulation into a dataset.
 //!
 //! ```
 //! let dir = tempfile::tempdir()?;
@@ -25,9 +30,37 @@ pub use tdfa_sim as sim;
 
 use data::{Dataset, MANIFEST_VERSION, Manifest, Pose, SensorInfo, Sequence, SequenceInfo};
 
+mod model;
+
+pub use model::{FrontEnd, ModelConfig, MotionStatus, TdfaNet, lazy_quadruplet_loss};
+pub use tdfa_align as align;
+pub use tdfa_bev as bev;
+pub use tdfa_stpdfa as stpdfa;
+
 /// Errors of the facade.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
+    /// A model configuration that cannot be used (the message names the key).
+    #[error("model config: {0}")]
+    Config(String),
+    /// Inputs the model cannot take.
+    #[error("model: {0}")]
+    Model(String),
+    /// From the radar stage.
+    #[error(transparent)]
+    Radar(#[from] radar::Error),
+    /// From the BEV encoder.
+    #[error(transparent)]
+    Bev(#[from] bev::Error),
+    /// From the alignment.
+    #[error(transparent)]
+    Align(#[from] align::Error),
+    /// From the aggregator.
+    #[error(transparent)]
+    Stpdfa(#[from] stpdfa::Error),
+    /// From a tensor operation.
+    #[error(transparent)]
+    Candle(#[from] candle::Error),
     /// From the simulator.
     #[error(transparent)]
     Sim(#[from] sim::Error),

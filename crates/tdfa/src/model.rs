@@ -1,0 +1,287 @@
+//! [`TdfaNet`]: the whole model wired from the crates, and its config.
+
+use std::borrow::Borrow;
+
+use candle::{Device, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+use tdfa_align::{AlignConfig, Aligner, FrameOffset, Grid, MotionSample};
+use tdfa_bev::{BevConfig, PillarFeatureNet};
+use tdfa_radar::{
+    ChaCha8Rng, EgoVelocityConfig, EgoVelocityEstimator, RadarScan, remove_dynamic_points,
+};
+use tdfa_stpdfa::{Stpdfa, StpdfaConfig};
+
+use crate::{Error, Result};
+
+/// The model: which of the paper's components run, and each crate's
+/// configuration. Every key is documented in `configs/*.toml`; unknown keys
+/// are refused.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Scans per window, `K` (the newest and K - 1 older).
+    pub frames: usize,
+    /// Dynamic point removal (Table II's DPR).
+    pub dpr: bool,
+    /// The RANSAC inlier threshold of the ego-velocity (m/s).
+    pub dpr_threshold_mps: f64,
+    /// Trajectory-guided feature alignment (Table II's FA).
+    pub alignment: bool,
+    /// The BEV encoder.
+    pub bev: BevConfig,
+    /// The alignment.
+    pub align: AlignConfig,
+    /// The aggregator and the head (its `pyramid` and `deformable` are
+    /// Table II's TSP and DA).
+    pub stpdfa: StpdfaConfig,
+}
+
+impl ModelConfig {
+    /// DESIGN.md's `paper` preset.
+    pub fn paper() -> Self {
+        Self {
+            frames: 3,
+            dpr: true,
+            dpr_threshold_mps: EgoVelocityConfig::default().inlier_threshold_mps,
+            alignment: true,
+            bev: BevConfig::paper(),
+            align: AlignConfig::default(),
+            stpdfa: StpdfaConfig::paper(),
+        }
+    }
+
+    /// DESIGN.md's `tiny` preset, for the CPU demo and the tests.
+    pub fn tiny() -> Self {
+        Self {
+            bev: BevConfig::tiny(),
+            stpdfa: StpdfaConfig::tiny(),
+            ..Self::paper()
+        }
+    }
+
+    /// A preset by name (`paper`, `tiny`).
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "paper" => Some(Self::paper()),
+            "tiny" => Some(Self::tiny()),
+            _ => None,
+        }
+    }
+
+    /// The plain variant of Table II: every component off.
+    pub fn plain(mut self) -> Self {
+        self.dpr = false;
+        self.alignment = false;
+        self.stpdfa.pyramid = false;
+        self.stpdfa.deformable = false;
+        self
+    }
+
+    /// Parses a TOML config; an unknown key or a wrong type is an error
+    /// that names it (with its line).
+    pub fn from_toml(text: &str) -> Result<Self> {
+        let cfg: Self = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The config as TOML.
+    pub fn to_toml(&self) -> Result<String> {
+        toml::to_string(self).map_err(|e| Error::Config(e.to_string()))
+    }
+
+    /// Checks each part and that they fit together.
+    pub fn validate(&self) -> Result<()> {
+        if self.frames == 0 {
+            return Err(Error::Config("`frames` must be at least 1".into()));
+        }
+        if !(self.dpr_threshold_mps.is_finite() && self.dpr_threshold_mps > 0.0) {
+            return Err(Error::Config(format!(
+                "`dpr_threshold_mps` = {} must be positive",
+                self.dpr_threshold_mps
+            )));
+        }
+        self.bev.validate()?;
+        self.align.validate()?;
+        self.stpdfa.validate()?;
+        if self.bev.channels != self.stpdfa.channels {
+            return Err(Error::Config(format!(
+                "`bev.channels` = {} but `stpdfa.channels` = {}",
+                self.bev.channels, self.stpdfa.channels
+            )));
+        }
+        Ok(())
+    }
+
+    /// The BEV grid as the alignment sees it.
+    pub fn grid(&self) -> Grid {
+        let (rows, cols) = self.bev.grid();
+        Grid {
+            x_min_m: f64::from(self.bev.x_range_m[0]),
+            y_min_m: f64::from(self.bev.y_range_m[0]),
+            cell_m: self.bev.pillar_size_m.map(f64::from),
+            rows,
+            cols,
+        }
+    }
+}
+
+/// What became of a scan's ego-velocity.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MotionStatus {
+    /// Estimated.
+    Estimated,
+    /// The estimate failed (too few points, no consensus, degenerate
+    /// geometry): the scan keeps all its points and counts as standing
+    /// still for the alignment.
+    Failed,
+}
+
+/// A scan after the front end (DPR and ego-velocity): what the BEV encoder
+/// and the alignment take.
+#[derive(Debug, Clone)]
+pub struct FrontEnd {
+    /// The points the BEV encoder sees (the static ones with DPR).
+    pub scan: RadarScan,
+    /// The ego-velocity and timestamp for the alignment.
+    pub motion: MotionSample,
+    /// Whether the velocity was estimated.
+    pub status: MotionStatus,
+}
+
+/// TDFANet: DPR (tdfa-radar), the pillar feature net (tdfa-bev), the
+/// alignment (tdfa-align), the aggregator and head (tdfa-stpdfa).
+/// Variables: `bev.*`, `stpdfa.*`.
+#[derive(Debug, Clone)]
+pub struct TdfaNet {
+    cfg: ModelConfig,
+    estimator: EgoVelocityEstimator,
+    bev: PillarFeatureNet,
+    aligner: Aligner,
+    aggregator: Stpdfa,
+    device: Device,
+}
+
+impl TdfaNet {
+    /// The model for `cfg`, its variables from `vb`.
+    pub fn new(cfg: ModelConfig, vb: VarBuilder<'_>) -> Result<Self> {
+        cfg.validate()?;
+        let estimator = EgoVelocityEstimator::new(EgoVelocityConfig {
+            inlier_threshold_mps: cfg.dpr_threshold_mps,
+            ..Default::default()
+        })?;
+        Ok(Self {
+            estimator,
+            bev: PillarFeatureNet::new(cfg.bev.clone(), vb.pp("bev"))?,
+            aligner: Aligner::new(cfg.align.clone(), cfg.grid())?,
+            aggregator: Stpdfa::new(cfg.stpdfa.clone(), vb.pp("stpdfa"))?,
+            device: vb.device().clone(),
+            cfg,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// The device the model runs on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The front end of one scan: its ego-velocity, and its static points
+    /// when DPR is on. A failed estimate is a counted fallback
+    /// ([`MotionStatus::Failed`]), never an error.
+    pub fn front_end(&self, scan: &RadarScan, rng: &mut ChaCha8Rng) -> FrontEnd {
+        let timestamp = scan.timestamp_secs();
+        let timestamp_secs = timestamp.is_finite().then_some(timestamp);
+        match remove_dynamic_points(scan, &self.estimator, rng) {
+            Ok(dpr) => FrontEnd {
+                scan: if self.cfg.dpr {
+                    dpr.static_scan
+                } else {
+                    scan.clone()
+                },
+                motion: MotionSample {
+                    velocity_mps: dpr.ego_velocity.velocity,
+                    timestamp_secs,
+                    yaw_rate_rps: None,
+                },
+                status: MotionStatus::Estimated,
+            },
+            Err(_) => FrontEnd {
+                scan: scan.clone(),
+                motion: MotionSample {
+                    velocity_mps: [0.0; 3],
+                    timestamp_secs,
+                    yaw_rate_rps: None,
+                },
+                status: MotionStatus::Failed,
+            },
+        }
+    }
+
+    /// The descriptors `[B, d]` of B windows of front-end scans, each
+    /// oldest first with `frames` scans. The BEV maps of all B K scans are
+    /// one BatchNorm batch; with alignment on, each older frame is warped
+    /// by its window's trajectory.
+    pub fn describe<W: Borrow<[FrontEnd]>>(&self, windows: &[W], train: bool) -> Result<Tensor> {
+        let k = self.cfg.frames;
+        if windows.is_empty() || windows.iter().any(|w| w.borrow().len() != k) {
+            return Err(Error::Model(format!(
+                "windows of {:?} scans, the model takes {k}",
+                windows.iter().map(|w| w.borrow().len()).collect::<Vec<_>>()
+            )));
+        }
+        // Frame-major order: all windows' frame 0, then frame 1, ...
+        let scans: Vec<&RadarScan> = (0..k)
+            .flat_map(|f| windows.iter().map(move |w| &w.borrow()[f].scan))
+            .collect();
+        let (maps, _) = self.bev.encode_per_scan(&scans, train)?;
+        let b = windows.len();
+        let mut frames = Vec::with_capacity(k);
+        for f in 0..k {
+            frames.push(Tensor::cat(&maps[f * b..(f + 1) * b], 0)?);
+        }
+        if self.cfg.alignment && k > 1 {
+            let trajectories = windows
+                .iter()
+                .map(|w| {
+                    let motion: Vec<MotionSample> = w.borrow().iter().map(|s| s.motion).collect();
+                    self.aligner.trajectory(&motion)
+                })
+                .collect::<std::result::Result<Vec<_>, _>>()?;
+            for (f, frame) in frames.iter_mut().enumerate().take(k - 1) {
+                let offsets: Vec<FrameOffset> = trajectories.iter().map(|t| t.offsets[f]).collect();
+                *frame = self.aligner.warp(frame, &offsets)?;
+            }
+        }
+        Ok(self.aggregator.forward(&frames, train)?)
+    }
+}
+
+/// The lazy quadruplet loss (paper eq. 12, PointNetVLAD's form) of one
+/// tuple, with squared L2 distances of unit descriptors: the best (closest)
+/// positive `p`; `max_j [alpha + d(q, p) - d(q, n_j)]_+` over the negatives
+/// plus `max_j [beta + d(q, p) - d(o, n_j)]_+` with the other negative `o`.
+/// `query` `[1, d]`, `positives` `[P, d]`, `negatives` `[N, d]`, `other`
+/// `[1, d]`.
+pub fn lazy_quadruplet_loss(
+    query: &Tensor,
+    positives: &Tensor,
+    negatives: &Tensor,
+    other: &Tensor,
+    alpha: f64,
+    beta: f64,
+) -> Result<Tensor> {
+    let dist =
+        |a: &Tensor, b: &Tensor| -> candle::Result<Tensor> { a.broadcast_sub(b)?.sqr()?.sum(1) };
+    let pos = dist(query, positives)?.min(0)?;
+    let neg = dist(query, negatives)?;
+    let other_neg = dist(other, negatives)?;
+    let first = ((neg.neg()?.broadcast_add(&pos)? + alpha)?.relu()?).max(0)?;
+    let second = ((other_neg.neg()?.broadcast_add(&pos)? + beta)?.relu()?).max(0)?;
+    Ok((first + second)?)
+}

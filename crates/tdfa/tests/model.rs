@@ -1,0 +1,174 @@
+//! The wired model: configs, the front end, descriptors of simulated
+//! windows, the loss, and gradients from the loss to every variable.
+
+#![allow(clippy::unwrap_used)]
+
+use candle::{DType, Device, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use tdfa::{Error, FrontEnd, ModelConfig, MotionStatus, TdfaNet, lazy_quadruplet_loss};
+
+fn repo(path: &str) -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .join(path)
+}
+
+#[test]
+fn the_config_files_are_the_presets() {
+    for name in ["tiny", "paper"] {
+        let text = std::fs::read_to_string(repo(&format!("configs/{name}.toml"))).unwrap();
+        let preset = ModelConfig::preset(name).unwrap();
+        assert_eq!(ModelConfig::from_toml(&text).unwrap(), preset);
+        let back = ModelConfig::from_toml(&preset.to_toml().unwrap()).unwrap();
+        assert_eq!(back, preset);
+    }
+}
+
+#[test]
+fn bad_configs_name_the_key() {
+    let text = std::fs::read_to_string(repo("configs/tiny.toml")).unwrap();
+    let msg = |t: &str| match ModelConfig::from_toml(t) {
+        Err(Error::Config(m)) => m,
+        other => panic!("expected a config error, got {other:?}"),
+    };
+    let unknown = text.replace("alignment = true", "alignment = true\nalignmnet = false");
+    assert!(msg(&unknown).contains("alignmnet"), "{}", msg(&unknown));
+    let wrong = text.replace("frames = 3", "frames = \"three\"");
+    assert!(msg(&wrong).contains("frames"), "{}", msg(&wrong));
+    let nested = text.replace("heads = 4", "heads = 4\nhedas = 2");
+    assert!(msg(&nested).contains("hedas"), "{}", msg(&nested));
+    let mismatch = text.replace("channels = 16\n# Deformable", "channels = 32\n# Deformable");
+    assert!(msg(&mismatch).contains("channels"), "{}", msg(&mismatch));
+}
+
+fn net(cfg: ModelConfig) -> (VarMap, TdfaNet) {
+    let vars = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+    let net = TdfaNet::new(cfg, vb).unwrap();
+    (vars, net)
+}
+
+/// The front end of the tiny world's first traversal.
+fn front_ends(net: &TdfaNet) -> Vec<FrontEnd> {
+    let mut cfg = tdfa::sim::SimConfig::tiny();
+    cfg.scenarios[0].traversals.truncate(1);
+    let seq = tdfa::sim::simulate(&cfg).unwrap().remove(0);
+    seq.scans
+        .iter()
+        .enumerate()
+        .map(|(k, s)| net.front_end(s, &mut tdfa::radar::scan_rng(1, k)))
+        .collect()
+}
+
+#[test]
+fn windows_of_simulated_scans_give_unit_descriptors() {
+    let (_vars, model) = net(ModelConfig::tiny());
+    let fronts = front_ends(&model);
+    let estimated = fronts
+        .iter()
+        .filter(|f| f.status == MotionStatus::Estimated)
+        .count();
+    assert!(
+        estimated * 10 >= fronts.len() * 9,
+        "{estimated} of {}",
+        fronts.len()
+    );
+    let windows: Vec<&[FrontEnd]> = [10, 50, 90].iter().map(|&t| &fronts[t - 2..=t]).collect();
+    let d = model.describe(&windows, false).unwrap();
+    assert_eq!(d.dims(), &[3, 256]);
+    let norms: Vec<f32> = d
+        .sqr()
+        .unwrap()
+        .sum(1)
+        .unwrap()
+        .sqrt()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    assert!(norms.iter().all(|n| (n - 1.0).abs() < 1e-5), "{norms:?}");
+    // One window alone gives the same descriptor in evaluation mode.
+    let one = model.describe(&windows[1..2], false).unwrap();
+    let diff = (one - d.narrow(0, 1, 1).unwrap()).unwrap();
+    let diff = diff
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(diff < 1e-5, "{diff}");
+    // The plain variant (Table II's first row) runs too.
+    let (_vars, plain) = net(ModelConfig::tiny().plain());
+    assert_eq!(plain.describe(&windows, false).unwrap().dims(), &[3, 256]);
+    // A window of the wrong length is an error.
+    assert!(model.describe(&[&fronts[0..2]], false).is_err());
+}
+
+#[test]
+fn the_lazy_quadruplet_loss_matches_its_definition() {
+    let dev = &Device::Cpu;
+    let t = |v: &[f32], n: usize| Tensor::from_slice(v, (n, 2), dev).unwrap();
+    let q = t(&[1.0, 0.0], 1);
+    let pos = t(&[0.0, 1.0, 1.0, 0.1], 2); // squared distances 2, 0.01
+    let neg = t(&[0.9, 0.0, -1.0, 0.0], 2); // 0.01, 4
+    let other = t(&[0.9, 0.1], 1); // to the negatives: 0.01, 3.62
+    let loss = lazy_quadruplet_loss(&q, &pos, &neg, &other, 0.2, 0.1).unwrap();
+    // max(0.2 + 0.01 - 0.01, 0) + max(0.1 + 0.01 - 0.01, 0)
+    let v = loss.to_scalar::<f32>().unwrap();
+    assert!((v - 0.3).abs() < 1e-5, "{v}");
+}
+
+#[test]
+fn the_loss_reaches_every_variable_of_the_model() {
+    let (vars, model) = net(ModelConfig::tiny());
+    let fronts = front_ends(&model);
+    // A tuple: query, 2 positives (nearby windows), 2 negatives, 1 other.
+    let at = [40usize, 41, 42, 120, 160, 200];
+    let windows: Vec<&[FrontEnd]> = at.iter().map(|&t| &fronts[t - 2..=t]).collect();
+    let loss = || {
+        let d = model.describe(&windows, true).unwrap();
+        let part = |a, n| d.narrow(0, a, n).unwrap();
+        lazy_quadruplet_loss(&part(0, 1), &part(1, 2), &part(3, 2), &part(5, 1), 0.2, 0.1).unwrap()
+    };
+    let trainable: Vec<Var> = {
+        let data = vars.data().lock().unwrap();
+        data.iter()
+            .filter(|(name, _)| !tdfa::bev::is_buffer(name))
+            .map(|(_, v)| v.clone())
+            .collect()
+    };
+    // One step first: Deformable DETR's zero-weight offsets pass no
+    // gradient back until they have moved (see tdfa-stpdfa's test).
+    let params = ParamsAdamW {
+        lr: 1e-2,
+        weight_decay: 0.0,
+        ..Default::default()
+    };
+    let mut opt = AdamW::new(trainable, params).unwrap();
+    let first = loss();
+    assert!(first.to_scalar::<f32>().unwrap() > 0.0);
+    opt.backward_step(&first).unwrap();
+    let grads = loss().backward().unwrap();
+    let data = vars.data().lock().unwrap();
+    let mut missing = Vec::new();
+    for (name, v) in data.iter() {
+        if tdfa::bev::is_buffer(name) {
+            continue;
+        }
+        let ok = grads.get(v.as_tensor()).is_some_and(|g| {
+            g.abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                > 0.0
+        });
+        if !ok {
+            missing.push(name.clone());
+        }
+    }
+    assert!(missing.is_empty(), "no gradient: {missing:?}");
+    assert!(data.keys().any(|k| k.starts_with("bev.")));
+    assert!(data.keys().any(|k| k.starts_with("stpdfa.dfa0.attention")));
+}
