@@ -224,16 +224,38 @@ impl Conv {
 
     /// The convolution of `x` `[N, C_in, H, W]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_affine(x, None)
+    }
+
+    /// The convolution followed by a per-output-channel `scale` and
+    /// `shift` (`[C_out]` each), folded into the weights and one addition:
+    /// a BatchNorm in evaluation mode costs one pass instead of four.
+    pub fn forward_affine(&self, x: &Tensor, affine: Option<(&Tensor, &Tensor)>) -> Result<Tensor> {
         let g = Geometry::new(x.dims4()?, self.k, self.stride, self.padding)?;
+        let cout = self.weight.dim(0)?;
+        let weight = match affine {
+            Some((scale, _)) => self
+                .weight
+                .broadcast_mul(&scale.reshape((cout, 1, 1, 1))?)?,
+            None => self.weight.clone(),
+        };
         let cpu = x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64);
         if !cpu {
-            return Ok(x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?);
+            let y = x.conv2d(&weight, self.padding, self.stride, 1, 1)?;
+            return Ok(match affine {
+                Some((_, shift)) => y.broadcast_add(&shift.reshape((1, cout, 1, 1))?)?,
+                None => y,
+            });
         }
-        let cout = self.weight.dim(0)?;
         let cols = x.contiguous()?.apply_op1(Im2Col(Arc::new(g)))?;
-        let w = self.weight.reshape((cout, g.c * g.k * g.k))?;
-        Ok(w.broadcast_matmul(&cols)?
-            .reshape((g.n, cout, g.ho, g.wo))?)
+        let y = weight
+            .reshape((cout, g.c * g.k * g.k))?
+            .broadcast_matmul(&cols)?;
+        let y = match affine {
+            Some((_, shift)) => y.broadcast_add(&shift.reshape((1, cout, 1))?)?,
+            None => y,
+        };
+        Ok(y.reshape((g.n, cout, g.ho, g.wo))?)
     }
 
     /// The same convolution through candle's `conv2d` (the reference).

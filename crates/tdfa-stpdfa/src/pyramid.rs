@@ -39,13 +39,23 @@ impl BasicBlock {
 
     /// The block on `[N, inp, H, W]`: `[N, out, ceil(H / 2), ceil(W / 2)]`.
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.bn1.forward_t(&self.conv1.forward(x)?, train)?.relu()?;
-        let y = self.bn2.forward_t(&self.conv2.forward(&y)?, train)?;
-        let s = self
-            .bn_shortcut
-            .forward_t(&self.shortcut.forward(x)?, train)?;
+        let y = conv_bn(&self.conv1, &self.bn1, x, train)?.relu()?;
+        let y = conv_bn(&self.conv2, &self.bn2, &y, train)?;
+        let s = conv_bn(&self.shortcut, &self.bn_shortcut, x, train)?;
         Ok((y + s)?.relu()?)
     }
+}
+
+/// `bn(conv(x))`; in evaluation mode the BatchNorm is folded into the
+/// convolution (`gamma / sqrt(var + eps)` scales the weights, `beta - mean
+/// gamma / sqrt(var + eps)` is added once).
+fn conv_bn(conv: &Conv, bn: &BatchNorm, x: &Tensor, train: bool) -> Result<Tensor> {
+    let Some((gamma, beta)) = bn.weight_and_bias().filter(|_| !train) else {
+        return Ok(bn.forward_t(&conv.forward(x)?, train)?);
+    };
+    let scale = gamma.div(&(bn.running_var() + bn.eps())?.sqrt()?)?;
+    let shift = beta.sub(&bn.running_mean().mul(&scale)?)?;
+    conv.forward_affine(x, Some((&scale, &shift)))
 }
 
 /// The pyramid: level 0 is the input, level `l` the output of stage `l`,

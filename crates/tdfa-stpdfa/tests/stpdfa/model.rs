@@ -325,3 +325,52 @@ fn the_fused_gem_equals_the_composed_ops_in_values_and_gradients() {
         assert!(results[0][2][0].abs() > 1e-6, "p has a gradient");
     }
 }
+
+#[test]
+fn the_folded_batchnorm_equals_the_unfolded_in_evaluation() {
+    use candle_nn::ModuleT;
+    use tdfa_stpdfa::BasicBlock;
+    let cfg = StpdfaConfig::tiny();
+    let vars = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vars, DType::F64, &Device::Cpu);
+    let block = BasicBlock::new(4, 8, &cfg, vb.pp("b")).unwrap();
+    let x = uniform(&[2, 4, 9, 7], -1.0, 1.0, 2, DType::F64);
+    // Move the running statistics away from 0 and 1 by training steps.
+    for _ in 0..5 {
+        block.forward(&x, true).unwrap();
+    }
+    let folded = values(&block.forward(&x, false).unwrap());
+    // The same block evaluated by hand: conv, BatchNorm in eval mode.
+    let bn = |name: &str, y: &Tensor| {
+        let v = |k: &str| {
+            vars.data().lock().unwrap()[&format!("b.{name}.{k}")]
+                .as_tensor()
+                .clone()
+        };
+        let b = candle_nn::BatchNorm::new(
+            8,
+            v("running_mean"),
+            v("running_var"),
+            v("weight"),
+            v("bias"),
+            cfg.bn_eps,
+        )
+        .unwrap();
+        b.forward_t(y, false).unwrap()
+    };
+    let w = |name: &str| {
+        vars.data().lock().unwrap()[&format!("b.{name}.weight")]
+            .as_tensor()
+            .clone()
+    };
+    let y = bn("bn1", &x.conv2d(&w("conv1"), 1, 2, 1, 1).unwrap())
+        .relu()
+        .unwrap();
+    let y = bn("bn2", &y.conv2d(&w("conv2"), 1, 1, 1, 1).unwrap());
+    let s = bn(
+        "bn_shortcut",
+        &x.conv2d(&w("shortcut"), 0, 2, 1, 1).unwrap(),
+    );
+    let plain = values(&(y + s).unwrap().relu().unwrap());
+    assert!(max_diff(&folded, &plain) < 1e-12);
+}
