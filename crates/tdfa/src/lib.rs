@@ -31,8 +31,10 @@ pub use tdfa_sim as sim;
 use data::{Dataset, MANIFEST_VERSION, Manifest, Pose, SensorInfo, Sequence, SequenceInfo};
 
 mod model;
+mod optim;
 
 pub use model::{FrontEnd, ModelConfig, MotionStatus, TdfaNet, lazy_quadruplet_loss};
+pub use optim::{Adam, AdamConfig};
 pub use tdfa_align as align;
 pub use tdfa_bev as bev;
 pub use tdfa_stpdfa as stpdfa;
