@@ -7,7 +7,19 @@ use std::path::Path;
 use crate::error::{Error, Result};
 
 /// Writes `bytes` to `path` atomically.
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_atomic_impl(path, bytes, None)
+}
+
+/// The same code path as [`write_atomic`], stopped as a crash would stop
+/// it: after writing the first `written` bytes of the temporary file, it
+/// returns an I/O error and leaves the temporary file behind. For testing
+/// that an interrupted save loses nothing.
+pub fn write_atomic_interrupted(path: &Path, bytes: &[u8], written: usize) -> Result<()> {
+    write_atomic_impl(path, bytes, Some(written.min(bytes.len())))
+}
+
+fn write_atomic_impl(path: &Path, bytes: &[u8], stop: Option<usize>) -> Result<()> {
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -20,12 +32,17 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
     let result = (|| {
         let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        if let Some(n) = stop {
+            f.write_all(&bytes[..n]).map_err(|e| Error::io(&tmp, e))?;
+            let crash = std::io::Error::other("write interrupted (injected)");
+            return Err(Error::io(&tmp, crash));
+        }
         f.write_all(bytes).map_err(|e| Error::io(&tmp, e))?;
         f.sync_all().map_err(|e| Error::io(&tmp, e))?;
         drop(f);
         std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
     })();
-    if result.is_err() {
+    if result.is_err() && stop.is_none() {
         // Best effort: the error that matters is the one returned.
         let _ = std::fs::remove_file(&tmp);
     }
@@ -33,6 +50,6 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 /// Reads a whole file.
-pub(crate) fn read(path: &Path) -> Result<Vec<u8>> {
+pub fn read(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| Error::io(path, e))
 }

@@ -29,7 +29,7 @@ mod csv;
 mod dataset;
 mod error;
 pub mod formats;
-mod fsutil;
+pub mod fsutil;
 mod manifest;
 mod places;
 mod pose;

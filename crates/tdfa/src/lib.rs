@@ -30,6 +30,7 @@ pub use tdfa_sim as sim;
 
 use data::{Dataset, MANIFEST_VERSION, Manifest, Pose, SensorInfo, Sequence, SequenceInfo};
 
+pub mod checkpoint;
 mod model;
 mod optim;
 
@@ -48,6 +49,9 @@ pub enum Error {
     /// Inputs the model cannot take.
     #[error("model: {0}")]
     Model(String),
+    /// A checkpoint that cannot be written or read (the message names the file).
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
     /// From the radar stage.
     #[error(transparent)]
     Radar(#[from] radar::Error),

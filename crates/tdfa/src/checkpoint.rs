@@ -1,0 +1,332 @@
+//! Checkpoints: the model's variables and the optimiser's moments in a
+//! safetensors file, and a JSON sidecar (config, epoch, step, RNG state,
+//! metrics, the weights file's name, length and hash).
+//!
+//! Saving writes the weights under a new name, then the sidecar, each
+//! atomically (a temporary file in the same folder, fsync, rename): the
+//! sidecar's rename is the commit. An interrupted save leaves the previous
+//! sidecar pointing at the previous weights, so the previous checkpoint
+//! stays loadable; loading checks the weights against the sidecar's length
+//! and hash before reading them.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use candle::{Device, Tensor};
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+use tdfa_radar::ChaCha8Rng;
+
+use crate::model::ModelConfig;
+use crate::optim::Adam;
+use crate::{Error, Result};
+
+/// The sidecar format's version.
+pub const CHECKPOINT_VERSION: u32 = 1;
+
+/// Prefix of the optimiser's moments in the weights file.
+const OPTIM: &str = "optim.";
+
+/// What a checkpoint says besides the tensors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointMeta {
+    /// The model's configuration, as TOML.
+    pub config_toml: String,
+    /// Epochs finished.
+    pub epoch: usize,
+    /// Training steps taken.
+    pub step: usize,
+    /// The optimiser's step count (its bias correction).
+    pub optimizer_steps: usize,
+    /// The training RNG's state.
+    pub rng: RngState,
+    /// Named metrics (validation recall, loss, ...).
+    pub metrics: BTreeMap<String, f64>,
+}
+
+/// A `ChaCha8Rng`'s position, to continue its stream exactly.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RngState {
+    /// The seed, hex.
+    pub seed: String,
+    /// The stream.
+    pub stream: u64,
+    /// The word position (a u128, as decimal text).
+    pub word_pos: String,
+}
+
+impl RngState {
+    /// The state of `rng`.
+    pub fn of(rng: &ChaCha8Rng) -> Self {
+        Self {
+            seed: rng.get_seed().iter().map(|b| format!("{b:02x}")).collect(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos().to_string(),
+        }
+    }
+
+    /// The generator at this state.
+    pub fn restore(&self) -> Result<ChaCha8Rng> {
+        use rand_chacha::rand_core::SeedableRng;
+        let bad = || Error::Checkpoint(format!("RNG state {self:?} is malformed"));
+        if self.seed.len() != 64 {
+            return Err(bad());
+        }
+        let mut seed = [0u8; 32];
+        for (k, b) in seed.iter_mut().enumerate() {
+            *b = u8::from_str_radix(&self.seed[2 * k..2 * k + 2], 16).map_err(|_| bad())?;
+        }
+        let mut rng = ChaCha8Rng::from_seed(seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(self.word_pos.parse().map_err(|_| bad())?);
+        Ok(rng)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Sidecar {
+    version: u32,
+    weights_file: String,
+    weights_bytes: u64,
+    weights_fnv1a64: String,
+    meta: CheckpointMeta,
+}
+
+/// Where a save may be stopped, to test that nothing is lost.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Interrupt {
+    /// After this many bytes of the weights file.
+    Weights(usize),
+    /// After this many bytes of the sidecar.
+    Sidecar(usize),
+}
+
+/// A loaded checkpoint.
+#[derive(Debug)]
+pub struct Loaded {
+    /// What the sidecar says.
+    pub meta: CheckpointMeta,
+    /// The model's variables by name.
+    pub weights: HashMap<String, Tensor>,
+    /// The optimiser's moments by name.
+    pub optimizer: BTreeMap<String, Tensor>,
+}
+
+impl Loaded {
+    /// The configuration it was saved with.
+    pub fn config(&self) -> Result<ModelConfig> {
+        ModelConfig::from_toml(&self.meta.config_toml)
+    }
+
+    /// Copies the weights into `vars` (every variable of `vars` must be in
+    /// the checkpoint with its shape) and the moments into `optim`.
+    pub fn restore(&self, vars: &VarMap, optim: Option<&mut Adam>) -> Result<()> {
+        let data = vars
+            .data()
+            .lock()
+            .map_err(|_| Error::Checkpoint("the variable map's lock is poisoned".into()))?;
+        for (name, var) in data.iter() {
+            let t = self
+                .weights
+                .get(name)
+                .ok_or_else(|| Error::Checkpoint(format!("the checkpoint lacks `{name}`")))?;
+            if t.dims() != var.dims() {
+                return Err(Error::Checkpoint(format!(
+                    "`{name}` is {:?} in the checkpoint, {:?} in the model",
+                    t.dims(),
+                    var.dims()
+                )));
+            }
+            var.set(&t.to_dtype(var.dtype())?)?;
+        }
+        if let Some(optim) = optim {
+            optim.load_state(self.meta.optimizer_steps, &self.optimizer)?;
+        }
+        Ok(())
+    }
+}
+
+fn fnv1a64(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+fn sidecar_path(dir: &Path, name: &str) -> PathBuf {
+    dir.join(format!("{name}.json"))
+}
+
+/// Saves checkpoint `name` (e.g. `latest`, `best`) in `dir`.
+pub fn save(
+    dir: &Path,
+    name: &str,
+    vars: &VarMap,
+    optim: &Adam,
+    meta: &CheckpointMeta,
+) -> Result<PathBuf> {
+    save_interrupted(dir, name, vars, optim, meta, None)
+}
+
+/// [`save`], stopped at `interrupt` as a crash would stop it (for tests);
+/// with `None` it is [`save`].
+pub fn save_interrupted(
+    dir: &Path,
+    name: &str,
+    vars: &VarMap,
+    optim: &Adam,
+    meta: &CheckpointMeta,
+    interrupt: Option<Interrupt>,
+) -> Result<PathBuf> {
+    let mut tensors: BTreeMap<String, Tensor> = BTreeMap::new();
+    {
+        let data = vars
+            .data()
+            .lock()
+            .map_err(|_| Error::Checkpoint("the variable map's lock is poisoned".into()))?;
+        for (k, v) in data.iter() {
+            tensors.insert(k.clone(), v.as_tensor().copy()?);
+        }
+    }
+    for (k, t) in optim.state() {
+        tensors.insert(format!("{OPTIM}{k}"), t);
+    }
+    let bytes = safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), None)
+        .map_err(|e| Error::Checkpoint(format!("serialising the weights: {e}")))?;
+    let weights_file = format!("{name}-step{:09}.safetensors", meta.step);
+    let weights_path = dir.join(&weights_file);
+    let write = |path: &Path, bytes: &[u8], stop: Option<usize>| -> Result<()> {
+        match stop {
+            None => tdfa_data::fsutil::write_atomic(path, bytes)?,
+            Some(n) => tdfa_data::fsutil::write_atomic_interrupted(path, bytes, n)?,
+        }
+        Ok(())
+    };
+    write(
+        &weights_path,
+        &bytes,
+        match interrupt {
+            Some(Interrupt::Weights(n)) => Some(n),
+            _ => None,
+        },
+    )?;
+    let sidecar = Sidecar {
+        version: CHECKPOINT_VERSION,
+        weights_file,
+        weights_bytes: bytes.len() as u64,
+        weights_fnv1a64: format!("{:016x}", fnv1a64(&bytes)),
+        meta: meta.clone(),
+    };
+    let json = serde_json::to_vec_pretty(&sidecar)
+        .map_err(|e| Error::Checkpoint(format!("serialising the sidecar: {e}")))?;
+    let path = sidecar_path(dir, name);
+    write(
+        &path,
+        &json,
+        match interrupt {
+            Some(Interrupt::Sidecar(n)) => Some(n),
+            _ => None,
+        },
+    )?;
+    // Committed: weights files of this name that the sidecar does not
+    // reference (the previous one, or one a crash left) and temporary
+    // files a crash left behind can go.
+    let prefix = format!("{name}-step");
+    let tmp_prefix = format!(".{name}");
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for entry in entries.flatten() {
+            let file = entry.file_name().to_string_lossy().into_owned();
+            let stale_weights = file.starts_with(&prefix)
+                && file.ends_with(".safetensors")
+                && file != sidecar.weights_file;
+            let stale_tmp = file.starts_with(&tmp_prefix) && file.contains(".tmp-");
+            if stale_weights || stale_tmp {
+                let _ = std::fs::remove_file(entry.path());
+            }
+        }
+    }
+    Ok(path)
+}
+
+fn read_sidecar(dir: &Path, name: &str) -> Result<Sidecar> {
+    let path = sidecar_path(dir, name);
+    let bytes = tdfa_data::fsutil::read(&path)?;
+    if bytes.len() > 16 << 20 {
+        return Err(Error::Checkpoint(format!(
+            "{}: {} bytes is no sidecar",
+            path.display(),
+            bytes.len()
+        )));
+    }
+    let sidecar: Sidecar = serde_json::from_slice(&bytes).map_err(|e| {
+        Error::Checkpoint(format!(
+            "{}: {e} (byte offset near column {})",
+            path.display(),
+            e.column()
+        ))
+    })?;
+    if sidecar.version != CHECKPOINT_VERSION {
+        return Err(Error::Checkpoint(format!(
+            "{}: version {}, this build reads {CHECKPOINT_VERSION}",
+            path.display(),
+            sidecar.version
+        )));
+    }
+    if sidecar.weights_file.contains(['/', '\\']) || sidecar.weights_file.starts_with('.') {
+        return Err(Error::Checkpoint(format!(
+            "{}: weights file `{}` is not a plain name",
+            path.display(),
+            sidecar.weights_file
+        )));
+    }
+    Ok(sidecar)
+}
+
+/// Loads checkpoint `name` from `dir` onto `device`.
+pub fn load(dir: &Path, name: &str, device: &Device) -> Result<Loaded> {
+    let sidecar = read_sidecar(dir, name)?;
+    let path = dir.join(&sidecar.weights_file);
+    let len = std::fs::metadata(&path)
+        .map_err(|e| Error::Checkpoint(format!("{}: {e}", path.display())))?
+        .len();
+    if len != sidecar.weights_bytes {
+        return Err(Error::Checkpoint(format!(
+            "{}: {len} bytes, the sidecar says {}",
+            path.display(),
+            sidecar.weights_bytes
+        )));
+    }
+    let bytes = tdfa_data::fsutil::read(&path)?;
+    let hash = format!("{:016x}", fnv1a64(&bytes));
+    if hash != sidecar.weights_fnv1a64 {
+        return Err(Error::Checkpoint(format!(
+            "{}: content hash {hash}, the sidecar says {} (corrupt)",
+            path.display(),
+            sidecar.weights_fnv1a64
+        )));
+    }
+    let all = candle::safetensors::load_buffer(&bytes, device)
+        .map_err(|e| Error::Checkpoint(format!("{}: {e}", path.display())))?;
+    let mut weights = HashMap::new();
+    let mut optimizer = BTreeMap::new();
+    for (k, t) in all {
+        match k.strip_prefix(OPTIM) {
+            Some(rest) => {
+                optimizer.insert(rest.to_string(), t);
+            }
+            None => {
+                weights.insert(k, t);
+            }
+        }
+    }
+    Ok(Loaded {
+        meta: sidecar.meta,
+        weights,
+        optimizer,
+    })
+}
