@@ -114,7 +114,7 @@ fn bench_aggregator(c: &mut Criterion) {
             })
             .collect();
         group.bench_function(BenchmarkId::new("forward_k3", preset), |b| {
-            b.iter(|| black_box(net.forward(&frames, false).expect("forward")))
+            b.iter(|| black_box(net.forward(&frames, None).expect("forward")))
         });
         // Its parts: the pyramid over the three frames, the head on level 0.
         let cfg = net.config().clone();

@@ -2,6 +2,7 @@
 
 use candle::Tensor;
 use candle_nn::VarBuilder;
+use rand_chacha::ChaCha8Rng;
 
 use crate::config::{LEVELS, StpdfaConfig};
 use crate::dfa::DfaLayer;
@@ -80,7 +81,10 @@ impl Stpdfa {
 
     /// The descriptors `[B, d]` of windows of aligned maps: `frames[k]` is
     /// frame k's map `[B, C, H, W]`, oldest first, the newest last.
-    pub fn forward(&self, frames: &[Tensor], train: bool) -> Result<Tensor> {
+    /// Training is `rng` (BatchNorm on batch statistics, dropout masks from
+    /// it); `None` is evaluation.
+    pub fn forward(&self, frames: &[Tensor], mut rng: Option<&mut ChaCha8Rng>) -> Result<Tensor> {
+        let train = rng.is_some();
         let Some(newest) = frames.last() else {
             return Err(Error::Mismatch("a window of no frames".into()));
         };
@@ -114,7 +118,13 @@ impl Stpdfa {
                 }
                 None => None,
             };
-            let a = layer.forward(&current, &older, coarser.as_ref(), (h, w), train)?;
+            let a = layer.forward(
+                &current,
+                &older,
+                coarser.as_ref(),
+                (h, w),
+                rng.as_deref_mut(),
+            )?;
             above = Some((a, (h, w)));
         }
         let (a, _) = above.ok_or_else(|| Error::Mismatch("no DFA layer".into()))?;

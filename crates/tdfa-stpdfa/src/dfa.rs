@@ -1,7 +1,9 @@
 //! Deformable feature aggregation layers (paper eq. 6-9).
 
 use candle::{D, Device, Tensor, Var};
-use candle_nn::{Dropout, Init, Linear, Module, VarBuilder};
+use candle_nn::{Init, Linear, Module, VarBuilder};
+use rand_chacha::ChaCha8Rng;
+use rand_chacha::rand_core::Rng;
 
 use crate::config::StpdfaConfig;
 use crate::error::Result;
@@ -139,7 +141,7 @@ pub struct DfaLayer {
     ffn1: Linear,
     ffn2: Linear,
     norm2: LayerNorm,
-    dropout: Dropout,
+    dropout: f32,
 }
 
 impl DfaLayer {
@@ -170,7 +172,7 @@ impl DfaLayer {
             ffn1: candle_nn::linear(channels, hidden, vb.pp("ffn1"))?,
             ffn2: candle_nn::linear(hidden, channels, vb.pp("ffn2"))?,
             norm2: LayerNorm::new(channels, cfg.ln_eps, vb.pp("norm2"))?,
-            dropout: Dropout::new(cfg.dropout),
+            dropout: cfg.dropout,
         })
     }
 
@@ -183,14 +185,15 @@ impl DfaLayer {
 
     /// Eq. 6-9 and the post-LN block: `current` is `F_{t,l}` and `older`
     /// the `F^a_{t-k,l}`, tokens `[B, n, c]`; `coarser` the previous
-    /// layer's output already resampled to this grid.
+    /// layer's output already resampled to this grid. Training is `rng`:
+    /// dropout draws its masks from it; `None` is evaluation.
     pub fn forward(
         &self,
         current: &Tensor,
         older: &[Tensor],
         coarser: Option<&Tensor>,
         hw: (usize, usize),
-        train: bool,
+        mut rng: Option<&mut ChaCha8Rng>,
     ) -> Result<Tensor> {
         let query = match (&self.query_proj, coarser) {
             (Some(proj), Some(a)) => proj.forward(&Tensor::cat(&[current, a], 2)?)?,
@@ -212,13 +215,42 @@ impl DfaLayer {
             });
         }
         let x = match sum {
-            Some(s) => (self.dropout.forward(&s, train)? + &query)?,
+            Some(s) => (dropout(&s, self.dropout, rng.as_deref_mut())? + &query)?,
             None => query,
         };
         let x = self.norm1.forward(&x)?;
         let ffn = self.ffn1.forward(&x)?.relu()?;
-        let ffn = self.ffn2.forward(&self.dropout.forward(&ffn, train)?)?;
-        let ffn = self.dropout.forward(&ffn, train)?;
+        let ffn = self
+            .ffn2
+            .forward(&dropout(&ffn, self.dropout, rng.as_deref_mut())?)?;
+        let ffn = dropout(&ffn, self.dropout, rng)?;
         Ok(self.norm2.forward(&(x + ffn)?)?)
     }
+}
+
+/// Inverted dropout with a mask drawn from `rng` (candle's own dropout
+/// draws from an unseedable thread-local generator, which would make
+/// training irreproducible); the identity without an `rng` or with `p = 0`.
+pub fn dropout(x: &Tensor, p: f32, rng: Option<&mut ChaCha8Rng>) -> Result<Tensor> {
+    let Some(rng) = rng else {
+        return Ok(x.clone());
+    };
+    if p <= 0.0 {
+        return Ok(x.clone());
+    }
+    let keep = 1.0 - f64::from(p);
+    // Keep when a uniform u32 falls below keep * 2^32.
+    let threshold = (keep * 4_294_967_296.0) as u64;
+    let scale = (1.0 / keep) as f32;
+    let mask: Vec<f32> = (0..x.elem_count())
+        .map(|_| {
+            if u64::from(rng.next_u32()) < threshold {
+                scale
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
+    Ok(x.mul(&mask)?)
 }

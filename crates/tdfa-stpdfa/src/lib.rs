@@ -26,7 +26,7 @@
 //! let frames: Vec<Tensor> = (0..3)
 //!     .map(|_| Tensor::rand(0f32, 1.0, (1, 16, 24, 20), &Device::Cpu))
 //!     .collect::<candle::Result<_>>()?;
-//! let descriptor = net.forward(&frames, false)?;
+//! let descriptor = net.forward(&frames, None)?;
 //! assert_eq!(descriptor.dims(), &[1, 256]);
 //! # Ok::<(), tdfa_stpdfa::Error>(())
 //! ```
@@ -45,10 +45,13 @@ mod pyramid;
 pub use aggregator::Stpdfa;
 pub use config::{LEVELS, StpdfaConfig};
 pub use conv::Conv;
-pub use dfa::{DeformableAttention, DfaLayer, reference_points};
+pub use dfa::{DeformableAttention, DfaLayer, dropout, reference_points};
+
 pub use error::{Error, Result};
 pub use gem::gem;
 pub use head::GemHead;
 pub use nn::{LayerNorm, from_tokens, linear_xavier, to_tokens, upsample_bilinear};
 pub use op::{OpPath, deformable_sample, deformable_sample_reference};
 pub use pyramid::{BasicBlock, Pyramid};
+/// The generator that training takes (dropout masks).
+pub use rand_chacha::ChaCha8Rng;

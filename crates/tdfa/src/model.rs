@@ -226,8 +226,14 @@ impl TdfaNet {
     /// The descriptors `[B, d]` of B windows of front-end scans, each
     /// oldest first with `frames` scans. The BEV maps of all B K scans are
     /// one BatchNorm batch; with alignment on, each older frame is warped
-    /// by its window's trajectory.
-    pub fn describe<W: Borrow<[FrontEnd]>>(&self, windows: &[W], train: bool) -> Result<Tensor> {
+    /// by its window's trajectory. Training is `rng` (batch statistics,
+    /// dropout masks drawn from it); `None` is evaluation.
+    pub fn describe<W: Borrow<[FrontEnd]>>(
+        &self,
+        windows: &[W],
+        rng: Option<&mut ChaCha8Rng>,
+    ) -> Result<Tensor> {
+        let train = rng.is_some();
         let k = self.cfg.frames;
         if windows.is_empty() || windows.iter().any(|w| w.borrow().len() != k) {
             return Err(Error::Model(format!(
@@ -258,7 +264,7 @@ impl TdfaNet {
                 *frame = self.aligner.warp(frame, &offsets)?;
             }
         }
-        Ok(self.aggregator.forward(&frames, train)?)
+        Ok(self.aggregator.forward(&frames, rng)?)
     }
 }
 

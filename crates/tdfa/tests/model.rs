@@ -74,7 +74,7 @@ fn windows_of_simulated_scans_give_unit_descriptors() {
         fronts.len()
     );
     let windows: Vec<&[FrontEnd]> = [10, 50, 90].iter().map(|&t| &fronts[t - 2..=t]).collect();
-    let d = model.describe(&windows, false).unwrap();
+    let d = model.describe(&windows, None).unwrap();
     assert_eq!(d.dims(), &[3, 256]);
     let norms: Vec<f32> = d
         .sqr()
@@ -87,7 +87,7 @@ fn windows_of_simulated_scans_give_unit_descriptors() {
         .unwrap();
     assert!(norms.iter().all(|n| (n - 1.0).abs() < 1e-5), "{norms:?}");
     // One window alone gives the same descriptor in evaluation mode.
-    let one = model.describe(&windows[1..2], false).unwrap();
+    let one = model.describe(&windows[1..2], None).unwrap();
     let diff = (one - d.narrow(0, 1, 1).unwrap()).unwrap();
     let diff = diff
         .abs()
@@ -99,9 +99,9 @@ fn windows_of_simulated_scans_give_unit_descriptors() {
     assert!(diff < 1e-5, "{diff}");
     // The plain variant (Table II's first row) runs too.
     let (_vars, plain) = net(ModelConfig::tiny().plain());
-    assert_eq!(plain.describe(&windows, false).unwrap().dims(), &[3, 256]);
+    assert_eq!(plain.describe(&windows, None).unwrap().dims(), &[3, 256]);
     // A window of the wrong length is an error.
-    assert!(model.describe(&[&fronts[0..2]], false).is_err());
+    assert!(model.describe(&[&fronts[0..2]], None).is_err());
 }
 
 #[test]
@@ -125,8 +125,9 @@ fn the_loss_reaches_every_variable_of_the_model() {
     // A tuple: query, 2 positives (nearby windows), 2 negatives, 1 other.
     let at = [40usize, 41, 42, 120, 160, 200];
     let windows: Vec<&[FrontEnd]> = at.iter().map(|&t| &fronts[t - 2..=t]).collect();
-    let loss = || {
-        let d = model.describe(&windows, true).unwrap();
+    let mut rng = tdfa::radar::scan_rng(4, 0);
+    let mut loss = || {
+        let d = model.describe(&windows, Some(&mut rng)).unwrap();
         let part = |a, n| d.narrow(0, a, n).unwrap();
         lazy_quadruplet_loss(&part(0, 1), &part(1, 2), &part(3, 2), &part(5, 1), 0.2, 0.1).unwrap()
     };

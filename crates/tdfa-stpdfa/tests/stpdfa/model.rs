@@ -3,7 +3,8 @@
 
 use candle::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
-use tdfa_stpdfa::{OpPath, Stpdfa, StpdfaConfig, upsample_bilinear};
+use rand_chacha::rand_core::SeedableRng;
+use tdfa_stpdfa::{ChaCha8Rng, OpPath, Stpdfa, StpdfaConfig, upsample_bilinear};
 
 use crate::{max_diff, uniform, values};
 
@@ -50,7 +51,9 @@ fn every_trainable_variable_gets_a_gradient() {
         let frames = window(2, 16, 24, 20, 1);
         let probe = uniform(&[2, 256], -1.0, 1.0, 9, DType::F32);
         let loss = || {
-            let d = net.forward(&frames, true).unwrap();
+            let d = net
+                .forward(&frames, Some(&mut ChaCha8Rng::seed_from_u64(1)))
+                .unwrap();
             (&d * &probe).unwrap().sum_all().unwrap()
         };
         // At Deformable DETR's initialisation the offset and weight
@@ -95,7 +98,7 @@ fn k3_maps_give_a_unit_norm_256_d_descriptor_for_both_presets() {
         (StpdfaConfig::paper(), 64, 216, 248),
     ] {
         let (_vars, net) = build(cfg);
-        let d = net.forward(&window(1, c, h, w, 3), false).unwrap();
+        let d = net.forward(&window(1, c, h, w, 3), None).unwrap();
         assert_eq!(d.dims(), &[1, 256]);
         let n: f64 = values(&d).iter().map(|v| v * v).sum::<f64>().sqrt();
         assert!((n - 1.0).abs() < 1e-5, "norm {n}");
@@ -106,10 +109,10 @@ fn k3_maps_give_a_unit_norm_256_d_descriptor_for_both_presets() {
 fn the_aggregator_runs_the_same_on_the_reference_op() {
     let (_vars, net) = build(StpdfaConfig::tiny());
     let frames = window(2, 16, 20, 18, 5);
-    let fast = values(&net.forward(&frames, false).unwrap());
+    let fast = values(&net.forward(&frames, None).unwrap());
     let slow = values(
         &net.with_path(OpPath::Reference)
-            .forward(&frames, false)
+            .forward(&frames, None)
             .unwrap(),
     );
     assert!(max_diff(&fast, &slow) < 1e-5);
@@ -199,12 +202,13 @@ fn a_few_hundred_adam_steps_overfit_a_handful_of_windows() {
     };
     let trainable = trainable(&vars);
     let mut opt = AdamW::new(trainable, params).unwrap();
-    let first = loss_of(&net.forward(&batch, true).unwrap())
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let first = loss_of(&net.forward(&batch, Some(&mut rng)).unwrap())
         .to_scalar::<f32>()
         .unwrap();
     let mut last = first;
     for _ in 0..150 {
-        let loss = loss_of(&net.forward(&batch, true).unwrap());
+        let loss = loss_of(&net.forward(&batch, Some(&mut rng)).unwrap());
         last = loss.to_scalar::<f32>().unwrap();
         opt.backward_step(&loss).unwrap();
     }
@@ -373,4 +377,51 @@ fn the_folded_batchnorm_equals_the_unfolded_in_evaluation() {
     );
     let plain = values(&(y + s).unwrap().relu().unwrap());
     assert!(max_diff(&folded, &plain) < 1e-12);
+}
+
+#[test]
+fn training_forwards_are_reproducible_from_the_seed() {
+    let (vars, net) = build(StpdfaConfig::tiny());
+    let frames = window(1, 16, 20, 18, 4);
+    // A twin with the same weights and statistics.
+    let (vars2, twin) = build(StpdfaConfig::tiny());
+    {
+        let src = vars.data().lock().unwrap();
+        let dst = vars2.data().lock().unwrap();
+        for (k, v) in dst.iter() {
+            v.set(src[k].as_tensor()).unwrap();
+        }
+    }
+    let a = values(
+        &net.forward(&frames, Some(&mut ChaCha8Rng::seed_from_u64(5)))
+            .unwrap(),
+    );
+    let b = values(
+        &twin
+            .forward(&frames, Some(&mut ChaCha8Rng::seed_from_u64(5)))
+            .unwrap(),
+    );
+    assert_eq!(a, b, "same weights, same seed: same bits");
+    let c = values(
+        &twin
+            .forward(&frames, Some(&mut ChaCha8Rng::seed_from_u64(6)))
+            .unwrap(),
+    );
+    assert_ne!(b, c, "another seed, other dropout masks");
+}
+
+#[test]
+fn dropout_keeps_the_mean_and_follows_its_seed() {
+    let x = Tensor::ones((1000, 100), DType::F32, &Device::Cpu).unwrap();
+    let y = tdfa_stpdfa::dropout(&x, 0.5, Some(&mut ChaCha8Rng::seed_from_u64(3))).unwrap();
+    let v = values(&y);
+    assert!(v.iter().all(|&e| e == 0.0 || e == 2.0));
+    let kept = v.iter().filter(|&&e| e == 2.0).count();
+    assert!((kept as f64 / 1e5 - 0.5).abs() < 0.01, "{kept}");
+    let z = tdfa_stpdfa::dropout(&x, 0.5, Some(&mut ChaCha8Rng::seed_from_u64(3))).unwrap();
+    assert_eq!(values(&z), v, "same seed, same mask");
+    assert_eq!(
+        values(&tdfa_stpdfa::dropout(&x, 0.5, None).unwrap()),
+        values(&x)
+    );
 }
