@@ -31,14 +31,18 @@ pub use tdfa_sim as sim;
 use data::{Dataset, MANIFEST_VERSION, Manifest, Pose, SensorInfo, Sequence, SequenceInfo};
 
 pub mod checkpoint;
+mod init;
 mod model;
 mod optim;
+mod train;
 
+pub use init::seeded_var_builder;
 pub use model::{FrontEnd, ModelConfig, MotionStatus, TdfaNet, lazy_quadruplet_loss};
 pub use optim::{Adam, AdamConfig};
 pub use tdfa_align as align;
 pub use tdfa_bev as bev;
 pub use tdfa_stpdfa as stpdfa;
+pub use train::{StepLog, TrainConfig, Trainer};
 
 /// Errors of the facade.
 #[derive(Debug, thiserror::Error)]

@@ -1,0 +1,288 @@
+//! [`Trainer`]: the paper's training (lazy quadruplet loss on tuples, Adam,
+//! exponential learning-rate decay per epoch), reproducible from its seed
+//! and resumable from a checkpoint to the bit.
+
+use std::path::{Path, PathBuf};
+
+use candle::{DType, Device};
+use candle_nn::VarMap;
+use tdfa_data::{Sequence, SequencePoses, Tuple, TupleConfig, TupleSampler};
+use tdfa_radar::ChaCha8Rng;
+use tdfa_radar::random::{scan_rng, uniform_index};
+
+use crate::checkpoint::{self, CheckpointMeta, RngState};
+use crate::init::seeded_var_builder;
+use crate::model::{FrontEnd, ModelConfig, TdfaNet, lazy_quadruplet_loss};
+use crate::optim::{Adam, AdamConfig};
+use crate::{Error, Result};
+
+/// How to train (DESIGN.md's defaults).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainConfig {
+    /// Steps (tuples, batch 1) in an epoch.
+    pub steps_per_epoch: usize,
+    /// The first learning rate.
+    pub lr: f64,
+    /// The learning rate's factor per epoch.
+    pub lr_decay: f64,
+    /// Lazy quadruplet margins.
+    pub alpha: f64,
+    /// Lazy quadruplet margins.
+    pub beta: f64,
+    /// Seeds tuple sampling, dropout and the front end's RANSAC.
+    pub seed: u64,
+    /// Tuple shape and the protocol's radii.
+    pub tuple: TupleConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            steps_per_epoch: 500,
+            lr: 8e-4,
+            lr_decay: 0.9,
+            alpha: 0.2,
+            beta: 0.1,
+            seed: 0,
+            tuple: TupleConfig::default(),
+        }
+    }
+}
+
+/// One step's record.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepLog {
+    /// Steps taken, this one included.
+    pub step: usize,
+    /// The epoch it belonged to.
+    pub epoch: usize,
+    /// Its learning rate.
+    pub lr: f64,
+    /// Its loss.
+    pub loss: f32,
+}
+
+/// Trains a [`TdfaNet`] on the training sequences of a dataset.
+pub struct Trainer {
+    model_cfg: ModelConfig,
+    cfg: TrainConfig,
+    vars: VarMap,
+    net: TdfaNet,
+    adam: Adam,
+    /// Per sequence, per scan.
+    fronts: Vec<Vec<FrontEnd>>,
+    sampler: TupleSampler,
+    rng: ChaCha8Rng,
+    step: usize,
+}
+
+impl Trainer {
+    /// A fresh model and optimiser; the front end (ego-velocity, DPR) of
+    /// every scan is computed once, seeded per scan.
+    pub fn new(
+        model_cfg: ModelConfig,
+        cfg: TrainConfig,
+        sequences: &[Sequence],
+        train: &[usize],
+    ) -> Result<Self> {
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if cfg.steps_per_epoch == 0 || !positive(cfg.lr) || !positive(cfg.lr_decay) {
+            return Err(Error::Config(format!(
+                "training needs steps_per_epoch, lr and lr_decay above zero: {cfg:?}"
+            )));
+        }
+        let vars = VarMap::new();
+        let vb = seeded_var_builder(&vars, cfg.seed, DType::F32, &Device::Cpu);
+        let net = TdfaNet::new(model_cfg.clone(), vb)?;
+        let named: Vec<(String, candle::Var)> = {
+            let data = vars
+                .data()
+                .lock()
+                .map_err(|_| Error::Model("the variable map's lock is poisoned".into()))?;
+            data.iter()
+                .filter(|(k, _)| !tdfa_bev::is_buffer(k))
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect()
+        };
+        let adam = Adam::new(
+            named,
+            AdamConfig {
+                lr: cfg.lr,
+                ..Default::default()
+            },
+        )?;
+        let fronts: Vec<Vec<FrontEnd>> = sequences
+            .iter()
+            .enumerate()
+            .map(|(s, seq)| {
+                seq.scans
+                    .iter()
+                    .enumerate()
+                    .map(|(k, scan)| {
+                        let seed = cfg.seed ^ 0x7464_6661_u64.wrapping_mul(s as u64 + 1);
+                        net.front_end(scan, &mut scan_rng(seed, k))
+                    })
+                    .collect()
+            })
+            .collect();
+        let poses: Vec<SequencePoses<'_>> = sequences
+            .iter()
+            .map(|s| SequencePoses {
+                info: &s.info,
+                poses: &s.poses,
+            })
+            .collect();
+        let sampler = TupleSampler::new(&poses, train, cfg.tuple);
+        if sampler.is_empty() {
+            return Err(Error::Model("no training frames".into()));
+        }
+        Ok(Self {
+            rng: scan_rng(cfg.seed, usize::MAX),
+            model_cfg,
+            cfg,
+            vars,
+            net,
+            adam,
+            fronts,
+            sampler,
+            step: 0,
+        })
+    }
+
+    /// The model.
+    pub fn net(&self) -> &TdfaNet {
+        &self.net
+    }
+
+    /// The model's variables.
+    pub fn vars(&self) -> &VarMap {
+        &self.vars
+    }
+
+    /// Steps taken.
+    pub fn steps(&self) -> usize {
+        self.step
+    }
+
+    /// The epoch the next step belongs to.
+    pub fn epoch(&self) -> usize {
+        self.step / self.cfg.steps_per_epoch
+    }
+
+    /// The learning rate of the next step: `lr * lr_decay^epoch`.
+    pub fn lr(&self) -> f64 {
+        self.cfg.lr * self.cfg.lr_decay.powi(self.epoch() as i32)
+    }
+
+    fn sample(&mut self) -> Result<Tuple> {
+        for _ in 0..100 {
+            let i = uniform_index(&mut self.rng, self.sampler.len());
+            if let Some(t) = self.sampler.sample(i, &mut self.rng, None) {
+                return Ok(t);
+            }
+        }
+        Err(Error::Model("100 draws found no complete tuple".into()))
+    }
+
+    /// One step on one sampled tuple.
+    pub fn step(&mut self) -> Result<StepLog> {
+        let tuple = self.sample()?;
+        let k = self.model_cfg.frames;
+        let frames: Vec<tdfa_data::FrameRef> = std::iter::once(tuple.query)
+            .chain(tuple.positives.iter().copied())
+            .chain(tuple.negatives.iter().copied())
+            .chain(std::iter::once(tuple.other_negative))
+            .collect();
+        let windows = frames
+            .iter()
+            .map(|f| {
+                let seq = &self.fronts[f.sequence];
+                // A frame too early for a whole window uses the first one.
+                let newest = f.scan.max(k - 1).min(seq.len().saturating_sub(1));
+                seq.get(newest + 1 - k..=newest).ok_or_else(|| {
+                    Error::Model(format!("sequence {} is shorter than a window", f.sequence))
+                })
+            })
+            .collect::<Result<Vec<&[FrontEnd]>>>()?;
+        let d = self.net.describe(&windows, Some(&mut self.rng))?;
+        let (p, n) = (tuple.positives.len(), tuple.negatives.len());
+        let loss = lazy_quadruplet_loss(
+            &d.narrow(0, 0, 1)?,
+            &d.narrow(0, 1, p)?,
+            &d.narrow(0, 1 + p, n)?,
+            &d.narrow(0, 1 + p + n, 1)?,
+            self.cfg.alpha,
+            self.cfg.beta,
+        )?;
+        let (epoch, lr) = (self.epoch(), self.lr());
+        self.adam.set_lr(lr);
+        self.adam.step(&loss.backward()?)?;
+        self.step += 1;
+        Ok(StepLog {
+            step: self.step,
+            epoch,
+            lr,
+            loss: loss.to_scalar::<f32>()?,
+        })
+    }
+
+    /// Saves checkpoint `name` in `dir` with `metrics`.
+    pub fn save(
+        &self,
+        dir: &Path,
+        name: &str,
+        metrics: std::collections::BTreeMap<String, f64>,
+    ) -> Result<PathBuf> {
+        let meta = CheckpointMeta {
+            config_toml: self.model_cfg.to_toml()?,
+            epoch: self.epoch(),
+            step: self.step,
+            optimizer_steps: self.adam.steps(),
+            rng: RngState::of(&self.rng),
+            metrics,
+        };
+        checkpoint::save(dir, name, &self.vars, &self.adam, &meta)
+    }
+
+    /// A trainer that continues checkpoint `name` of `dir` exactly where it
+    /// was saved (same weights, moments, step and RNG), on the same data.
+    pub fn resume(
+        dir: &Path,
+        name: &str,
+        cfg: TrainConfig,
+        sequences: &[Sequence],
+        train: &[usize],
+    ) -> Result<Self> {
+        let loaded = checkpoint::load(dir, name, &Device::Cpu)?;
+        let mut trainer = Self::new(loaded.config()?, cfg, sequences, train)?;
+        loaded.restore(&trainer.vars, Some(&mut trainer.adam))?;
+        trainer.rng = loaded.meta.rng.restore()?;
+        trainer.step = loaded.meta.step;
+        Ok(trainer)
+    }
+
+    /// A hash of every variable's bytes, in name order (FNV-1a): equal
+    /// hashes, equal weights.
+    pub fn weights_hash(&self) -> Result<u64> {
+        let data = self
+            .vars
+            .data()
+            .lock()
+            .map_err(|_| Error::Model("the variable map's lock is poisoned".into()))?;
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        let mut bytes = Vec::new();
+        for name in names {
+            bytes.extend_from_slice(name.as_bytes());
+            let v = data[name]
+                .as_tensor()
+                .flatten_all()?
+                .to_dtype(DType::F32)?
+                .to_vec1::<f32>()?;
+            for x in v {
+                bytes.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        Ok(checkpoint::fnv1a64(&bytes))
+    }
+}

@@ -1,0 +1,92 @@
+//! Training end to end on a small simulated world: losses, the learning
+//! rate schedule, and a resumed run that ends with the weights of an
+//! uninterrupted one (by hash).
+
+#![allow(clippy::unwrap_used)]
+
+use std::collections::BTreeMap;
+
+use tdfa::data::{Sequence, TupleConfig};
+use tdfa::{ModelConfig, TrainConfig, Trainer, sequence_from_sim};
+
+/// Two traversals of the tiny town (the second after appearance change).
+fn sequences() -> Vec<Sequence> {
+    let cfg = tdfa::sim::SimConfig::tiny();
+    let mount = cfg.sensor.mount_height_m;
+    tdfa::sim::simulate(&cfg)
+        .unwrap()
+        .into_iter()
+        .map(|s| sequence_from_sim(s, mount))
+        .collect()
+}
+
+/// `tiny` on half the range (54 x 62 cells), so that a step is quick.
+fn small_model() -> ModelConfig {
+    let mut cfg = ModelConfig::tiny();
+    cfg.bev.x_range_m = [0.0, 34.56];
+    cfg.bev.y_range_m = [-19.84, 19.84];
+    cfg
+}
+
+fn train_cfg() -> TrainConfig {
+    TrainConfig {
+        steps_per_epoch: 3,
+        seed: 11,
+        tuple: TupleConfig::tiny(),
+        ..Default::default()
+    }
+}
+
+#[test]
+fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
+    let seqs = sequences();
+    let train = [0, 1];
+    let dir = tempfile::tempdir().unwrap();
+
+    let mut whole = Trainer::new(small_model(), train_cfg(), &seqs, &train).unwrap();
+    let before = whole.weights_hash().unwrap();
+    let logs: Vec<_> = (0..6).map(|_| whole.step().unwrap()).collect();
+    assert!(
+        logs.iter().all(|l| l.loss.is_finite() && l.loss >= 0.0),
+        "{logs:?}"
+    );
+    assert!(logs.iter().any(|l| l.loss > 0.0), "{logs:?}");
+    // Exponential decay per epoch of 3 steps.
+    assert_eq!(logs[2].lr, 8e-4);
+    assert!((logs[3].lr - 8e-4 * 0.9).abs() < 1e-15);
+    assert_eq!(logs[5].epoch, 1);
+    let after = whole.weights_hash().unwrap();
+    assert_ne!(before, after, "training moved the weights");
+
+    let mut first = Trainer::new(small_model(), train_cfg(), &seqs, &train).unwrap();
+    assert_eq!(
+        first.weights_hash().unwrap(),
+        before,
+        "the seed fixes the initial weights"
+    );
+    let other = TrainConfig {
+        seed: 12,
+        ..train_cfg()
+    };
+    let other = Trainer::new(small_model(), other, &seqs, &train).unwrap();
+    assert_ne!(
+        other.weights_hash().unwrap(),
+        before,
+        "another seed, other weights"
+    );
+    for _ in 0..3 {
+        first.step().unwrap();
+    }
+    let metrics = BTreeMap::from([("loss".to_string(), 0.5)]);
+    first.save(dir.path(), "latest", metrics).unwrap();
+    drop(first);
+    let mut resumed = Trainer::resume(dir.path(), "latest", train_cfg(), &seqs, &train).unwrap();
+    assert_eq!(resumed.steps(), 3);
+    let rest: Vec<_> = (0..3).map(|_| resumed.step().unwrap()).collect();
+    assert_eq!(rest, logs[3..].to_vec(), "the same losses, step for step");
+    assert_eq!(
+        resumed.weights_hash().unwrap(),
+        after,
+        "bit-identical weights"
+    );
+}
