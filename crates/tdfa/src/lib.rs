@@ -41,6 +41,7 @@ pub use model::{FrontEnd, ModelConfig, MotionStatus, TdfaNet, lazy_quadruplet_lo
 pub use optim::{Adam, AdamConfig};
 pub use tdfa_align as align;
 pub use tdfa_bev as bev;
+pub use tdfa_retrieval as retrieval;
 pub use tdfa_stpdfa as stpdfa;
 pub use train::{StepLog, TrainConfig, Trainer};
 

@@ -6,9 +6,10 @@ use std::path::{Path, PathBuf};
 
 use candle::{DType, Device};
 use candle_nn::VarMap;
-use tdfa_data::{Sequence, SequencePoses, Tuple, TupleConfig, TupleSampler};
+use tdfa_data::{Sequence, SequencePoses, Tuple, TupleConfig, TupleSampler, evaluation_sets};
 use tdfa_radar::ChaCha8Rng;
 use tdfa_radar::random::{scan_rng, uniform_index};
+use tdfa_retrieval::{Backend, DescriptorIndex, Exclude, QueryResult, Report, SetReport, evaluate};
 
 use crate::checkpoint::{self, CheckpointMeta, RngState};
 use crate::init::seeded_var_builder;
@@ -187,7 +188,6 @@ impl Trainer {
     /// One step on one sampled tuple.
     pub fn step(&mut self) -> Result<StepLog> {
         let tuple = self.sample()?;
-        let k = self.model_cfg.frames;
         let frames: Vec<tdfa_data::FrameRef> = std::iter::once(tuple.query)
             .chain(tuple.positives.iter().copied())
             .chain(tuple.negatives.iter().copied())
@@ -195,14 +195,7 @@ impl Trainer {
             .collect();
         let windows = frames
             .iter()
-            .map(|f| {
-                let seq = &self.fronts[f.sequence];
-                // A frame too early for a whole window uses the first one.
-                let newest = f.scan.max(k - 1).min(seq.len().saturating_sub(1));
-                seq.get(newest + 1 - k..=newest).ok_or_else(|| {
-                    Error::Model(format!("sequence {} is shorter than a window", f.sequence))
-                })
-            })
+            .map(|f| window(&self.fronts, self.model_cfg.frames, *f))
             .collect::<Result<Vec<&[FrontEnd]>>>()?;
         let d = self.net.describe(&windows, Some(&mut self.rng))?;
         let (p, n) = (tuple.positives.len(), tuple.negatives.len());
@@ -261,6 +254,78 @@ impl Trainer {
         Ok(trainer)
     }
 
+    /// The descriptors `[n, d]` (row-major) of the windows ending at
+    /// `frames`, `batch` windows at a time, in evaluation mode.
+    pub fn describe_frames(
+        &self,
+        frames: &[tdfa_data::FrameRef],
+        batch: usize,
+    ) -> Result<Vec<f32>> {
+        let mut out = Vec::new();
+        for chunk in frames.chunks(batch.max(1)) {
+            let windows = chunk
+                .iter()
+                .map(|f| window(&self.fronts, self.model_cfg.frames, *f))
+                .collect::<Result<Vec<&[FrontEnd]>>>()?;
+            let d = self.net.describe(&windows, None)?;
+            out.extend(d.flatten_all()?.to_vec1::<f32>()?);
+        }
+        Ok(out)
+    }
+
+    /// Evaluates the model by DESIGN.md's protocol on `sequences` (the
+    /// ones it was built with): one set per query sequence and "All",
+    /// Recall@1..25 with same/opposite direction, the PR curve.
+    pub fn evaluate(
+        &self,
+        sequences: &[Sequence],
+        train_only_scenarios: &[u32],
+        title: &str,
+    ) -> Result<Report> {
+        let poses: Vec<SequencePoses<'_>> = sequences
+            .iter()
+            .map(|s| SequencePoses {
+                info: &s.info,
+                poses: &s.poses,
+            })
+            .collect();
+        let radii = self.cfg.tuple.radii;
+        let sets = evaluation_sets(&poses, train_only_scenarios, radii);
+        let dim = self.model_cfg.stpdfa.descriptor_dim;
+        let mut report = Report {
+            title: title.to_string(),
+            positive_radius_m: radii.positive_m,
+            sets: Vec::new(),
+        };
+        for set in &sets {
+            let db = self.describe_frames(&set.database, 8)?;
+            let index = DescriptorIndex::from_batch(dim, &db, None, Backend::Flat)
+                .map_err(|e| Error::Model(format!("descriptor index: {e}")))?;
+            let queries: Vec<tdfa_data::FrameRef> = set.queries.iter().map(|q| q.frame).collect();
+            let qd = self.describe_frames(&queries, 8)?;
+            let results = set
+                .queries
+                .iter()
+                .zip(qd.chunks(dim))
+                .map(|(q, d)| {
+                    let hits = index
+                        .search(d, 25, Exclude::None)
+                        .map_err(|e| Error::Model(format!("search: {e}")))?;
+                    Ok(QueryResult {
+                        retrieved: hits.iter().map(|n| (n.index, n.distance_sq)).collect(),
+                        positives: q.positives.clone(),
+                        same_direction: q.same_direction,
+                    })
+                })
+                .collect::<Result<Vec<_>>>()?;
+            report.sets.push(SetReport {
+                name: set.name.clone(),
+                evaluation: evaluate(&results, set.left_out, 25),
+            });
+        }
+        Ok(report)
+    }
+
     /// A hash of every variable's bytes, in name order (FNV-1a): equal
     /// hashes, equal weights.
     pub fn weights_hash(&self) -> Result<u64> {
@@ -285,4 +350,16 @@ impl Trainer {
         }
         Ok(checkpoint::fnv1a64(&bytes))
     }
+}
+
+/// The window of `k` front ends ending at frame `f`; a frame too early for
+/// a whole window uses the first whole one.
+fn window(fronts: &[Vec<FrontEnd>], k: usize, f: tdfa_data::FrameRef) -> Result<&[FrontEnd]> {
+    let seq = fronts
+        .get(f.sequence)
+        .ok_or_else(|| Error::Model(format!("no sequence {}", f.sequence)))?;
+    let newest = f.scan.max(k - 1).min(seq.len().saturating_sub(1));
+    seq.get((newest + 1).saturating_sub(k)..=newest)
+        .filter(|w| w.len() == k)
+        .ok_or_else(|| Error::Model(format!("sequence {} is shorter than a window", f.sequence)))
 }
