@@ -34,11 +34,13 @@ pub mod checkpoint;
 mod init;
 mod model;
 mod optim;
+mod recognizer;
 mod train;
 
 pub use init::seeded_var_builder;
 pub use model::{FrontEnd, ModelConfig, MotionStatus, TdfaNet, lazy_quadruplet_loss};
 pub use optim::{Adam, AdamConfig};
+pub use recognizer::{LoopCandidate, PlaceRecognizer, Recognition, RecognizerConfig};
 pub use tdfa_align as align;
 pub use tdfa_bev as bev;
 pub use tdfa_retrieval as retrieval;
