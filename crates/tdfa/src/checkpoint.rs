@@ -288,6 +288,11 @@ fn read_sidecar(dir: &Path, name: &str) -> Result<Sidecar> {
     Ok(sidecar)
 }
 
+/// What checkpoint `name` in `dir` says, without reading its weights.
+pub fn read_meta(dir: &Path, name: &str) -> Result<CheckpointMeta> {
+    Ok(read_sidecar(dir, name)?.meta)
+}
+
 /// Loads checkpoint `name` from `dir` onto `device`.
 pub fn load(dir: &Path, name: &str, device: &Device) -> Result<Loaded> {
     let sidecar = read_sidecar(dir, name)?;

@@ -45,7 +45,7 @@ pub use tdfa_align as align;
 pub use tdfa_bev as bev;
 pub use tdfa_retrieval as retrieval;
 pub use tdfa_stpdfa as stpdfa;
-pub use train::{StepLog, TrainConfig, Trainer};
+pub use train::{FitData, StepLog, TrainConfig, Trainer};
 
 /// Errors of the facade.
 #[derive(Debug, thiserror::Error)]

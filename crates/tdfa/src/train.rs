@@ -50,6 +50,19 @@ impl Default for TrainConfig {
     }
 }
 
+/// What [`Trainer::fit`] validates on.
+#[derive(Debug, Clone, Copy)]
+pub struct FitData<'a> {
+    /// The sequences the trainer was built with.
+    pub sequences: &'a [Sequence],
+    /// Scenarios never queried.
+    pub train_only_scenarios: &'a [u32],
+    /// Whether to evaluate after each epoch.
+    pub validate: bool,
+    /// Every how many queries one is evaluated.
+    pub query_stride: usize,
+}
+
 /// One step's record.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StepLog {
@@ -282,6 +295,19 @@ impl Trainer {
         train_only_scenarios: &[u32],
         title: &str,
     ) -> Result<Report> {
+        self.evaluate_sampled(sequences, train_only_scenarios, title, 1)
+    }
+
+    /// [`Self::evaluate`] on every `query_stride`-th query of each set (the
+    /// databases whole): a quicker validation. Each frame is described
+    /// once, whatever the number of sets it appears in.
+    pub fn evaluate_sampled(
+        &self,
+        sequences: &[Sequence],
+        train_only_scenarios: &[u32],
+        title: &str,
+        query_stride: usize,
+    ) -> Result<Report> {
         let poses: Vec<SequencePoses<'_>> = sequences
             .iter()
             .map(|s| SequencePoses {
@@ -290,26 +316,52 @@ impl Trainer {
             })
             .collect();
         let radii = self.cfg.tuple.radii;
-        let sets = evaluation_sets(&poses, train_only_scenarios, radii);
+        let mut sets = evaluation_sets(&poses, train_only_scenarios, radii);
+        for set in &mut sets {
+            set.queries = set
+                .queries
+                .iter()
+                .step_by(query_stride.max(1))
+                .cloned()
+                .collect();
+        }
+        // Every frame once.
+        let mut frames: Vec<tdfa_data::FrameRef> = sets
+            .iter()
+            .flat_map(|s| {
+                s.database
+                    .iter()
+                    .copied()
+                    .chain(s.queries.iter().map(|q| q.frame))
+            })
+            .collect();
+        frames.sort_unstable();
+        frames.dedup();
         let dim = self.model_cfg.stpdfa.descriptor_dim;
+        let all = self.describe_frames(&frames, 8)?;
+        let row = |f: &tdfa_data::FrameRef| -> &[f32] {
+            let k = frames.binary_search(f).unwrap_or(0);
+            &all[k * dim..(k + 1) * dim]
+        };
         let mut report = Report {
             title: title.to_string(),
             positive_radius_m: radii.positive_m,
             sets: Vec::new(),
         };
         for set in &sets {
-            let db = self.describe_frames(&set.database, 8)?;
+            let db: Vec<f32> = set
+                .database
+                .iter()
+                .flat_map(|f| row(f).iter().copied())
+                .collect();
             let index = DescriptorIndex::from_batch(dim, &db, None, Backend::Flat)
                 .map_err(|e| Error::Model(format!("descriptor index: {e}")))?;
-            let queries: Vec<tdfa_data::FrameRef> = set.queries.iter().map(|q| q.frame).collect();
-            let qd = self.describe_frames(&queries, 8)?;
             let results = set
                 .queries
                 .iter()
-                .zip(qd.chunks(dim))
-                .map(|(q, d)| {
+                .map(|q| {
                     let hits = index
-                        .search(d, 25, Exclude::None)
+                        .search(row(&q.frame), 25, Exclude::None)
                         .map_err(|e| Error::Model(format!("search: {e}")))?;
                     Ok(QueryResult {
                         retrieved: hits.iter().map(|n| (n.index, n.distance_sq)).collect(),
@@ -324,6 +376,71 @@ impl Trainer {
             });
         }
         Ok(report)
+    }
+
+    /// Trains until `epochs` epochs are complete (continuing a resumed
+    /// run where it stopped), writing one JSON object a line to `log`: a
+    /// `step` record per step (step, epoch, lr, loss) and an `epoch` record
+    /// per epoch (mean loss and, with `validate`, Recall@1 of the "All" set
+    /// on every `query_stride`-th query). After each epoch it saves the
+    /// `latest` checkpoint in `dir`, and `best` when Recall@1 improved.
+    pub fn fit(
+        &mut self,
+        epochs: usize,
+        dir: &Path,
+        data: &FitData<'_>,
+        log: &mut dyn std::io::Write,
+    ) -> Result<Option<f64>> {
+        let io = |e: std::io::Error| Error::Checkpoint(format!("writing the training log: {e}"));
+        // A resumed run keeps the best it had.
+        let mut best: Option<f64> = checkpoint::read_meta(dir, "best")
+            .ok()
+            .and_then(|m| m.metrics.get("recall@1").copied());
+        while self.epoch() < epochs {
+            let epoch = self.epoch();
+            let mut losses = Vec::new();
+            while self.epoch() == epoch {
+                let s = self.step()?;
+                losses.push(f64::from(s.loss));
+                let line = serde_json::json!({
+                    "kind": "step", "step": s.step, "epoch": s.epoch, "lr": s.lr, "loss": s.loss,
+                });
+                writeln!(log, "{line}").map_err(io)?;
+            }
+            let mean = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
+            let mut metrics = std::collections::BTreeMap::from([("loss".to_string(), mean)]);
+            let recall = if data.validate {
+                let report = self.evaluate_sampled(
+                    data.sequences,
+                    data.train_only_scenarios,
+                    "validation",
+                    data.query_stride,
+                )?;
+                let all = report
+                    .sets
+                    .iter()
+                    .find(|s| s.name == "All")
+                    .or(report.sets.first());
+                all.and_then(|s| s.evaluation.recall.first().copied())
+            } else {
+                None
+            };
+            if let Some(r) = recall {
+                metrics.insert("recall@1".to_string(), r);
+            }
+            let line = serde_json::json!({
+                "kind": "epoch", "epoch": epoch, "loss": mean, "recall@1": recall,
+            });
+            writeln!(log, "{line}").map_err(io)?;
+            self.save(dir, "latest", metrics.clone())?;
+            if let Some(r) = recall
+                && best.is_none_or(|b| r > b)
+            {
+                best = Some(r);
+                self.save(dir, "best", metrics)?;
+            }
+        }
+        Ok(best)
     }
 
     /// A hash of every variable's bytes, in name order (FNV-1a): equal

@@ -90,3 +90,41 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
         "bit-identical weights"
     );
 }
+
+#[test]
+fn fit_logs_every_step_and_epoch_and_keeps_latest_and_best() {
+    let seqs = sequences();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        steps_per_epoch: 2,
+        ..train_cfg()
+    };
+    let mut trainer = Trainer::new(small_model(), cfg, &seqs, &[0]).unwrap();
+    let data = tdfa::FitData {
+        sequences: &seqs,
+        train_only_scenarios: &[],
+        validate: true,
+        query_stride: 10,
+    };
+    let mut log = Vec::new();
+    let best = trainer.fit(2, dir.path(), &data, &mut log).unwrap();
+    let lines: Vec<serde_json::Value> = String::from_utf8(log)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let kinds: Vec<&str> = lines.iter().map(|l| l["kind"].as_str().unwrap()).collect();
+    assert_eq!(kinds, ["step", "step", "epoch", "step", "step", "epoch"]);
+    assert_eq!(lines[3]["step"], 3);
+    let recall = lines[5]["recall@1"].as_f64().unwrap();
+    assert!((0.0..=100.0).contains(&recall));
+    assert!(best.unwrap() >= recall);
+    let latest = tdfa::checkpoint::read_meta(dir.path(), "latest").unwrap();
+    assert_eq!((latest.step, latest.epoch), (4, 2));
+    let best_meta = tdfa::checkpoint::read_meta(dir.path(), "best").unwrap();
+    assert_eq!(best_meta.metrics["recall@1"], best.unwrap());
+    // Asking for epochs already done does nothing.
+    let mut more = Vec::new();
+    trainer.fit(2, dir.path(), &data, &mut more).unwrap();
+    assert!(more.is_empty());
+}
