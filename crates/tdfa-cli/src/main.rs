@@ -6,6 +6,7 @@
 //! ```
 
 mod render;
+mod train;
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -64,10 +65,89 @@ enum Command {
         #[arg(long, default_value_t = 1200)]
         size: u32,
     },
+    /// Train TDFANet on a dataset's training sequences, validating after
+    /// each epoch; checkpoints `latest` and `best` and `train.jsonl` go to
+    /// the output folder.
+    ///
+    /// Example: tdfa train --dataset target/demo --config configs/tiny.toml --out target/run --epochs 2
+    Train {
+        /// The dataset folder.
+        #[arg(long)]
+        dataset: PathBuf,
+        /// A model config file, or a preset name (tiny, paper).
+        #[arg(long, default_value = "tiny")]
+        config: String,
+        /// The run folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Epochs to complete.
+        #[arg(long, default_value_t = 1)]
+        epochs: usize,
+        /// Steps (tuples) per epoch.
+        #[arg(long, default_value_t = 200)]
+        steps_per_epoch: usize,
+        /// Seed of initialisation, sampling, dropout and RANSAC.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Continue the run in `--out` from its `latest` checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// Skip the validation after each epoch.
+        #[arg(long)]
+        no_validate: bool,
+        /// Validate on every n-th query.
+        #[arg(long, default_value_t = 5)]
+        query_stride: usize,
+    },
+    /// Evaluate a checkpoint by the protocol: Recall@1/5/10 per query
+    /// sequence and "All".
+    ///
+    /// Example: tdfa eval --dataset target/demo --run target/run --json
+    Eval {
+        /// The dataset folder.
+        #[arg(long)]
+        dataset: PathBuf,
+        /// The run folder with the checkpoint.
+        #[arg(long)]
+        run: PathBuf,
+        /// The checkpoint: best or latest.
+        #[arg(long, default_value = "best")]
+        checkpoint: String,
+        /// One JSON object a line instead of a markdown table.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() -> Result<()> {
     match Cli::parse().command {
+        Command::Train {
+            dataset,
+            config,
+            out,
+            epochs,
+            steps_per_epoch,
+            seed,
+            resume,
+            no_validate,
+            query_stride,
+        } => train::train(train::TrainArgs {
+            dataset,
+            config,
+            out,
+            epochs,
+            steps_per_epoch,
+            seed,
+            resume,
+            validate: !no_validate,
+            query_stride,
+        }),
+        Command::Eval {
+            dataset,
+            run,
+            checkpoint,
+            json,
+        } => train::eval(&dataset, &run, &checkpoint, json),
         Command::Simulate { preset, out, seed } => {
             let Some(mut cfg) = SimConfig::preset(&preset) else {
                 bail!("unknown preset `{preset}` (tiny, demo, paper)");
