@@ -158,6 +158,7 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("framez") && err.contains("bad.toml"), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
     let out = run(&[
         &os("eval"),
         &os("--dataset"),
@@ -180,5 +181,7 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
         &os("latest"),
     ]);
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("latest.json"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("latest.json"), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
 }

@@ -81,7 +81,17 @@ impl ModelConfig {
     /// Parses a TOML config; an unknown key or a wrong type is an error
     /// that names it (with its line).
     pub fn from_toml(text: &str) -> Result<Self> {
-        let cfg: Self = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
+        let cfg: Self = toml::from_str(text).map_err(|e| {
+            // One line: the message, and the line it points at (which
+            // names the key).
+            let at = e.span().map(|span| {
+                let start = span.start.min(text.len());
+                let line = text[..start].matches('\n').count() + 1;
+                let src = text.lines().nth(line - 1).unwrap_or("").trim();
+                format!(" (line {line}: `{src}`)")
+            });
+            Error::Config(format!("{}{}", e.message().trim(), at.unwrap_or_default()))
+        })?;
         cfg.validate()?;
         Ok(cfg)
     }
