@@ -28,6 +28,15 @@ pub struct Sequence {
 }
 
 impl Sequence {
+    /// Its manifest entry and poses, as the protocol and the tuple sampler
+    /// take them.
+    pub fn poses_view(&self) -> crate::SequencePoses<'_> {
+        crate::SequencePoses {
+            info: &self.info,
+            poses: &self.poses,
+        }
+    }
+
     /// Checks that the per-scan arrays agree.
     pub fn validate(&self) -> Result<()> {
         let n = self.scans.len();

@@ -15,6 +15,7 @@ use candle::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor, WithDType};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
+use crate::cpu::contiguous;
 use crate::error::{Error, Result};
 
 #[derive(Debug, Clone, Copy)]
@@ -142,12 +143,9 @@ fn run(
     f32: impl Fn(&[f32]) -> Vec<f32>,
     f64: impl Fn(&[f64]) -> Vec<f64>,
 ) -> candle::Result<CpuStorage> {
-    let Some((a, b)) = l.contiguous_offsets() else {
-        return Err(candle::Error::RequiresContiguous { op: name });
-    };
     match s {
-        CpuStorage::F32(v) => Ok(CpuStorage::F32(f32(&v[a..b]))),
-        CpuStorage::F64(v) => Ok(CpuStorage::F64(f64(&v[a..b]))),
+        CpuStorage::F32(_) => Ok(CpuStorage::F32(f32(contiguous(s, l, name)?))),
+        CpuStorage::F64(_) => Ok(CpuStorage::F64(f64(contiguous(s, l, name)?))),
         _ => Err(candle::Error::Msg(format!("{name} takes f32 or f64"))),
     }
 }

@@ -9,6 +9,7 @@
 use candle::{CpuStorage, CustomOp2, DType, Layout, Shape, Storage, Tensor, WithDType};
 use rayon::prelude::*;
 
+use crate::cpu::contiguous;
 use crate::error::{Error, Result};
 
 /// Rows of tokens a rayon task sums.
@@ -17,14 +18,6 @@ const CHUNK: usize = 512;
 struct Gem {
     eps: f64,
     dims: (usize, usize, usize),
-}
-
-fn contiguous<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> candle::Result<&'a [T]> {
-    let data = s.as_slice::<T>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => Err(candle::Error::RequiresContiguous { op: "gem" }),
-    }
 }
 
 /// `ln max(v, eps)` and `max(v, eps)^p` in the element's own precision
@@ -113,12 +106,12 @@ impl CustomOp2 for Gem {
         let (b, _, c) = self.dims;
         let out = match s1 {
             CpuStorage::F32(_) => {
-                let p = f64::from(contiguous::<f32>(s2, l2)?[0]);
-                CpuStorage::F32(forward(self, contiguous::<f32>(s1, l1)?, p))
+                let p = f64::from(contiguous::<f32>(s2, l2, "gem")?[0]);
+                CpuStorage::F32(forward(self, contiguous::<f32>(s1, l1, "gem")?, p))
             }
             CpuStorage::F64(_) => {
-                let p = contiguous::<f64>(s2, l2)?[0];
-                CpuStorage::F64(forward(self, contiguous::<f64>(s1, l1)?, p))
+                let p = contiguous::<f64>(s2, l2, "gem")?[0];
+                CpuStorage::F64(forward(self, contiguous::<f64>(s1, l1, "gem")?, p))
             }
             _ => return Err(candle::Error::Msg("gem takes f32 or f64".into())),
         };
@@ -141,8 +134,11 @@ impl CustomOp2 for Gem {
         };
         macro_rules! run {
             ($t:ty) => {{
-                let (xs, gs) = (contiguous::<$t>(sx, lx)?, contiguous::<$t>(sg, lg)?);
-                let p = contiguous::<$t>(sp, lp)?[0].to_f64();
+                let (xs, gs) = (
+                    contiguous::<$t>(sx, lx, "gem")?,
+                    contiguous::<$t>(sg, lg, "gem")?,
+                );
+                let p = contiguous::<$t>(sp, lp, "gem")?[0].to_f64();
                 let (gx, gp) = backward(self, xs, gs, p);
                 (
                     Tensor::from_vec(gx, x.shape(), x.device())?,

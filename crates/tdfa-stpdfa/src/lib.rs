@@ -34,6 +34,7 @@
 mod aggregator;
 mod config;
 mod conv;
+mod cpu;
 mod dfa;
 mod error;
 mod gem;

@@ -20,6 +20,7 @@
 use candle::{CpuStorage, CustomOp3, DType, Layout, Shape, Storage, Tensor, WithDType};
 use rayon::prelude::*;
 
+use crate::cpu::contiguous;
 use crate::error::{Error, Result};
 
 /// Which implementation [`deformable_sample`] runs.
@@ -197,6 +198,9 @@ fn corners(r: f64, c: f64, h: usize, w: usize, out: &mut [Corner; 4]) -> usize {
     n
 }
 
+/// The op's name in errors.
+const OP: &str = "deformable-sample";
+
 struct DeformableSample {
     dims: Dims,
 }
@@ -329,16 +333,6 @@ fn backward_values<T: WithDType>(d: Dims, loc: &[T], attn: &[T], grad: &[T]) -> 
     g_value
 }
 
-fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> candle::Result<&'a [T]> {
-    let data = s.as_slice::<T>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => Err(candle::Error::RequiresContiguous {
-            op: "deformable-sample",
-        }),
-    }
-}
-
 impl CustomOp3 for DeformableSample {
     fn name(&self) -> &'static str {
         "deformable-sample"
@@ -356,12 +350,18 @@ impl CustomOp3 for DeformableSample {
         let d = self.dims;
         let shape = Shape::from((d.b, d.q, d.heads, d.dh));
         let out = match s1 {
-            CpuStorage::F32(_) => {
-                CpuStorage::F32(forward(d, slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?))
-            }
-            CpuStorage::F64(_) => {
-                CpuStorage::F64(forward(d, slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?))
-            }
+            CpuStorage::F32(_) => CpuStorage::F32(forward(
+                d,
+                contiguous(s1, l1, OP)?,
+                contiguous(s2, l2, OP)?,
+                contiguous(s3, l3, OP)?,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64(forward(
+                d,
+                contiguous(s1, l1, OP)?,
+                contiguous(s2, l2, OP)?,
+                contiguous(s3, l3, OP)?,
+            )),
             _ => {
                 return Err(candle::Error::Msg(format!(
                     "{} takes f32 or f64",
@@ -397,10 +397,10 @@ impl CustomOp3 for DeformableSample {
         macro_rules! run {
             ($t:ty) => {{
                 let (v, l, a, g) = (
-                    slice::<$t>(sv, lv)?,
-                    slice::<$t>(sl, ll)?,
-                    slice::<$t>(sa, la)?,
-                    slice::<$t>(sg, lg)?,
+                    contiguous::<$t>(sv, lv, OP)?,
+                    contiguous::<$t>(sl, ll, OP)?,
+                    contiguous::<$t>(sa, la, OP)?,
+                    contiguous::<$t>(sg, lg, OP)?,
                 );
                 let (gl, ga) = backward_samples(d, v, l, a, g);
                 let gv = backward_values(d, l, a, g);

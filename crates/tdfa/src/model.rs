@@ -259,7 +259,12 @@ impl TdfaNet {
         let b = windows.len();
         let mut frames = Vec::with_capacity(k);
         for f in 0..k {
-            frames.push(Tensor::cat(&maps[f * b..(f + 1) * b], 0)?);
+            let items = &maps[f * b..(f + 1) * b];
+            // One window (streaming, evaluation) needs no copy.
+            frames.push(match items {
+                [one] => one.clone(),
+                _ => Tensor::cat(items, 0)?,
+            });
         }
         if self.cfg.alignment && k > 1 {
             let trajectories = windows

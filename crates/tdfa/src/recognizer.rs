@@ -124,8 +124,9 @@ impl PlaceRecognizer {
         if self.history.len() < k {
             return Ok(None);
         }
-        let window: Vec<FrontEnd> = self.history.iter().cloned().collect();
-        let d = self.net.describe(&[window.as_slice()], None)?;
+        // The K front ends as one slice, without copying their scans.
+        let window: &[FrontEnd] = self.history.make_contiguous();
+        let d = self.net.describe(&[window], None)?;
         let d: Vec<f32> = d.flatten_all()?.to_vec1()?;
         let now = scan.timestamp_secs();
         let candidates = if now.is_finite() && !self.index.is_empty() {

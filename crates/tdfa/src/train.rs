@@ -139,13 +139,7 @@ impl Trainer {
                     .collect()
             })
             .collect();
-        let poses: Vec<SequencePoses<'_>> = sequences
-            .iter()
-            .map(|s| SequencePoses {
-                info: &s.info,
-                poses: &s.poses,
-            })
-            .collect();
+        let poses: Vec<SequencePoses<'_>> = sequences.iter().map(Sequence::poses_view).collect();
         let sampler = TupleSampler::new(&poses, train, cfg.tuple);
         if sampler.is_empty() {
             return Err(Error::Model("no training frames".into()));
@@ -308,13 +302,7 @@ impl Trainer {
         title: &str,
         query_stride: usize,
     ) -> Result<Report> {
-        let poses: Vec<SequencePoses<'_>> = sequences
-            .iter()
-            .map(|s| SequencePoses {
-                info: &s.info,
-                poses: &s.poses,
-            })
-            .collect();
+        let poses: Vec<SequencePoses<'_>> = sequences.iter().map(Sequence::poses_view).collect();
         let radii = self.cfg.tuple.radii;
         let mut sets = evaluation_sets(&poses, train_only_scenarios, radii);
         for set in &mut sets {

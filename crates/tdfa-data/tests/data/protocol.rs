@@ -22,12 +22,7 @@ fn hand_made() -> Vec<tdfa_data::Sequence> {
 }
 
 fn views_of(seqs: &[tdfa_data::Sequence]) -> Vec<SequencePoses<'_>> {
-    seqs.iter()
-        .map(|s| SequencePoses {
-            info: &s.info,
-            poses: &s.poses,
-        })
-        .collect()
+    seqs.iter().map(tdfa_data::Sequence::poses_view).collect()
 }
 
 #[test]
