@@ -14,3 +14,88 @@ pub(crate) fn contiguous<'a, T: WithDType>(
         None => Err(candle::Error::RequiresContiguous { op }),
     }
 }
+
+/// `ln x` for positive normal `x` in f32 without a branch or a call, so
+/// that loops of it vectorise (in code dispatched by `pulp`) (Cephes' `logf`: the exponent apart, a
+/// degree-9 polynomial on the mantissa in `[sqrt(1/2), sqrt(2))`; within
+/// 2 ulp of `f32::ln`, tested).
+#[inline(always)]
+pub(crate) fn ln_f32(x: f32) -> f32 {
+    let bits = x.to_bits();
+    let mut e = ((bits >> 23) & 0xff) as i32 - 126;
+    // The mantissa in [0.5, 1).
+    let m = f32::from_bits((bits & 0x807f_ffff) | 0x3f00_0000);
+    let small = m < std::f32::consts::FRAC_1_SQRT_2;
+    e -= i32::from(small);
+    let m = if small { m + m - 1.0 } else { m - 1.0 };
+    let e = e as f32;
+    let z = m * m;
+    let mut y = 7.037_683_6e-2_f32;
+    for c in [
+        -1.151_461e-1,
+        1.167_699_9e-1,
+        -1.242_014_1e-1,
+        1.424_932_3e-1,
+        -1.666_805_8e-1,
+        2.000_071_4e-1,
+        -2.499_999_4e-1,
+        3.333_333e-1,
+    ] {
+        y = y * m + c;
+    }
+    y = y * m * z;
+    y += e * -2.121_944_4e-4;
+    y += -0.5 * z;
+    m + y + e * 0.693_359_4
+}
+
+/// `e^x` in f32 without a branch or a call (Cephes' `expf`: `2^n` apart,
+/// a degree-6 polynomial on `[-ln 2 / 2, ln 2 / 2]`; inputs clamped to
+/// the normal range; within 2 ulp of `f32::exp`, tested).
+#[inline(always)]
+pub(crate) fn exp_f32(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let z = r * r;
+    let mut y = 1.987_569_1e-4_f32;
+    for c in [
+        1.398_2e-3,
+        8.333_452e-3,
+        4.166_579_6e-2,
+        1.666_666_5e-1,
+        5e-1,
+    ] {
+        y = y * r + c;
+    }
+    let y = y * z + r + 1.0;
+    // 2^n from the bits of n + 1.5 * 2^23 (n sits in the low mantissa
+    // bits): no float-to-integer conversion, which would not vectorise.
+    let two_n = (n + 12_582_912.0).to_bits().wrapping_sub(0x4b40_0000 - 127) << 23;
+    y * f32::from_bits(two_n)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{exp_f32, ln_f32};
+
+    fn ulps(a: f32, b: f32) -> u32 {
+        (a.to_bits() as i64 - b.to_bits() as i64).unsigned_abs() as u32
+    }
+
+    #[test]
+    fn the_fast_ln_and_exp_are_within_two_ulp() {
+        let mut worst = (0, 0);
+        // Every 97th f32 from 1e-30 to 1e30 for ln; exp on [-87, 88].
+        let (lo, hi) = (1e-30f32.to_bits(), 1e30f32.to_bits());
+        for bits in (lo..hi).step_by(97) {
+            let x = f32::from_bits(bits);
+            worst.0 = worst.0.max(ulps(ln_f32(x), x.ln()));
+        }
+        for k in 0..=1_750_000 {
+            let x = -87.0 + k as f32 * 1e-4;
+            worst.1 = worst.1.max(ulps(exp_f32(x), x.exp()));
+        }
+        assert!(worst.0 <= 2 && worst.1 <= 2, "ulps (ln, exp): {worst:?}");
+    }
+}

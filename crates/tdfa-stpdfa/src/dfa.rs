@@ -7,7 +7,7 @@ use rand_chacha::rand_core::Rng;
 
 use crate::config::StpdfaConfig;
 use crate::error::Result;
-use crate::nn::{LayerNorm, linear_xavier};
+use crate::nn::{LayerNorm, apply_linear, linear_xavier};
 use crate::op::{OpPath, deformable_sample};
 
 /// Deformable attention, single scale (Deformable DETR): from a query
@@ -99,24 +99,17 @@ impl DeformableAttention {
     ) -> Result<Tensor> {
         let (b, n, c) = query.dims3()?;
         let dh = c / self.heads;
-        let value = self
-            .value_proj
-            .forward(source)?
+        let value = apply_linear(&self.value_proj, source)?
             .reshape((b, n, self.heads, dh))?
             .transpose(1, 2)?
             .reshape((b, self.heads, h, w, dh))?;
-        let loc = self
-            .offsets
-            .forward(query)?
+        let loc = apply_linear(&self.offsets, query)?
             .reshape((b, n, self.heads, self.points, 2))?
             .broadcast_add(refs)?;
-        let attn = self
-            .weights
-            .forward(query)?
-            .reshape((b, n, self.heads, self.points))?;
+        let attn = apply_linear(&self.weights, query)?.reshape((b, n, self.heads, self.points))?;
         let attn = candle_nn::ops::softmax(&attn, D::Minus1)?;
         let out = deformable_sample(&value, &loc, &attn, self.path)?.reshape((b, n, c))?;
-        Ok(self.output_proj.forward(&out)?)
+        apply_linear(&self.output_proj, &out)
     }
 }
 
@@ -196,7 +189,7 @@ impl DfaLayer {
         mut rng: Option<&mut ChaCha8Rng>,
     ) -> Result<Tensor> {
         let query = match (&self.query_proj, coarser) {
-            (Some(proj), Some(a)) => proj.forward(&Tensor::cat(&[current, a], 2)?)?,
+            (Some(proj), Some(a)) => apply_linear(proj, &Tensor::cat(&[current, a], 2)?)?,
             _ => current.clone(),
         };
         let refs = reference_points(hw.0, hw.1, &query)?;
@@ -204,7 +197,7 @@ impl DfaLayer {
         for frame in older {
             let m = match &self.attention {
                 Some((advanced_proj, attention)) => {
-                    let d = advanced_proj.forward(&Tensor::cat(&[&query, frame], 2)?)?;
+                    let d = apply_linear(advanced_proj, &Tensor::cat(&[&query, frame], 2)?)?;
                     attention.forward(&d, frame, hw, &refs)?
                 }
                 None => frame.clone(),
@@ -219,10 +212,11 @@ impl DfaLayer {
             None => query,
         };
         let x = self.norm1.forward(&x)?;
-        let ffn = self.ffn1.forward(&x)?.relu()?;
-        let ffn = self
-            .ffn2
-            .forward(&dropout(&ffn, self.dropout, rng.as_deref_mut())?)?;
+        let ffn = apply_linear(&self.ffn1, &x)?.relu()?;
+        let ffn = apply_linear(
+            &self.ffn2,
+            &dropout(&ffn, self.dropout, rng.as_deref_mut())?,
+        )?;
         let ffn = dropout(&ffn, self.dropout, rng)?;
         Ok(self.norm2.forward(&(x + ffn)?)?)
     }

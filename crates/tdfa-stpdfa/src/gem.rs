@@ -9,7 +9,7 @@
 use candle::{CpuStorage, CustomOp2, DType, Layout, Shape, Storage, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::contiguous;
+use crate::cpu::{contiguous, exp_f32, ln_f32};
 use crate::error::{Error, Result};
 
 /// Rows of tokens a rayon task sums.
@@ -20,25 +20,100 @@ struct Gem {
     dims: (usize, usize, usize),
 }
 
-/// `ln max(v, eps)` and `max(v, eps)^p` in the element's own precision
-/// (the sums are f64): f32's `ln` and `exp` are about twice f64's speed.
+/// The element types of the kernel. f32 runs on [`ln_f32`] and
+/// [`exp_f32`], vectorised (AVX-512 where there is one): `f32::ln` and
+/// `f32::exp` are calls, one element at a time. f64 uses the library's.
 trait Real: WithDType {
-    fn ln_pow(self, eps: f64, p: f64) -> (f64, f64);
+    /// Adds, per channel, `max(x, eps)^p` of every row of `block`
+    /// (`[rows, c]`) to `s0`, and with `logs` `max(x, eps)^p ln max(x,
+    /// eps)` to `s1`.
+    fn accumulate(block: &[Self], eps: f64, p: f64, s0: &mut [f64], s1: &mut [f64], logs: bool);
+
+    /// `out[i] = k[i % c] x[i]^(p - 1)` where `x[i] > eps`, else 0, for
+    /// rows of `c = k.len()`.
+    fn scaled_pow(x: &[Self], k: &[f64], eps: f64, p: f64, out: &mut [Self]);
 }
 
 impl Real for f32 {
-    #[inline]
-    fn ln_pow(self, eps: f64, p: f64) -> (f64, f64) {
-        let l = self.max(eps as f32).ln();
-        (f64::from(l), f64::from((p as f32 * l).exp()))
+    fn accumulate(block: &[f32], eps: f64, p: f64, s0: &mut [f64], s1: &mut [f64], logs: bool) {
+        struct Op<'a>(&'a [f32], f32, f32, &'a mut [f64], &'a mut [f64], bool);
+        impl pulp::WithSimd for Op<'_> {
+            type Output = ();
+            #[inline(always)]
+            fn with_simd<S: pulp::Simd>(self, _: S) {
+                accumulate_f32(self.0, self.1, self.2, self.3, self.4, self.5);
+            }
+        }
+        pulp::Arch::new().dispatch(Op(block, eps as f32, p as f32, s0, s1, logs));
+    }
+
+    fn scaled_pow(x: &[f32], k: &[f64], eps: f64, p: f64, out: &mut [f32]) {
+        struct Op<'a>(&'a [f32], &'a [f32], f32, f32, &'a mut [f32]);
+        impl pulp::WithSimd for Op<'_> {
+            type Output = ();
+            #[inline(always)]
+            fn with_simd<S: pulp::Simd>(self, _: S) {
+                scaled_pow_f32(self.0, self.1, self.2, self.3, self.4);
+            }
+        }
+        let k: Vec<f32> = k.iter().map(|&v| v as f32).collect();
+        pulp::Arch::new().dispatch(Op(x, &k, eps as f32, (p - 1.0) as f32, out));
+    }
+}
+
+/// [`Real::accumulate`] for f32, inlined into the dispatched code.
+#[inline(always)]
+fn accumulate_f32(block: &[f32], eps: f32, p: f32, s0: &mut [f64], s1: &mut [f64], logs: bool) {
+    for row in block.chunks_exact(s0.len()) {
+        if logs {
+            for ((a, b), &v) in s0.iter_mut().zip(s1.iter_mut()).zip(row) {
+                let l = ln_f32(v.max(eps));
+                let e = exp_f32(p * l);
+                *a += f64::from(e);
+                *b += f64::from(e * l);
+            }
+        } else {
+            for (a, &v) in s0.iter_mut().zip(row) {
+                *a += f64::from(exp_f32(p * ln_f32(v.max(eps))));
+            }
+        }
+    }
+}
+
+/// [`Real::scaled_pow`] for f32 with `pm1 = p - 1`, inlined into the
+/// dispatched code.
+#[inline(always)]
+fn scaled_pow_f32(x: &[f32], k: &[f32], eps: f32, pm1: f32, out: &mut [f32]) {
+    for (o, xs) in out.chunks_exact_mut(k.len()).zip(x.chunks_exact(k.len())) {
+        for ((o, &v), &k) in o.iter_mut().zip(xs).zip(k) {
+            let e = k * exp_f32(pm1 * ln_f32(v.max(eps)));
+            *o = if v > eps { e } else { 0.0 };
+        }
     }
 }
 
 impl Real for f64 {
-    #[inline]
-    fn ln_pow(self, eps: f64, p: f64) -> (f64, f64) {
-        let l = self.max(eps).ln();
-        (l, (p * l).exp())
+    fn accumulate(block: &[f64], eps: f64, p: f64, s0: &mut [f64], s1: &mut [f64], logs: bool) {
+        for row in block.chunks_exact(s0.len()) {
+            for ((a, b), &v) in s0.iter_mut().zip(s1.iter_mut()).zip(row) {
+                let l = v.max(eps).ln();
+                let e = (p * l).exp();
+                *a += e;
+                if logs {
+                    *b += e * l;
+                }
+            }
+        }
+    }
+
+    fn scaled_pow(x: &[f64], k: &[f64], eps: f64, p: f64, out: &mut [f64]) {
+        for (o, xs) in out.chunks_exact_mut(k.len()).zip(x.chunks_exact(k.len())) {
+            for ((o, &v), &k) in o.iter_mut().zip(xs).zip(k) {
+                if v > eps {
+                    *o = k * v.powf(p - 1.0);
+                }
+            }
+        }
     }
 }
 
@@ -53,32 +128,24 @@ fn sums<T: Real>(
     let mut out = vec![[0.0; 2]; b * c];
     for (item, acc) in out.chunks_mut(c).enumerate() {
         let rows = &x[item * n * c..(item + 1) * n * c];
-        let partial = rows
+        let (s0, s1) = rows
             .par_chunks(CHUNK * c)
             .map(|block| {
-                let mut s = vec![[0.0f64; 2]; c];
-                for row in block.chunks(c) {
-                    for (s, &v) in s.iter_mut().zip(row) {
-                        let (l, e) = v.ln_pow(eps, p);
-                        s[0] += e;
-                        if logs {
-                            s[1] += e * l;
-                        }
-                    }
-                }
-                s
+                let (mut s0, mut s1) = (vec![0.0f64; c], vec![0.0f64; c]);
+                T::accumulate(block, eps, p, &mut s0, &mut s1, logs);
+                (s0, s1)
             })
             .reduce(
-                || vec![[0.0; 2]; c],
-                |mut a, b| {
-                    for (a, b) in a.iter_mut().zip(&b) {
-                        a[0] += b[0];
-                        a[1] += b[1];
-                    }
-                    a
+                || (vec![0.0; c], vec![0.0; c]),
+                |(mut a0, mut a1), (b0, b1)| {
+                    a0.iter_mut().zip(&b0).for_each(|(a, b)| *a += b);
+                    a1.iter_mut().zip(&b1).for_each(|(a, b)| *a += b);
+                    (a0, a1)
                 },
             );
-        acc.copy_from_slice(&partial);
+        for ((a, s0), s1) in acc.iter_mut().zip(s0).zip(s1) {
+            *a = [s0, s1];
+        }
     }
     out
 }
@@ -172,19 +239,12 @@ fn backward<T: Real>(g: &Gem, x: &[T], grad: &[T], p: f64) -> (Vec<T>, f64) {
         gp += gk * out * (-m.ln() / (p * p) + s[k][1] / (nf * m * p));
     }
     let mut gx = vec![T::zero(); x.len()];
-    gx.par_chunks_mut(c)
-        .zip(x.par_chunks(c))
-        .enumerate()
-        .for_each(|(row, (gx, xs))| {
-            let item = row / n;
-            for ((o, &v), &k) in gx.iter_mut().zip(xs).zip(&scale[item * c..(item + 1) * c]) {
-                if v.to_f64() > g.eps {
-                    // x^(p - 1) = x^p / x.
-                    let (_, e) = v.ln_pow(g.eps, p);
-                    *o = T::from_f64(k * e / v.to_f64());
-                }
-            }
-        });
+    for (item, (gx, xs)) in gx.chunks_mut(n * c).zip(x.chunks(n * c)).enumerate() {
+        let k = &scale[item * c..(item + 1) * c];
+        gx.par_chunks_mut(CHUNK * c)
+            .zip(xs.par_chunks(CHUNK * c))
+            .for_each(|(gx, xs)| T::scaled_pow(xs, k, g.eps, p, gx));
+    }
     (gx, gp)
 }
 

@@ -1,11 +1,12 @@
 //! The descriptor head: a 1x1 MLP to the descriptor size, GeM, L2.
 
 use candle::{D, Tensor};
-use candle_nn::{Init, Linear, Module, VarBuilder};
+use candle_nn::{Init, Linear, VarBuilder};
 
 use crate::config::StpdfaConfig;
 use crate::error::Result;
 use crate::gem::gem;
+use crate::nn::apply_linear;
 
 /// `[B, n, C]` tokens to a unit-norm descriptor `[B, d]`: Linear(C -> d),
 /// ReLU, Linear(d -> d) per cell, then generalised mean pooling
@@ -37,7 +38,7 @@ impl GemHead {
 
     /// The descriptors of tokens `[B, n, C]`.
     pub fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
-        let x = self.fc2.forward(&self.fc1.forward(tokens)?.relu()?)?;
+        let x = apply_linear(&self.fc2, &apply_linear(&self.fc1, tokens)?.relu()?)?;
         let gem = gem(&x, &self.p, self.eps, false)?;
         let norm = gem.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?;
         Ok(gem.broadcast_div(&norm)?)

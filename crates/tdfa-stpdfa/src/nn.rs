@@ -47,6 +47,23 @@ pub fn linear_xavier(inp: usize, out: usize, vb: VarBuilder<'_>) -> Result<Linea
     Ok(Linear::new(w, Some(b)))
 }
 
+/// `lin` on the last dimension of `x` `[.., n_in]` as one 2-D product:
+/// candle's `Linear` on a 3-D input broadcasts the weight to a batched
+/// product, 1.7x slower at the head's `[1, 13392, 256]` (benches/stpdfa.rs,
+/// `head`).
+pub(crate) fn apply_linear(lin: &Linear, x: &Tensor) -> Result<Tensor> {
+    let dims = x.dims();
+    if dims.len() <= 2 {
+        return Ok(lin.forward(x)?);
+    }
+    let y = lin.forward(&x.flatten_to(dims.len() - 2)?)?;
+    let mut out = dims.to_vec();
+    if let (Some(last), Some(&(_, n))) = (out.last_mut(), y.dims2().ok().as_ref()) {
+        *last = n;
+    }
+    Ok(y.reshape(out)?)
+}
+
 /// The `[n_out, n_in]` matrix of 1-D bilinear resampling with PyTorch's
 /// `align_corners = False` (pixel centres at `i + 0.5`, edges clamped).
 fn resample_matrix(n_in: usize, n_out: usize) -> Vec<f64> {
