@@ -5,6 +5,8 @@
 //! tdfa render --dataset DIR --sequence 1-1 --out view.png [--scan K]
 //! ```
 
+mod demo;
+mod progress;
 mod render;
 mod train;
 
@@ -99,6 +101,38 @@ enum Command {
         #[arg(long, default_value_t = 5)]
         query_stride: usize,
     },
+    /// The whole job on the built-in world: simulate it (or reuse it from
+    /// `--out`), train the model and its plain variant (all components
+    /// off) for a fixed number of steps (or continue their checkpoints),
+    /// score both and ScanContext on the same queries, print the table and
+    /// write report.md and summary.json.
+    ///
+    /// Example: tdfa demo --out target/demo-run
+    Demo {
+        /// The output folder (dataset/, runs/, reports/, report.md,
+        /// summary.json).
+        #[arg(long, default_value = "target/demo-run")]
+        out: PathBuf,
+        /// The simulated world: tiny, demo or paper.
+        #[arg(long, default_value = "demo")]
+        world: String,
+        /// The model: a config file or a preset name (tiny, paper).
+        #[arg(long, default_value = "tiny")]
+        model: String,
+        /// Epochs of training (the learning rate decays per epoch).
+        #[arg(long, default_value_t = 3)]
+        epochs: usize,
+        /// Steps (tuples) per epoch.
+        #[arg(long, default_value_t = 40)]
+        steps_per_epoch: usize,
+        /// Seed of the world (added to the preset's), the initialisation
+        /// and the sampling.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Evaluate every n-th query of each set (the databases whole).
+        #[arg(long, default_value_t = 4)]
+        query_stride: usize,
+    },
     /// Evaluate a checkpoint by the protocol: Recall@1/5/10 per query
     /// sequence and "All".
     ///
@@ -160,6 +194,23 @@ fn run(command: Command) -> Result<()> {
             checkpoint,
             json,
         } => train::eval(&dataset, &run, &checkpoint, json),
+        Command::Demo {
+            out,
+            world,
+            model,
+            epochs,
+            steps_per_epoch,
+            seed,
+            query_stride,
+        } => demo::demo(&demo::DemoArgs {
+            out,
+            world,
+            model,
+            epochs,
+            steps_per_epoch,
+            seed,
+            query_stride,
+        }),
         Command::Simulate { preset, out, seed } => {
             let Some(mut cfg) = SimConfig::preset(&preset) else {
                 bail!("unknown preset `{preset}` (tiny, demo, paper)");

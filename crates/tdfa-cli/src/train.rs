@@ -8,7 +8,7 @@ use tdfa::data::{Dataset, Sequence, TupleConfig};
 use tdfa::{FitData, ModelConfig, TrainConfig, Trainer};
 
 /// The dataset's sequences, in manifest order, and the indices that train.
-fn load(dataset: &Path) -> Result<(Dataset, Vec<Sequence>, Vec<usize>)> {
+pub(crate) fn load(dataset: &Path) -> Result<(Dataset, Vec<Sequence>, Vec<usize>)> {
     let ds = Dataset::open(dataset).with_context(|| format!("opening {}", dataset.display()))?;
     let names: Vec<String> = ds
         .manifest()
@@ -85,7 +85,8 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         query_stride: a.query_stride,
     };
     let started = std::time::Instant::now();
-    let best = trainer.fit(a.epochs, &a.out, &data, &mut log)?;
+    let mut bars = crate::progress::Bars::new("tdfa train");
+    let best = trainer.fit(a.epochs, &a.out, &data, &mut log, &mut bars)?;
     log.flush()?;
     println!(
         "trained to step {} (epoch {}) in {:.1} s; best Recall@1 {}; checkpoints and train.jsonl in {}",
@@ -107,7 +108,14 @@ pub(crate) fn eval(dataset: &Path, run: &Path, name: &str, json: bool) -> Result
     let trainer = Trainer::resume(run, name, cfg, &seqs, &train)
         .with_context(|| format!("loading checkpoint `{name}` of {}", run.display()))?;
     let title = format!("TDFANet ({}) on {}", name, dataset.display());
-    let report = trainer.evaluate(&seqs, &ds.manifest().train_only_scenarios, &title)?;
+    let plan = tdfa::eval::EvalPlan::new(
+        &seqs,
+        &ds.manifest().train_only_scenarios,
+        tdfa::data::Radii::default(),
+        1,
+    );
+    let report =
+        trainer.evaluate_plan_with(&plan, &title, &mut crate::progress::Bars::new("tdfa eval"))?;
     if json {
         for set in &report.sets {
             let e = &set.evaluation;

@@ -74,16 +74,8 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    // `tiny` on half the range, so that the test is quick.
-    let config = std::fs::read_to_string(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../configs/tiny.toml"
-    ))
-    .expect("configs/tiny.toml")
-    .replace("x_range_m = [0.0, 69.12]", "x_range_m = [0.0, 34.56]")
-    .replace("y_range_m = [-39.68, 39.68]", "y_range_m = [-19.84, 19.84]");
-    let cfg_path = dir.path().join("small.toml");
-    std::fs::write(&cfg_path, &config).expect("write config");
+    let cfg_path = small_config(dir.path());
+    let config = std::fs::read_to_string(&cfg_path).expect("config");
     let runs = dir.path().join("run");
     let out = run(&[
         &os("train"),
@@ -184,4 +176,118 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("latest.json"), "{err}");
     assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
+}
+
+/// `configs/tiny.toml` on half the range, so that a test is quick.
+fn small_config(dir: &std::path::Path) -> std::path::PathBuf {
+    let config = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../configs/tiny.toml"
+    ))
+    .expect("configs/tiny.toml")
+    .replace("x_range_m = [0.0, 69.12]", "x_range_m = [0.0, 34.56]")
+    .replace("y_range_m = [-39.68, 39.68]", "y_range_m = [-19.84, 19.84]");
+    let path = dir.join("small.toml");
+    std::fs::write(&path, &config).expect("write config");
+    path
+}
+
+#[test]
+fn demo_on_the_tiny_world_writes_a_summary_per_method_and_reuses_its_folder() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let exe = env!("CARGO_BIN_EXE_tdfa");
+    let model = small_config(dir.path());
+    let out_dir = dir.path().join("demo");
+    let demo = |world: &str| {
+        Command::new(exe)
+            .args([
+                "demo",
+                "--world",
+                world,
+                "--epochs",
+                "1",
+                "--steps-per-epoch",
+                "1",
+            ])
+            .args(["--query-stride", "8", "--model"])
+            .arg(&model)
+            .arg("--out")
+            .arg(&out_dir)
+            .output()
+            .expect("run tdfa")
+    };
+    let out = demo("tiny");
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("world: simulated `tiny`"), "{stdout}");
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out_dir.join("summary.json")).expect("summary.json"),
+    )
+    .expect("JSON");
+    let methods: Vec<&str> = summary
+        .as_array()
+        .expect("an array")
+        .iter()
+        .map(|m| m["method"].as_str().expect("method"))
+        .collect();
+    assert_eq!(
+        methods,
+        ["TDFANet (small)", "plain TDFANet (small)", "ScanContext"]
+    );
+    let queries: Vec<u64> = summary
+        .as_array()
+        .expect("an array")
+        .iter()
+        .map(|m| {
+            for n in ["1", "5", "10"] {
+                let r = m["recall"][n].as_f64().expect("recall");
+                assert!((0.0..=100.0).contains(&r), "{m}");
+            }
+            m["queries"].as_u64().expect("queries")
+        })
+        .collect();
+    assert!(
+        queries[0] > 10 && queries.iter().all(|&q| q == queries[0]),
+        "same queries: {queries:?}"
+    );
+    let report = std::fs::read_to_string(out_dir.join("report.md")).expect("report.md");
+    assert!(report.contains("| ScanContext |"), "{report}");
+    for f in [
+        "tdfanet-small.json",
+        "plain-tdfanet-small.json",
+        "scancontext.json",
+    ] {
+        assert!(out_dir.join("reports").join(f).exists(), "{f}");
+    }
+
+    // Again: the world and the checkpoints are reused, nothing retrains.
+    let out = demo("tiny");
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(out.status.success(), "{stdout}");
+    assert!(stdout.contains("world: reusing"), "{stdout}");
+    assert!(stdout.contains("1 steps (0 in this run)"), "{stdout}");
+
+    // Another world in the same folder, an unknown world: one-line errors.
+    for (world, says) in [
+        ("demo", "holds the `tiny` world"),
+        ("atlantis", "unknown world"),
+    ] {
+        let other = Command::new(exe)
+            .args(["demo", "--world", world, "--out"])
+            .arg(if world == "demo" {
+                out_dir.clone()
+            } else {
+                dir.path().join("x")
+            })
+            .output()
+            .expect("run tdfa");
+        assert!(!other.status.success());
+        let err = String::from_utf8_lossy(&other.stderr);
+        assert!(err.contains(says), "{err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
+    }
 }

@@ -31,17 +31,21 @@ pub use tdfa_sim as sim;
 use data::{Dataset, MANIFEST_VERSION, Manifest, Pose, SensorInfo, Sequence, SequenceInfo};
 
 pub mod checkpoint;
+pub mod eval;
 mod init;
 mod model;
 mod optim;
+mod progress;
 mod recognizer;
 mod train;
 
 pub use init::seeded_var_builder;
 pub use model::{FrontEnd, ModelConfig, MotionStatus, TdfaNet, lazy_quadruplet_loss};
 pub use optim::{Adam, AdamConfig};
+pub use progress::{NoProgress, Progress};
 pub use recognizer::{LoopCandidate, PlaceRecognizer, Recognition, RecognizerConfig};
 pub use tdfa_align as align;
+pub use tdfa_baselines as baselines;
 pub use tdfa_bev as bev;
 pub use tdfa_retrieval as retrieval;
 pub use tdfa_stpdfa as stpdfa;

@@ -6,15 +6,18 @@ use std::path::{Path, PathBuf};
 
 use candle::{DType, Device};
 use candle_nn::VarMap;
-use tdfa_data::{Sequence, SequencePoses, Tuple, TupleConfig, TupleSampler, evaluation_sets};
+use rayon::prelude::*;
+use tdfa_data::{Sequence, SequencePoses, Tuple, TupleConfig, TupleSampler};
 use tdfa_radar::ChaCha8Rng;
 use tdfa_radar::random::{scan_rng, uniform_index};
-use tdfa_retrieval::{Backend, DescriptorIndex, Exclude, QueryResult, Report, SetReport, evaluate};
+use tdfa_retrieval::Report;
 
 use crate::checkpoint::{self, CheckpointMeta, RngState};
+use crate::eval::{EvalPlan, descriptor_report};
 use crate::init::seeded_var_builder;
 use crate::model::{FrontEnd, ModelConfig, TdfaNet, lazy_quadruplet_loss};
 use crate::optim::{Adam, AdamConfig};
+use crate::progress::{NoProgress, Progress};
 use crate::{Error, Result};
 
 /// How to train (DESIGN.md's defaults).
@@ -125,12 +128,13 @@ impl Trainer {
                 ..Default::default()
             },
         )?;
+        // Seeded per scan: the same front ends whatever the thread count.
         let fronts: Vec<Vec<FrontEnd>> = sequences
             .iter()
             .enumerate()
             .map(|(s, seq)| {
                 seq.scans
-                    .iter()
+                    .par_iter()
                     .enumerate()
                     .map(|(k, scan)| {
                         let seed = cfg.seed ^ 0x7464_6661_u64.wrapping_mul(s as u64 + 1);
@@ -160,6 +164,12 @@ impl Trainer {
     /// The model.
     pub fn net(&self) -> &TdfaNet {
         &self.net
+    }
+
+    /// The front end of every scan, per sequence (the static points with
+    /// DPR on).
+    pub fn front_ends(&self) -> &[Vec<FrontEnd>] {
+        &self.fronts
     }
 
     /// The model's variables.
@@ -268,15 +278,29 @@ impl Trainer {
         frames: &[tdfa_data::FrameRef],
         batch: usize,
     ) -> Result<Vec<f32>> {
+        self.describe_frames_with(frames, batch, &mut NoProgress)
+    }
+
+    /// [`Self::describe_frames`], reporting each batch to `progress`
+    /// (phase `"describing"`, in frames).
+    pub fn describe_frames_with(
+        &self,
+        frames: &[tdfa_data::FrameRef],
+        batch: usize,
+        progress: &mut dyn Progress,
+    ) -> Result<Vec<f32>> {
         let mut out = Vec::new();
-        for chunk in frames.chunks(batch.max(1)) {
+        progress.start("describing", 0, frames.len());
+        for (k, chunk) in frames.chunks(batch.max(1)).enumerate() {
             let windows = chunk
                 .iter()
                 .map(|f| window(&self.fronts, self.model_cfg.frames, *f))
                 .collect::<Result<Vec<&[FrontEnd]>>>()?;
             let d = self.net.describe(&windows, None)?;
             out.extend(d.flatten_all()?.to_vec1::<f32>()?);
+            progress.advance((k * batch.max(1) + chunk.len()).min(frames.len()), "");
         }
+        progress.finish();
         Ok(out)
     }
 
@@ -293,8 +317,7 @@ impl Trainer {
     }
 
     /// [`Self::evaluate`] on every `query_stride`-th query of each set (the
-    /// databases whole): a quicker validation. Each frame is described
-    /// once, whatever the number of sets it appears in.
+    /// databases whole): a quicker validation.
     pub fn evaluate_sampled(
         &self,
         sequences: &[Sequence],
@@ -302,68 +325,31 @@ impl Trainer {
         title: &str,
         query_stride: usize,
     ) -> Result<Report> {
-        let poses: Vec<SequencePoses<'_>> = sequences.iter().map(Sequence::poses_view).collect();
-        let radii = self.cfg.tuple.radii;
-        let mut sets = evaluation_sets(&poses, train_only_scenarios, radii);
-        for set in &mut sets {
-            set.queries = set
-                .queries
-                .iter()
-                .step_by(query_stride.max(1))
-                .cloned()
-                .collect();
-        }
-        // Every frame once.
-        let mut frames: Vec<tdfa_data::FrameRef> = sets
-            .iter()
-            .flat_map(|s| {
-                s.database
-                    .iter()
-                    .copied()
-                    .chain(s.queries.iter().map(|q| q.frame))
-            })
-            .collect();
-        frames.sort_unstable();
-        frames.dedup();
-        let dim = self.model_cfg.stpdfa.descriptor_dim;
-        let all = self.describe_frames(&frames, 8)?;
-        let row = |f: &tdfa_data::FrameRef| -> &[f32] {
-            let k = frames.binary_search(f).unwrap_or(0);
-            &all[k * dim..(k + 1) * dim]
-        };
-        let mut report = Report {
-            title: title.to_string(),
-            positive_radius_m: radii.positive_m,
-            sets: Vec::new(),
-        };
-        for set in &sets {
-            let db: Vec<f32> = set
-                .database
-                .iter()
-                .flat_map(|f| row(f).iter().copied())
-                .collect();
-            let index = DescriptorIndex::from_batch(dim, &db, None, Backend::Flat)
-                .map_err(|e| Error::Model(format!("descriptor index: {e}")))?;
-            let results = set
-                .queries
-                .iter()
-                .map(|q| {
-                    let hits = index
-                        .search(row(&q.frame), 25, Exclude::None)
-                        .map_err(|e| Error::Model(format!("search: {e}")))?;
-                    Ok(QueryResult {
-                        retrieved: hits.iter().map(|n| (n.index, n.distance_sq)).collect(),
-                        positives: q.positives.clone(),
-                        same_direction: q.same_direction,
-                    })
-                })
-                .collect::<Result<Vec<_>>>()?;
-            report.sets.push(SetReport {
-                name: set.name.clone(),
-                evaluation: evaluate(&results, set.left_out, 25),
-            });
-        }
-        Ok(report)
+        let plan = EvalPlan::new(
+            sequences,
+            train_only_scenarios,
+            self.cfg.tuple.radii,
+            query_stride,
+        );
+        self.evaluate_plan(&plan, title)
+    }
+
+    /// The model scored by `plan` (built on the sequences the trainer was
+    /// built with): each frame is described once, whatever the number of
+    /// sets it appears in.
+    pub fn evaluate_plan(&self, plan: &EvalPlan, title: &str) -> Result<Report> {
+        self.evaluate_plan_with(plan, title, &mut NoProgress)
+    }
+
+    /// [`Self::evaluate_plan`], reporting to `progress`.
+    pub fn evaluate_plan_with(
+        &self,
+        plan: &EvalPlan,
+        title: &str,
+        progress: &mut dyn Progress,
+    ) -> Result<Report> {
+        let all = self.describe_frames_with(&plan.frames, 8, progress)?;
+        descriptor_report(title, plan, &all, self.model_cfg.stpdfa.descriptor_dim)
     }
 
     /// Trains until `epochs` epochs are complete (continuing a resumed
@@ -372,38 +358,46 @@ impl Trainer {
     /// per epoch (mean loss and, with `validate`, Recall@1 of the "All" set
     /// on every `query_stride`-th query). After each epoch it saves the
     /// `latest` checkpoint in `dir`, and `best` when Recall@1 improved.
+    /// Steps and validation are reported to `progress` (phases
+    /// `"training"`, in steps, and `"describing"`).
     pub fn fit(
         &mut self,
         epochs: usize,
         dir: &Path,
         data: &FitData<'_>,
         log: &mut dyn std::io::Write,
+        progress: &mut dyn Progress,
     ) -> Result<Option<f64>> {
         let io = |e: std::io::Error| Error::Checkpoint(format!("writing the training log: {e}"));
         // A resumed run keeps the best it had.
         let mut best: Option<f64> = checkpoint::read_meta(dir, "best")
             .ok()
             .and_then(|m| m.metrics.get("recall@1").copied());
+        let total = epochs * self.cfg.steps_per_epoch;
         while self.epoch() < epochs {
             let epoch = self.epoch();
             let mut losses = Vec::new();
+            progress.start("training", self.step, total);
             while self.epoch() == epoch {
                 let s = self.step()?;
+                progress.advance(s.step, &format!("epoch {} loss {:.4}", s.epoch, s.loss));
                 losses.push(f64::from(s.loss));
                 let line = serde_json::json!({
                     "kind": "step", "step": s.step, "epoch": s.epoch, "lr": s.lr, "loss": s.loss,
                 });
                 writeln!(log, "{line}").map_err(io)?;
             }
+            progress.finish();
             let mean = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
             let mut metrics = std::collections::BTreeMap::from([("loss".to_string(), mean)]);
             let recall = if data.validate {
-                let report = self.evaluate_sampled(
+                let plan = EvalPlan::new(
                     data.sequences,
                     data.train_only_scenarios,
-                    "validation",
+                    self.cfg.tuple.radii,
                     data.query_stride,
-                )?;
+                );
+                let report = self.evaluate_plan_with(&plan, "validation", progress)?;
                 let all = report
                     .sets
                     .iter()

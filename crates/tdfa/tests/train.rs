@@ -107,7 +107,9 @@ fn fit_logs_every_step_and_epoch_and_keeps_latest_and_best() {
         query_stride: 10,
     };
     let mut log = Vec::new();
-    let best = trainer.fit(2, dir.path(), &data, &mut log).unwrap();
+    let best = trainer
+        .fit(2, dir.path(), &data, &mut log, &mut tdfa::NoProgress)
+        .unwrap();
     let lines: Vec<serde_json::Value> = String::from_utf8(log)
         .unwrap()
         .lines()
@@ -125,6 +127,8 @@ fn fit_logs_every_step_and_epoch_and_keeps_latest_and_best() {
     assert_eq!(best_meta.metrics["recall@1"], best.unwrap());
     // Asking for epochs already done does nothing.
     let mut more = Vec::new();
-    trainer.fit(2, dir.path(), &data, &mut more).unwrap();
+    trainer
+        .fit(2, dir.path(), &data, &mut more, &mut tdfa::NoProgress)
+        .unwrap();
     assert!(more.is_empty());
 }

@@ -1,0 +1,250 @@
+//! `tdfa demo`: the whole job on the built-in world. Simulate it (or reuse
+//! it), train the model and the plain variant for a fixed budget of steps
+//! (or reuse their checkpoints), score both and ScanContext on the same
+//! queries, print the table and write the report.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use tdfa::baselines::ScanContextConfig;
+use tdfa::data::{Dataset, Radii, TupleConfig};
+use tdfa::eval::{EvalPlan, scancontext_report};
+use tdfa::retrieval::Report;
+use tdfa::sim::SimConfig;
+use tdfa::{FitData, TrainConfig, Trainer, checkpoint};
+
+use crate::progress::Bars;
+use crate::train::{load, model_config};
+
+/// What `tdfa demo` takes.
+pub(crate) struct DemoArgs {
+    pub(crate) out: PathBuf,
+    pub(crate) world: String,
+    pub(crate) model: String,
+    pub(crate) epochs: usize,
+    pub(crate) steps_per_epoch: usize,
+    pub(crate) seed: u64,
+    pub(crate) query_stride: usize,
+}
+
+/// The "All" row of a report: (R@1, R@5, R@10, queries).
+fn all_row(report: &Report) -> (f64, f64, f64, usize) {
+    let set = report
+        .sets
+        .iter()
+        .find(|s| s.name == "All")
+        .or(report.sets.last());
+    set.map_or((0.0, 0.0, 0.0, 0), |s| {
+        let at = |n: usize| s.evaluation.recall.get(n - 1).copied().unwrap_or(0.0);
+        (at(1), at(5), at(10), s.evaluation.queries)
+    })
+}
+
+/// The dataset in `dir`, simulated from `world` when `dir` holds none.
+fn world(dir: &Path, world: &str, seed: u64) -> Result<()> {
+    if dir.join("manifest.toml").exists() {
+        let ds = Dataset::open(dir).with_context(|| format!("opening {}", dir.display()))?;
+        if ds.manifest().name != world {
+            bail!(
+                "{} holds the `{}` world, not `{world}`: give another --out",
+                dir.display(),
+                ds.manifest().name
+            );
+        }
+        println!("world: reusing {}", dir.display());
+        return Ok(());
+    }
+    let Some(mut cfg) = SimConfig::preset(world) else {
+        bail!("unknown world `{world}` (tiny, demo, paper)");
+    };
+    cfg.seed = cfg.seed.wrapping_add(seed);
+    let started = Instant::now();
+    let ds = tdfa::write_simulated_dataset(&cfg, dir)
+        .with_context(|| format!("writing {}", dir.display()))?;
+    let scans: usize = ds.manifest().sequences.iter().map(|s| s.scans).sum();
+    println!(
+        "world: simulated `{world}` into {} ({} sequences, {scans} scans) in {:.1} s",
+        dir.display(),
+        ds.manifest().sequences.len(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+pub(crate) fn demo(a: &DemoArgs) -> Result<()> {
+    let started = Instant::now();
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let dataset = a.out.join("dataset");
+    world(&dataset, &a.world, a.seed)?;
+    let (ds, seqs, train) = load(&dataset)?;
+    let train_only = ds.manifest().train_only_scenarios.clone();
+    let plan = EvalPlan::new(&seqs, &train_only, Radii::default(), a.query_stride);
+    println!(
+        "protocol: {} sets, {} queries (every {} of each set), {} frames described per model",
+        plan.sets.len(),
+        plan.queries(),
+        a.query_stride.max(1),
+        plan.frames.len()
+    );
+    let full = model_config(&a.model)?;
+    // A preset's name, or a config file's stem.
+    let label = Path::new(&a.model)
+        .file_stem()
+        .map_or(a.model.clone(), |s| s.to_string_lossy().into_owned());
+    let variants = [
+        (format!("TDFANet ({label})"), "tdfanet", full.clone()),
+        (format!("plain TDFANet ({label})"), "plain", full.plain()),
+    ];
+    let mut reports: Vec<(String, Report, f64)> = Vec::new();
+    let mut statics = None;
+    for (method, slug, model) in variants {
+        let t = Instant::now();
+        let dir = a.out.join("runs").join(slug);
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let cfg = TrainConfig {
+            steps_per_epoch: a.steps_per_epoch,
+            seed: a.seed,
+            tuple: TupleConfig::tiny(),
+            ..Default::default()
+        };
+        let mut trainer = if checkpoint::read_meta(&dir, "latest").is_ok() {
+            Trainer::resume(&dir, "latest", cfg, &seqs, &train)
+                .with_context(|| format!("resuming {}", dir.display()))?
+        } else {
+            Trainer::new(model, cfg, &seqs, &train)?
+        };
+        let log_path = dir.join("train.jsonl");
+        let mut log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path)
+            .with_context(|| format!("opening {}", log_path.display()))?;
+        let data = FitData {
+            sequences: &seqs,
+            train_only_scenarios: &train_only,
+            validate: false,
+            query_stride: a.query_stride,
+        };
+        let mut bars = Bars::new(&method);
+        let before = trainer.steps();
+        trainer.fit(a.epochs, &dir, &data, &mut log, &mut bars)?;
+        let report = trainer.evaluate_plan_with(&plan, &method, &mut bars)?;
+        let (r1, r5, r10, _) = all_row(&report);
+        println!(
+            "{method}: {} steps ({} in this run), trained and evaluated in {:.0} s; All: R@1 {r1:.1}, R@5 {r5:.1}, R@10 {r10:.1}",
+            trainer.steps(),
+            trainer.steps() - before,
+            t.elapsed().as_secs_f64()
+        );
+        if statics.is_none() {
+            // ScanContext gets the full model's static points (DPR).
+            statics = Some(
+                trainer
+                    .front_ends()
+                    .iter()
+                    .map(|s| s.iter().map(|f| f.scan.clone()).collect::<Vec<_>>())
+                    .collect::<Vec<_>>(),
+            );
+        }
+        reports.push((method, report, t.elapsed().as_secs_f64()));
+    }
+    let t = Instant::now();
+    let statics = statics.unwrap_or_default();
+    let sc = scancontext_report(
+        "ScanContext",
+        &plan,
+        &statics,
+        &ScanContextConfig::default(),
+    )?;
+    let (r1, r5, r10, _) = all_row(&sc);
+    println!(
+        "ScanContext: evaluated in {:.0} s; All: R@1 {r1:.1}, R@5 {r5:.1}, R@10 {r10:.1}",
+        t.elapsed().as_secs_f64()
+    );
+    reports.push(("ScanContext".to_string(), sc, t.elapsed().as_secs_f64()));
+    write_outputs(a, &reports, started.elapsed().as_secs_f64())
+}
+
+/// The table, `report.md`, `reports/*.json` and `summary.json`.
+fn write_outputs(a: &DemoArgs, reports: &[(String, Report, f64)], secs: f64) -> Result<()> {
+    let mut table = String::new();
+    let names: Vec<&str> = reports
+        .first()
+        .map(|(_, r, _)| {
+            r.sets
+                .iter()
+                .map(|s| s.name.as_str())
+                .filter(|n| *n != "All")
+                .collect()
+        })
+        .unwrap_or_default();
+    let _ = writeln!(
+        table,
+        "| method | All R@1 | All R@5 | All R@10 | {} |",
+        names
+            .iter()
+            .map(|n| format!("{n} R@1"))
+            .collect::<Vec<_>>()
+            .join(" | ")
+    );
+    let _ = writeln!(table, "|---|---|---|---|{}", "---|".repeat(names.len()));
+    let mut summary = Vec::new();
+    for (method, report, _) in reports {
+        let (r1, r5, r10, queries) = all_row(report);
+        let per_set: Vec<String> = report
+            .sets
+            .iter()
+            .filter(|s| s.name != "All")
+            .map(|s| format!("{:.1}", s.evaluation.recall.first().copied().unwrap_or(0.0)))
+            .collect();
+        let _ = writeln!(
+            table,
+            "| {method} | {r1:.1} | {r5:.1} | {r10:.1} | {} |",
+            per_set.join(" | ")
+        );
+        summary.push(serde_json::json!({
+            "method": method,
+            "recall": {"1": r1, "5": r5, "10": r10},
+            "queries": queries,
+        }));
+    }
+    println!("\n{table}");
+    let mut md = format!(
+        "# tdfa demo\n\nWorld `{}`, model `{}`, {} epochs of {} steps, seed {}, every {} query; {:.0} s in all.\n\n{table}\n",
+        a.world,
+        a.model,
+        a.epochs,
+        a.steps_per_epoch,
+        a.seed,
+        a.query_stride.max(1),
+        secs
+    );
+    let dir = a.out.join("reports");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    for (method, report, method_secs) in reports {
+        let _ = write!(md, "\n{}\n({method_secs:.0} s)\n", report.to_markdown());
+        let slug = method
+            .split(|c: char| !c.is_ascii_alphanumeric())
+            .filter(|w| !w.is_empty())
+            .collect::<Vec<_>>()
+            .join("-")
+            .to_ascii_lowercase();
+        let path = dir.join(format!("{slug}.json"));
+        tdfa::data::fsutil::write_atomic(&path, report.to_json().as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    let report_path = a.out.join("report.md");
+    tdfa::data::fsutil::write_atomic(&report_path, md.as_bytes())
+        .with_context(|| format!("writing {}", report_path.display()))?;
+    let summary_path = a.out.join("summary.json");
+    let text = serde_json::to_string_pretty(&summary)?;
+    tdfa::data::fsutil::write_atomic(&summary_path, text.as_bytes())
+        .with_context(|| format!("writing {}", summary_path.display()))?;
+    println!(
+        "report: {} (summary.json beside it); {secs:.0} s in all",
+        report_path.display()
+    );
+    Ok(())
+}
