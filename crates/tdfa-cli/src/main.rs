@@ -6,6 +6,8 @@
 //! ```
 
 mod demo;
+mod ego;
+mod map;
 mod progress;
 mod render;
 mod train;
@@ -133,6 +135,49 @@ enum Command {
         #[arg(long, default_value_t = 4)]
         query_stride: usize,
     },
+    /// The radar's ego-velocity per scan (RANSAC, least-squares refit),
+    /// from radar files or every scan of a dataset.
+    ///
+    /// Example: tdfa ego-velocity --format vod --json radar/training/velodyne/00549.bin
+    EgoVelocity {
+        /// Radar files of `--format`.
+        files: Vec<PathBuf>,
+        /// The files' format: vod (View-of-Delft `.bin`) or aimotive
+        /// (a radar frame's JSON).
+        #[arg(long, default_value = "vod")]
+        format: String,
+        /// A dataset folder instead of files.
+        #[arg(long)]
+        dataset: Option<PathBuf>,
+        /// With --dataset: only this sequence.
+        #[arg(long)]
+        sequence: Option<String>,
+        /// One JSON object a line: file, timestamp, vx, vy, vz, points,
+        /// inliers, status.
+        #[arg(long)]
+        json: bool,
+        /// Seed of RANSAC (per scan).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Describe every window of a dataset's sequences with a trained
+    /// checkpoint: a safetensors file with `descriptors` [n, d], `scan`
+    /// [n] and `position` [n, 3].
+    ///
+    /// Example: tdfa describe --dataset target/demo --run target/run --sequence 1-1 --out 1-1.safetensors
+    Describe {
+        #[command(flatten)]
+        source: SourceArgs,
+        /// The safetensors file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Build or query a map: a descriptor index of some sequences with the
+    /// place of every entry.
+    Map {
+        #[command(subcommand)]
+        command: MapCommand,
+    },
     /// Evaluate a checkpoint by the protocol: Recall@1/5/10 per query
     /// sequence and "All".
     ///
@@ -153,16 +198,100 @@ enum Command {
     },
 }
 
+/// A trained model and the sequences it describes.
+#[derive(clap::Args)]
+struct SourceArgs {
+    /// The dataset folder.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// The run folder with the checkpoint.
+    #[arg(long)]
+    run: PathBuf,
+    /// The checkpoint: latest or best.
+    #[arg(long, default_value = "latest")]
+    checkpoint: String,
+    /// A sequence to describe (repeat it; default: every sequence).
+    #[arg(long = "sequence")]
+    sequences: Vec<String>,
+    /// Seed of the front end's RANSAC.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+impl SourceArgs {
+    fn into_source(self) -> map::Source {
+        map::Source {
+            dataset: self.dataset,
+            run: self.run,
+            checkpoint: self.checkpoint,
+            sequences: self.sequences,
+            seed: self.seed,
+        }
+    }
+}
+
+#[derive(Subcommand)]
+enum MapCommand {
+    /// Describe sequences into a map folder (index.tdfaidx, map.json).
+    ///
+    /// Example: tdfa map build --dataset target/demo --run target/run --sequence 1-1 --out target/map-1
+    Build {
+        #[command(flatten)]
+        source: SourceArgs,
+        /// The map folder to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Look up every window of sequences in a map: the nearest places, with
+    /// descriptor distances (the model is the one the map was built with).
+    ///
+    /// Example: tdfa map query --map target/map-1 --dataset target/demo --sequence 1-2 --json
+    Query {
+        /// The map folder.
+        #[arg(long)]
+        map: PathBuf,
+        /// The dataset folder of the query sequences.
+        #[arg(long)]
+        dataset: PathBuf,
+        /// A query sequence (repeat it; default: every sequence).
+        #[arg(long = "sequence")]
+        sequences: Vec<String>,
+        /// Places per query.
+        #[arg(long, default_value_t = 5)]
+        top: usize,
+        /// One JSON object a line: sequence, scan, x, y, matches [{sequence,
+        /// scan, distance, x, y}].
+        #[arg(long)]
+        json: bool,
+    },
+}
+
 /// Runs the command; an error is printed as one line (its causes joined
 /// by ": ") with a non-zero exit code.
 fn main() -> std::process::ExitCode {
     match run(Cli::parse().command) {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        // `tdfa ... --json | head`: the reader has what it wanted.
+        Err(e) if is_broken_pipe(&e) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
+
+/// Writes one line to stdout, an error (not a panic) when stdout is gone.
+pub(crate) fn emit(line: impl std::fmt::Display) -> Result<()> {
+    use std::io::Write as _;
+    writeln!(std::io::stdout().lock(), "{line}")?;
+    Ok(())
 }
 
 fn run(command: Command) -> Result<()> {
@@ -194,6 +323,32 @@ fn run(command: Command) -> Result<()> {
             checkpoint,
             json,
         } => train::eval(&dataset, &run, &checkpoint, json),
+        Command::EgoVelocity {
+            files,
+            format,
+            dataset,
+            sequence,
+            json,
+            seed,
+        } => ego::ego_velocity(&ego::EgoArgs {
+            files,
+            format,
+            dataset,
+            sequence,
+            json,
+            seed,
+        }),
+        Command::Describe { source, out } => map::describe(&source.into_source(), &out),
+        Command::Map { command } => match command {
+            MapCommand::Build { source, out } => map::build(&source.into_source(), &out),
+            MapCommand::Query {
+                map,
+                dataset,
+                sequences,
+                top,
+                json,
+            } => map::query(&map, &dataset, &sequences, top, json),
+        },
         Command::Demo {
             out,
             world,

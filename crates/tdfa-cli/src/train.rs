@@ -127,7 +127,7 @@ pub(crate) fn eval(dataset: &Path, run: &Path, name: &str, json: bool) -> Result
                 "left_out": e.left_out,
                 "max_f1": e.max_f1,
             });
-            println!("{line}");
+            crate::emit(line)?;
         }
     } else {
         print!("{}", report.to_markdown());

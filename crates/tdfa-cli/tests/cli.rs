@@ -131,6 +131,105 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
         assert!(l["left_out"].is_u64() && l["max_f1"].is_f64());
     }
 
+    // Descriptors of a sequence, a map of it, and the other looked up in it.
+    let desc = dir.path().join("1-1.safetensors");
+    let ok = |out: &std::process::Output| {
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).to_string()
+    };
+    let said = ok(&run(&[
+        &os("describe"),
+        &os("--dataset"),
+        data.as_os_str(),
+        &os("--run"),
+        runs.as_os_str(),
+        &os("--sequence"),
+        &os("1-1"),
+        &os("--out"),
+        desc.as_os_str(),
+    ]));
+    let bytes = std::fs::read(&desc).expect("descriptors");
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("safetensors");
+    let d = st.tensor("descriptors").expect("descriptors");
+    let n = d.shape()[0];
+    assert_eq!(d.shape(), [n, 256]);
+    assert!(said.contains(&format!("{n} descriptors")), "{said}");
+    assert_eq!(st.tensor("position").expect("position").shape(), [n, 3]);
+    let map_dir = dir.path().join("map");
+    ok(&run(&[
+        &os("map"),
+        &os("build"),
+        &os("--dataset"),
+        data.as_os_str(),
+        &os("--run"),
+        runs.as_os_str(),
+        &os("--sequence"),
+        &os("1-1"),
+        &os("--out"),
+        map_dir.as_os_str(),
+    ]));
+    let lines = ok(&run(&[
+        &os("map"),
+        &os("query"),
+        &os("--map"),
+        map_dir.as_os_str(),
+        &os("--dataset"),
+        data.as_os_str(),
+        &os("--sequence"),
+        &os("1-2"),
+        &os("--top"),
+        &os("3"),
+        &os("--json"),
+    ]));
+    let lines: Vec<serde_json::Value> = lines
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .collect();
+    assert!(lines.len() > 100);
+    for l in &lines {
+        assert_eq!(l["sequence"], "1-2");
+        let m = l["matches"].as_array().expect("matches");
+        assert_eq!(m.len(), 3);
+        assert!(
+            m.iter()
+                .all(|m| m["sequence"] == "1-1" && m["distance"].as_f64().is_some())
+        );
+    }
+    // A map whose index file is cut short is an error naming it.
+    let index = map_dir.join("index.tdfaidx");
+    let full = std::fs::read(&index).expect("index");
+    std::fs::write(&index, &full[..full.len() / 2]).expect("write");
+    let out = run(&[
+        &os("map"),
+        &os("query"),
+        &os("--map"),
+        map_dir.as_os_str(),
+        &os("--dataset"),
+        data.as_os_str(),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("index.tdfaidx"), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
+    // An unknown sequence.
+    let out = run(&[
+        &os("describe"),
+        &os("--dataset"),
+        data.as_os_str(),
+        &os("--run"),
+        runs.as_os_str(),
+        &os("--sequence"),
+        &os("9-9"),
+        &os("--out"),
+        desc.as_os_str(),
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no sequence `9-9`"));
+
     // Bad inputs: an error naming the problem, a non-zero exit.
     let bad_cfg = dir.path().join("bad.toml");
     std::fs::write(
@@ -288,6 +387,93 @@ fn demo_on_the_tiny_world_writes_a_summary_per_method_and_reuses_its_folder() {
         assert!(!other.status.success());
         let err = String::from_utf8_lossy(&other.stderr);
         assert!(err.contains(says), "{err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
+    }
+}
+
+#[test]
+fn ego_velocity_prints_a_json_line_per_scan_and_bad_files_are_one_line_errors() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let exe = env!("CARGO_BIN_EXE_tdfa");
+    let data = dir.path().join("tiny");
+    let out = Command::new(exe)
+        .args(["simulate", "--preset", "tiny", "--out"])
+        .arg(&data)
+        .output()
+        .expect("run tdfa");
+    assert!(out.status.success());
+    let out = Command::new(exe)
+        .args(["ego-velocity", "--json", "--sequence", "1-1", "--dataset"])
+        .arg(&data)
+        .output()
+        .expect("run tdfa");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .collect();
+    assert!(lines.len() > 100);
+    let ok: Vec<&serde_json::Value> = lines.iter().filter(|l| l["status"] == "ok").collect();
+    assert!(ok.len() * 10 > lines.len() * 9, "most scans estimate");
+    for l in &ok {
+        // The simulated car drives forward at town speeds.
+        let vx = l["vx"].as_f64().expect("vx");
+        assert!(vx > 0.5 && vx < 25.0, "{l}");
+        assert!(l["inliers"].as_u64() <= l["points"].as_u64());
+        assert!(l["timestamp"].is_f64() && l["file"].as_str().expect("file").starts_with("1-1/"));
+    }
+
+    // A real View-of-Delft scan when the shared data is there.
+    // `../shared/data/real` beside the repository, or `$TDFA_REAL_DATA`.
+    let real = std::env::var_os("TDFA_REAL_DATA").map_or_else(
+        || std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/real"),
+        std::path::PathBuf::from,
+    );
+    let vod = real.join("vod-example/radar/training/velodyne/00549.bin");
+    if vod.exists() {
+        let out = Command::new(exe)
+            .args(["ego-velocity", "--format", "vod", "--json"])
+            .arg(&vod)
+            .output()
+            .expect("run tdfa");
+        let line: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+        // The ground truth from v_r - v_r_compensated is [1.919, 0.030, -0.021].
+        assert!(
+            (line["vx"].as_f64().expect("vx") - 1.919).abs() < 0.05,
+            "{line}"
+        );
+        assert_eq!(line["status"], "ok");
+    } else {
+        eprintln!(
+            "skipping the View-of-Delft scan: {} is absent",
+            vod.display()
+        );
+    }
+
+    // A missing file, a file of the wrong format, an unknown format.
+    let short = dir.path().join("short.bin");
+    std::fs::write(&short, [0u8; 30]).expect("write");
+    for (args, says) in [
+        (vec!["--format", "vod", "missing.bin"], "missing.bin"),
+        (
+            vec!["--format", "vod", short.to_str().expect("utf-8")],
+            "short.bin",
+        ),
+        (vec!["--format", "kitti", "x.bin"], "unknown format"),
+        (vec![], "give radar files"),
+    ] {
+        let out = Command::new(exe)
+            .arg("ego-velocity")
+            .args(&args)
+            .output()
+            .expect("run tdfa");
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(says), "{args:?}: {err}");
         assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
     }
 }

@@ -7,7 +7,9 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// An I/O error on a file.
-    #[error("{path}: {source}")]
+    // The OS error is the source, not in the message, so that a chain
+    // printed as `{e:#}` names it once.
+    #[error("{path}")]
     Io {
         /// The file.
         path: PathBuf,

@@ -31,7 +31,9 @@ pub enum Error {
         what: String,
     },
     /// An I/O error.
-    #[error("{path}: {source}")]
+    // The OS error is the source, not in the message, so that a chain
+    // printed as `{e:#}` names it once.
+    #[error("{path}")]
     Io {
         /// The file.
         path: PathBuf,

@@ -24,6 +24,8 @@
 
 use std::path::Path;
 
+/// The tensor library the model runs on (its `Device`, `Tensor`).
+pub use candle;
 pub use tdfa_data as data;
 pub use tdfa_radar as radar;
 pub use tdfa_sim as sim;
@@ -32,6 +34,7 @@ use data::{Dataset, MANIFEST_VERSION, Manifest, Pose, SensorInfo, Sequence, Sequ
 
 pub mod checkpoint;
 pub mod eval;
+mod inference;
 mod init;
 mod model;
 mod optim;
@@ -39,6 +42,7 @@ mod progress;
 mod recognizer;
 mod train;
 
+pub use inference::{Describer, describe_frames, front_ends, window};
 pub use init::seeded_var_builder;
 pub use model::{FrontEnd, ModelConfig, MotionStatus, TdfaNet, lazy_quadruplet_loss};
 pub use optim::{Adam, AdamConfig};

@@ -6,7 +6,6 @@ use std::path::{Path, PathBuf};
 
 use candle::{DType, Device};
 use candle_nn::VarMap;
-use rayon::prelude::*;
 use tdfa_data::{Sequence, SequencePoses, Tuple, TupleConfig, TupleSampler};
 use tdfa_radar::ChaCha8Rng;
 use tdfa_radar::random::{scan_rng, uniform_index};
@@ -14,6 +13,7 @@ use tdfa_retrieval::Report;
 
 use crate::checkpoint::{self, CheckpointMeta, RngState};
 use crate::eval::{EvalPlan, descriptor_report};
+use crate::inference::{describe_frames, front_ends, window};
 use crate::init::seeded_var_builder;
 use crate::model::{FrontEnd, ModelConfig, TdfaNet, lazy_quadruplet_loss};
 use crate::optim::{Adam, AdamConfig};
@@ -128,20 +128,10 @@ impl Trainer {
                 ..Default::default()
             },
         )?;
-        // Seeded per scan: the same front ends whatever the thread count.
         let fronts: Vec<Vec<FrontEnd>> = sequences
             .iter()
             .enumerate()
-            .map(|(s, seq)| {
-                seq.scans
-                    .par_iter()
-                    .enumerate()
-                    .map(|(k, scan)| {
-                        let seed = cfg.seed ^ 0x7464_6661_u64.wrapping_mul(s as u64 + 1);
-                        net.front_end(scan, &mut scan_rng(seed, k))
-                    })
-                    .collect()
-            })
+            .map(|(s, seq)| front_ends(&net, seq, s, cfg.seed))
             .collect();
         let poses: Vec<SequencePoses<'_>> = sequences.iter().map(Sequence::poses_view).collect();
         let sampler = TupleSampler::new(&poses, train, cfg.tuple);
@@ -289,19 +279,7 @@ impl Trainer {
         batch: usize,
         progress: &mut dyn Progress,
     ) -> Result<Vec<f32>> {
-        let mut out = Vec::new();
-        progress.start("describing", 0, frames.len());
-        for (k, chunk) in frames.chunks(batch.max(1)).enumerate() {
-            let windows = chunk
-                .iter()
-                .map(|f| window(&self.fronts, self.model_cfg.frames, *f))
-                .collect::<Result<Vec<&[FrontEnd]>>>()?;
-            let d = self.net.describe(&windows, None)?;
-            out.extend(d.flatten_all()?.to_vec1::<f32>()?);
-            progress.advance((k * batch.max(1) + chunk.len()).min(frames.len()), "");
-        }
-        progress.finish();
-        Ok(out)
+        describe_frames(&self.net, &self.fronts, frames, batch, progress)
     }
 
     /// Evaluates the model by DESIGN.md's protocol on `sequences` (the
@@ -449,16 +427,4 @@ impl Trainer {
         }
         Ok(checkpoint::fnv1a64(&bytes))
     }
-}
-
-/// The window of `k` front ends ending at frame `f`; a frame too early for
-/// a whole window uses the first whole one.
-fn window(fronts: &[Vec<FrontEnd>], k: usize, f: tdfa_data::FrameRef) -> Result<&[FrontEnd]> {
-    let seq = fronts
-        .get(f.sequence)
-        .ok_or_else(|| Error::Model(format!("no sequence {}", f.sequence)))?;
-    let newest = f.scan.max(k - 1).min(seq.len().saturating_sub(1));
-    seq.get((newest + 1).saturating_sub(k)..=newest)
-        .filter(|w| w.len() == k)
-        .ok_or_else(|| Error::Model(format!("sequence {} is shorter than a window", f.sequence)))
 }

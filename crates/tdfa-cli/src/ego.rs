@@ -1,0 +1,132 @@
+//! `tdfa ego-velocity`: the radar's ego-velocity per scan (RANSAC and the
+//! least-squares refit of tdfa-radar), from radar files or a dataset.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use tdfa::data::Dataset;
+use tdfa::data::formats::{aimotive, vod};
+use tdfa::radar::{EgoVelocityEstimator, Error as RadarError, Observability, RadarScan, scan_rng};
+
+/// What `tdfa ego-velocity` takes.
+pub(crate) struct EgoArgs {
+    pub(crate) files: Vec<PathBuf>,
+    pub(crate) format: String,
+    pub(crate) dataset: Option<PathBuf>,
+    pub(crate) sequence: Option<String>,
+    pub(crate) json: bool,
+    pub(crate) seed: u64,
+}
+
+/// One scan's line.
+struct Row {
+    file: String,
+    timestamp: f64,
+    velocity: Option<[f64; 3]>,
+    points: usize,
+    inliers: usize,
+    status: String,
+}
+
+fn estimate(
+    est: &EgoVelocityEstimator,
+    file: String,
+    scan: &RadarScan,
+    seed: u64,
+    k: usize,
+) -> Row {
+    let (velocity, inliers, status) = match est.estimate(scan, &mut scan_rng(seed, k)) {
+        Ok(e) => {
+            let status = match e.observability {
+                Observability::Full => "ok",
+                Observability::Planar { .. } => "planar",
+            };
+            (Some(e.velocity), e.inliers.len(), status.to_string())
+        }
+        Err(e) => {
+            let status = match e {
+                RadarError::TooFewPoints { .. } => "too_few_points",
+                RadarError::NoConsensus { .. } => "no_consensus",
+                RadarError::Degenerate { .. } => "degenerate",
+                _ => "failed",
+            };
+            (None, 0, status.to_string())
+        }
+    };
+    Row {
+        file,
+        timestamp: scan.timestamp_secs(),
+        velocity,
+        points: scan.len(),
+        inliers,
+        status,
+    }
+}
+
+fn read(format: &str, path: &Path) -> Result<RadarScan> {
+    Ok(match format {
+        "vod" => vod::read_radar_bin(path, f64::NAN)?.scan,
+        "aimotive" => aimotive::read_radar_frame(path, f64::NAN)?,
+        other => bail!("unknown format `{other}` (vod, aimotive)"),
+    })
+}
+
+pub(crate) fn ego_velocity(a: &EgoArgs) -> Result<()> {
+    let est = EgoVelocityEstimator::new(Default::default())?;
+    let mut rows = Vec::new();
+    match (&a.dataset, a.files.is_empty()) {
+        (Some(_), false) => bail!("give radar files or --dataset, not both"),
+        (None, true) => bail!("give radar files (with --format) or --dataset DIR"),
+        (None, false) => {
+            for (k, path) in a.files.iter().enumerate() {
+                let scan = read(&a.format, path)?;
+                rows.push(estimate(&est, path.display().to_string(), &scan, a.seed, k));
+            }
+        }
+        (Some(dir), true) => {
+            let ds = Dataset::open(dir).with_context(|| format!("opening {}", dir.display()))?;
+            let names: Vec<String> = match &a.sequence {
+                Some(s) => vec![s.clone()],
+                None => ds
+                    .manifest()
+                    .sequences
+                    .iter()
+                    .map(|s| s.name.clone())
+                    .collect(),
+            };
+            for name in names {
+                let seq = ds.read_sequence(&name)?;
+                for (k, scan) in seq.scans.iter().enumerate() {
+                    rows.push(estimate(&est, format!("{name}/{k}"), scan, a.seed, k));
+                }
+            }
+        }
+    }
+    for r in &rows {
+        let [vx, vy, vz] = r.velocity.map_or([None; 3], |v| v.map(Some));
+        if a.json {
+            let line = serde_json::json!({
+                "file": r.file,
+                "timestamp": r.timestamp.is_finite().then_some(r.timestamp),
+                "vx": vx, "vy": vy, "vz": vz,
+                "points": r.points,
+                "inliers": r.inliers,
+                "status": r.status,
+            });
+            crate::emit(line)?;
+        } else {
+            let v = |c: Option<f64>| c.map_or("-".to_string(), |c| format!("{c:.3}"));
+            crate::emit(format_args!(
+                "{}: v = [{}, {}, {}] m/s, {} of {} points inliers, {}",
+                r.file,
+                v(vx),
+                v(vy),
+                v(vz),
+                r.inliers,
+                r.points,
+                r.status
+            ))?;
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,153 @@
+//! Inference on recorded sequences: a trained model from a checkpoint,
+//! the front end of every scan, and the descriptor of the window ending at
+//! each scan, in batches. The trainer describes through the same
+//! functions.
+
+use std::path::Path;
+
+use candle::{DType, Device};
+use candle_nn::VarMap;
+use rayon::prelude::*;
+use tdfa_data::{FrameRef, Sequence};
+use tdfa_radar::random::scan_rng;
+
+use crate::checkpoint::{self, CheckpointMeta};
+use crate::init::seeded_var_builder;
+use crate::model::{FrontEnd, TdfaNet};
+use crate::progress::{NoProgress, Progress};
+use crate::{Error, Result};
+
+/// The front end of every scan of `seq`, the `index`-th sequence of a
+/// dataset, in parallel; each scan's RANSAC is seeded by (`seed`, `index`,
+/// its position), so the result does not depend on the thread count.
+pub fn front_ends(net: &TdfaNet, seq: &Sequence, index: usize, seed: u64) -> Vec<FrontEnd> {
+    let seed = seed ^ 0x7464_6661_u64.wrapping_mul(index as u64 + 1);
+    seq.scans
+        .par_iter()
+        .enumerate()
+        .map(|(k, scan)| net.front_end(scan, &mut scan_rng(seed, k)))
+        .collect()
+}
+
+/// The window of `k` front ends ending at frame `f`; a frame too early for
+/// a whole window uses the first whole one.
+pub fn window(fronts: &[Vec<FrontEnd>], k: usize, f: FrameRef) -> Result<&[FrontEnd]> {
+    let seq = fronts
+        .get(f.sequence)
+        .ok_or_else(|| Error::Model(format!("no sequence {}", f.sequence)))?;
+    let newest = f.scan.max(k.max(1) - 1).min(seq.len().saturating_sub(1));
+    seq.get((newest + 1).saturating_sub(k)..=newest)
+        .filter(|w| w.len() == k)
+        .ok_or_else(|| Error::Model(format!("sequence {} is shorter than a window", f.sequence)))
+}
+
+/// The descriptors `[n, d]` (row-major) of the windows ending at
+/// `frames`, `batch` windows at a time, in evaluation mode; each batch is
+/// reported to `progress` (phase `"describing"`, in frames).
+pub fn describe_frames(
+    net: &TdfaNet,
+    fronts: &[Vec<FrontEnd>],
+    frames: &[FrameRef],
+    batch: usize,
+    progress: &mut dyn Progress,
+) -> Result<Vec<f32>> {
+    let k = net.config().frames;
+    let batch = batch.max(1);
+    let mut out = Vec::with_capacity(frames.len() * net.config().stpdfa.descriptor_dim);
+    progress.start("describing", 0, frames.len());
+    for (i, chunk) in frames.chunks(batch).enumerate() {
+        let windows = chunk
+            .iter()
+            .map(|f| window(fronts, k, *f))
+            .collect::<Result<Vec<&[FrontEnd]>>>()?;
+        let d = net.describe(&windows, None)?;
+        out.extend(d.flatten_all()?.to_vec1::<f32>()?);
+        progress.advance(i * batch + chunk.len(), "");
+    }
+    progress.finish();
+    Ok(out)
+}
+
+/// A trained model for inference: the network with a checkpoint's weights
+/// (no optimiser state).
+pub struct Describer {
+    net: TdfaNet,
+    meta: CheckpointMeta,
+    // The weights the network reads.
+    _vars: VarMap,
+}
+
+impl std::fmt::Debug for Describer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Describer")
+            .field("config", self.net.config())
+            .field("step", &self.meta.step)
+            .finish()
+    }
+}
+
+impl Describer {
+    /// The model of checkpoint `name` in `dir`, on the CPU.
+    pub fn from_checkpoint(dir: &Path, name: &str) -> Result<Self> {
+        let loaded = checkpoint::load(dir, name, &Device::Cpu)?;
+        let vars = VarMap::new();
+        let vb = seeded_var_builder(&vars, 0, DType::F32, &Device::Cpu);
+        let net = TdfaNet::new(loaded.config()?, vb)?;
+        loaded.restore(&vars, None)?;
+        Ok(Self {
+            net,
+            meta: loaded.meta,
+            _vars: vars,
+        })
+    }
+
+    /// The network.
+    pub fn net(&self) -> &TdfaNet {
+        &self.net
+    }
+
+    /// What the checkpoint's sidecar says (step, epoch, metrics).
+    pub fn meta(&self) -> &CheckpointMeta {
+        &self.meta
+    }
+
+    /// The descriptor of the window ending at every scan of every sequence
+    /// in `sequences` (the `indices` of a dataset, for seeding), `[n, d]`
+    /// row-major in sequence then scan order.
+    pub fn describe_sequences(
+        &self,
+        sequences: &[&Sequence],
+        indices: &[usize],
+        seed: u64,
+        progress: &mut dyn Progress,
+    ) -> Result<Vec<f32>> {
+        if sequences.len() != indices.len() {
+            return Err(Error::Model(format!(
+                "{} sequences with {} indices",
+                sequences.len(),
+                indices.len()
+            )));
+        }
+        let fronts: Vec<Vec<FrontEnd>> = sequences
+            .iter()
+            .zip(indices)
+            .map(|(s, &i)| front_ends(&self.net, s, i, seed))
+            .collect();
+        let frames: Vec<FrameRef> = fronts
+            .iter()
+            .enumerate()
+            .flat_map(|(s, f)| (0..f.len()).map(move |scan| FrameRef { sequence: s, scan }))
+            .collect();
+        describe_frames(&self.net, &fronts, &frames, 8, progress)
+    }
+
+    /// [`Self::describe_sequences`] with no progress.
+    pub fn describe(
+        &self,
+        sequences: &[&Sequence],
+        indices: &[usize],
+        seed: u64,
+    ) -> Result<Vec<f32>> {
+        self.describe_sequences(sequences, indices, seed, &mut NoProgress)
+    }
+}
