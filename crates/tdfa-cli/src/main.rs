@@ -102,6 +102,11 @@ enum Command {
         /// Validate on every n-th query.
         #[arg(long, default_value_t = 5)]
         query_stride: usize,
+        /// Hard-negative mining: describe the training frames every this
+        /// many epochs and take the nearest of the drawn candidates as
+        /// negatives (default: random negatives).
+        #[arg(long)]
+        mine_every: Option<usize>,
     },
     /// The whole job on the built-in world: simulate it (or reuse it from
     /// `--out`), train the model and its plain variant (all components
@@ -306,6 +311,7 @@ fn run(command: Command) -> Result<()> {
             resume,
             no_validate,
             query_stride,
+            mine_every,
         } => train::train(train::TrainArgs {
             dataset,
             config,
@@ -316,6 +322,7 @@ fn run(command: Command) -> Result<()> {
             resume,
             validate: !no_validate,
             query_stride,
+            mine_every,
         }),
         Command::Eval {
             dataset,

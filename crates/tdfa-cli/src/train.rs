@@ -55,6 +55,7 @@ pub(crate) struct TrainArgs {
     pub(crate) resume: bool,
     pub(crate) validate: bool,
     pub(crate) query_stride: usize,
+    pub(crate) mine_every: Option<usize>,
 }
 
 pub(crate) fn train(a: TrainArgs) -> Result<()> {
@@ -63,6 +64,7 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         steps_per_epoch: a.steps_per_epoch,
         seed: a.seed,
         tuple: TupleConfig::tiny(),
+        mining_every_epochs: a.mine_every,
         ..Default::default()
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;

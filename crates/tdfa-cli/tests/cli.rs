@@ -231,25 +231,40 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("no sequence `9-9`"));
 
     // Bad inputs: an error naming the problem, a non-zero exit.
+    // A config with an unknown key, and one with a wrong type.
     let bad_cfg = dir.path().join("bad.toml");
-    std::fs::write(
-        &bad_cfg,
-        config.replace("frames = 3", "frames = 3\nframez = 2"),
-    )
-    .expect("write");
+    for (text, says) in [
+        (
+            config.replace("frames = 3", "frames = 3\nframez = 2"),
+            "framez",
+        ),
+        (config.replace("frames = 3", "frames = \"three\""), "frames"),
+    ] {
+        std::fs::write(&bad_cfg, text).expect("write");
+        let out = run(&[
+            &os("train"),
+            &os("--dataset"),
+            data.as_os_str(),
+            &os("--config"),
+            bad_cfg.as_os_str(),
+            &os("--out"),
+            dir.path().join("r2").as_os_str(),
+        ]);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(says) && err.contains("bad.toml"), "{err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
+    }
+    // A simulation preset that does not exist.
     let out = run(&[
-        &os("train"),
-        &os("--dataset"),
-        data.as_os_str(),
-        &os("--config"),
-        bad_cfg.as_os_str(),
+        &os("simulate"),
+        &os("--preset"),
+        &os("huge"),
         &os("--out"),
-        dir.path().join("r2").as_os_str(),
+        dir.path().join("s").as_os_str(),
     ]);
     assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("framez") && err.contains("bad.toml"), "{err}");
-    assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown preset `huge`"));
     let out = run(&[
         &os("eval"),
         &os("--dataset"),

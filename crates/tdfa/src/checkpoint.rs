@@ -27,6 +27,9 @@ pub const CHECKPOINT_VERSION: u32 = 1;
 /// Prefix of the optimiser's moments in the weights file.
 const OPTIM: &str = "optim.";
 
+/// Prefix of the trainer's other state (the mining cache).
+const STATE: &str = "state.";
+
 /// What a checkpoint says besides the tensors.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -43,6 +46,10 @@ pub struct CheckpointMeta {
     pub rng: RngState,
     /// Named metrics (validation recall, loss, ...).
     pub metrics: BTreeMap<String, f64>,
+    /// With hard-negative mining: the epoch whose start the descriptor
+    /// cache (the `state.mining` tensor) was computed at.
+    #[serde(default)]
+    pub mining_epoch: Option<usize>,
 }
 
 /// A `ChaCha8Rng`'s position, to continue its stream exactly.
@@ -113,6 +120,8 @@ pub struct Loaded {
     pub weights: HashMap<String, Tensor>,
     /// The optimiser's moments by name.
     pub optimizer: BTreeMap<String, Tensor>,
+    /// The trainer's other state by name (see [`save_with_state`]).
+    pub state: BTreeMap<String, Tensor>,
 }
 
 impl Loaded {
@@ -174,6 +183,19 @@ pub fn save(
     save_interrupted(dir, name, vars, optim, meta, None)
 }
 
+/// [`save`] with more of the trainer's state (tensors by name, e.g. the
+/// mining cache), which [`load`] returns in [`Loaded::state`].
+pub fn save_with_state(
+    dir: &Path,
+    name: &str,
+    vars: &VarMap,
+    optim: &Adam,
+    state: &BTreeMap<String, Tensor>,
+    meta: &CheckpointMeta,
+) -> Result<PathBuf> {
+    write_checkpoint(dir, name, vars, optim, state, meta, None)
+}
+
 /// [`save`], stopped at `interrupt` as a crash would stop it (for tests);
 /// with `None` it is [`save`].
 pub fn save_interrupted(
@@ -181,6 +203,18 @@ pub fn save_interrupted(
     name: &str,
     vars: &VarMap,
     optim: &Adam,
+    meta: &CheckpointMeta,
+    interrupt: Option<Interrupt>,
+) -> Result<PathBuf> {
+    write_checkpoint(dir, name, vars, optim, &BTreeMap::new(), meta, interrupt)
+}
+
+fn write_checkpoint(
+    dir: &Path,
+    name: &str,
+    vars: &VarMap,
+    optim: &Adam,
+    state: &BTreeMap<String, Tensor>,
     meta: &CheckpointMeta,
     interrupt: Option<Interrupt>,
 ) -> Result<PathBuf> {
@@ -196,6 +230,9 @@ pub fn save_interrupted(
     }
     for (k, t) in optim.state() {
         tensors.insert(format!("{OPTIM}{k}"), t);
+    }
+    for (k, t) in state {
+        tensors.insert(format!("{STATE}{k}"), t.clone());
     }
     let bytes = safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), None)
         .map_err(|e| Error::Checkpoint(format!("serialising the weights: {e}")))?;
@@ -320,19 +357,20 @@ pub fn load(dir: &Path, name: &str, device: &Device) -> Result<Loaded> {
         .map_err(|e| Error::Checkpoint(format!("{}: {e}", path.display())))?;
     let mut weights = HashMap::new();
     let mut optimizer = BTreeMap::new();
+    let mut state = BTreeMap::new();
     for (k, t) in all {
-        match k.strip_prefix(OPTIM) {
-            Some(rest) => {
-                optimizer.insert(rest.to_string(), t);
-            }
-            None => {
-                weights.insert(k, t);
-            }
+        if let Some(rest) = k.strip_prefix(OPTIM) {
+            optimizer.insert(rest.to_string(), t);
+        } else if let Some(rest) = k.strip_prefix(STATE) {
+            state.insert(rest.to_string(), t);
+        } else {
+            weights.insert(k, t);
         }
     }
     Ok(Loaded {
         meta: sidecar.meta,
         weights,
         optimizer,
+        state,
     })
 }

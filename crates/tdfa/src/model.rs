@@ -260,19 +260,51 @@ impl TdfaNet {
         let mut frames = Vec::with_capacity(k);
         for f in 0..k {
             let items = &maps[f * b..(f + 1) * b];
-            // One window (streaming, evaluation) needs no copy.
+            // One window (evaluation) needs no copy.
             frames.push(match items {
                 [one] => one.clone(),
                 _ => Tensor::cat(items, 0)?,
             });
         }
+        let motions: Vec<Vec<MotionSample>> = windows
+            .iter()
+            .map(|w| w.borrow().iter().map(|s| s.motion).collect())
+            .collect();
+        self.describe_maps(frames, &motions, rng)
+    }
+
+    /// The BEV map `[1, C, H, W]` of one front-end scan in evaluation
+    /// mode: what streaming computes once per scan and keeps for the next
+    /// K - 1 windows (in evaluation a scan's map does not depend on the
+    /// others in its batch).
+    pub fn encode(&self, front: &FrontEnd) -> Result<Tensor> {
+        let (mut maps, _) = self.bev.encode_per_scan(&[&front.scan], false)?;
+        maps.pop()
+            .ok_or_else(|| Error::Model("the BEV encoder returned no map".into()))
+    }
+
+    /// The second half of [`Self::describe`]: `frames[f]` is frame `f`'s
+    /// BEV maps `[B, C, H, W]` of B windows (oldest first), `motions[b]`
+    /// window b's K motion samples; with alignment on, the older frames are
+    /// warped by each window's trajectory, then aggregated.
+    pub fn describe_maps(
+        &self,
+        mut frames: Vec<Tensor>,
+        motions: &[Vec<MotionSample>],
+        rng: Option<&mut ChaCha8Rng>,
+    ) -> Result<Tensor> {
+        let k = self.cfg.frames;
+        if frames.len() != k || motions.iter().any(|m| m.len() != k) {
+            return Err(Error::Model(format!(
+                "{} frames and motions of {:?} samples, the model takes {k}",
+                frames.len(),
+                motions.iter().map(Vec::len).collect::<Vec<_>>()
+            )));
+        }
         if self.cfg.alignment && k > 1 {
-            let trajectories = windows
+            let trajectories = motions
                 .iter()
-                .map(|w| {
-                    let motion: Vec<MotionSample> = w.borrow().iter().map(|s| s.motion).collect();
-                    self.aligner.trajectory(&motion)
-                })
+                .map(|m| self.aligner.trajectory(m))
                 .collect::<std::result::Result<Vec<_>, _>>()?;
             for (f, frame) in frames.iter_mut().enumerate().take(k - 1) {
                 let offsets: Vec<FrameOffset> = trajectories.iter().map(|t| t.offsets[f]).collect();

@@ -2,10 +2,12 @@
 
 use std::collections::VecDeque;
 
+use candle::Tensor;
+use tdfa_align::MotionSample;
 use tdfa_radar::{ChaCha8Rng, RadarScan};
 use tdfa_retrieval::{Backend, DescriptorIndex, Exclude};
 
-use crate::model::{FrontEnd, TdfaNet};
+use crate::model::TdfaNet;
 use crate::{Error, Result};
 
 /// How the recogniser queries.
@@ -62,7 +64,9 @@ pub struct Recognition {
 pub struct PlaceRecognizer {
     net: TdfaNet,
     cfg: RecognizerConfig,
-    history: VecDeque<FrontEnd>,
+    /// The last K - 1 (then K) scans' motion and BEV map: each scan is
+    /// encoded once, when it arrives.
+    history: VecDeque<(MotionSample, Tensor)>,
     index: DescriptorIndex,
     times: Vec<f64>,
     positions: Vec<Option<[f64; 3]>>,
@@ -117,16 +121,17 @@ impl PlaceRecognizer {
     ) -> Result<Option<Recognition>> {
         let k = self.net.config().frames;
         let front = self.net.front_end(scan, &mut self.rng);
+        let map = self.net.encode(&front)?;
         if self.history.len() == k {
             self.history.pop_front();
         }
-        self.history.push_back(front);
+        self.history.push_back((front.motion, map));
         if self.history.len() < k {
             return Ok(None);
         }
-        // The K front ends as one slice, without copying their scans.
-        let window: &[FrontEnd] = self.history.make_contiguous();
-        let d = self.net.describe(&[window], None)?;
+        let (motions, frames): (Vec<MotionSample>, Vec<Tensor>) =
+            self.history.iter().map(|(m, t)| (*m, t.clone())).unzip();
+        let d = self.net.describe_maps(frames, &[motions], None)?;
         let d: Vec<f32> = d.flatten_all()?.to_vec1()?;
         let now = scan.timestamp_secs();
         let candidates = if now.is_finite() && !self.index.is_empty() {

@@ -37,6 +37,11 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Tuple shape and the protocol's radii.
     pub tuple: TupleConfig,
+    /// Hard-negative mining: every this many epochs (at the epoch's start)
+    /// every training frame is described with the current weights, and
+    /// each tuple's negatives are the nearest of `tuple.mining_pool` drawn
+    /// candidates. `None`: random negatives.
+    pub mining_every_epochs: Option<usize>,
 }
 
 impl Default for TrainConfig {
@@ -49,7 +54,35 @@ impl Default for TrainConfig {
             beta: 0.1,
             seed: 0,
             tuple: TupleConfig::default(),
+            mining_every_epochs: None,
         }
+    }
+}
+
+/// The descriptor of every training frame (in the sampler's order) at the
+/// start of `epoch`.
+#[derive(Debug, Clone)]
+struct MiningCache {
+    epoch: usize,
+    dim: usize,
+    descriptors: Vec<f32>,
+    row: std::collections::HashMap<tdfa_data::FrameRef, usize>,
+}
+
+impl tdfa_data::NegativeMiner for MiningCache {
+    /// Nearer in descriptor space is harder.
+    fn hardness(&self, query: tdfa_data::FrameRef, candidate: tdfa_data::FrameRef) -> f64 {
+        let (Some(&a), Some(&b)) = (self.row.get(&query), self.row.get(&candidate)) else {
+            return f64::NEG_INFINITY;
+        };
+        let (a, b) = (
+            &self.descriptors[a * self.dim..(a + 1) * self.dim],
+            &self.descriptors[b * self.dim..(b + 1) * self.dim],
+        );
+        -a.iter()
+            .zip(b)
+            .map(|(x, y)| f64::from(x - y).powi(2))
+            .sum::<f64>()
     }
 }
 
@@ -91,6 +124,7 @@ pub struct Trainer {
     sampler: TupleSampler,
     rng: ChaCha8Rng,
     step: usize,
+    mining: Option<MiningCache>,
 }
 
 impl Trainer {
@@ -148,6 +182,7 @@ impl Trainer {
             fronts,
             sampler,
             step: 0,
+            mining: None,
         })
     }
 
@@ -182,10 +217,47 @@ impl Trainer {
         self.cfg.lr * self.cfg.lr_decay.powi(self.epoch() as i32)
     }
 
+    /// The training frames in the sampler's order.
+    fn training_frames(&self) -> Vec<tdfa_data::FrameRef> {
+        (0..self.sampler.len())
+            .filter_map(|i| self.sampler.frame(i))
+            .collect()
+    }
+
+    /// With mining on, describes every training frame when the cache is
+    /// missing or `mining_every_epochs` old.
+    fn refresh_mining(&mut self) -> Result<()> {
+        let Some(every) = self.cfg.mining_every_epochs else {
+            return Ok(());
+        };
+        let epoch = self.epoch();
+        if self
+            .mining
+            .as_ref()
+            .is_some_and(|c| epoch < c.epoch + every.max(1))
+        {
+            return Ok(());
+        }
+        let frames = self.training_frames();
+        let descriptors = self.describe_frames(&frames, 8)?;
+        self.mining = Some(MiningCache {
+            epoch,
+            dim: self.model_cfg.stpdfa.descriptor_dim,
+            descriptors,
+            row: frames.iter().enumerate().map(|(k, f)| (*f, k)).collect(),
+        });
+        Ok(())
+    }
+
     fn sample(&mut self) -> Result<Tuple> {
+        self.refresh_mining()?;
         for _ in 0..100 {
             let i = uniform_index(&mut self.rng, self.sampler.len());
-            if let Some(t) = self.sampler.sample(i, &mut self.rng, None) {
+            let miner = self
+                .mining
+                .as_ref()
+                .map(|m| m as &dyn tdfa_data::NegativeMiner);
+            if let Some(t) = self.sampler.sample(i, &mut self.rng, miner) {
                 return Ok(t);
             }
         }
@@ -240,8 +312,17 @@ impl Trainer {
             optimizer_steps: self.adam.steps(),
             rng: RngState::of(&self.rng),
             metrics,
+            mining_epoch: self.mining.as_ref().map(|m| m.epoch),
         };
-        checkpoint::save(dir, name, &self.vars, &self.adam, &meta)
+        let mut state = std::collections::BTreeMap::new();
+        if let Some(m) = &self.mining {
+            let n = m.descriptors.len() / m.dim.max(1);
+            state.insert(
+                "mining".to_string(),
+                candle::Tensor::from_vec(m.descriptors.clone(), (n, m.dim), &Device::Cpu)?,
+            );
+        }
+        checkpoint::save_with_state(dir, name, &self.vars, &self.adam, &state, &meta)
     }
 
     /// A trainer that continues checkpoint `name` of `dir` exactly where it
@@ -258,6 +339,26 @@ impl Trainer {
         loaded.restore(&trainer.vars, Some(&mut trainer.adam))?;
         trainer.rng = loaded.meta.rng.restore()?;
         trainer.step = loaded.meta.step;
+        // A run resumed without mining ignores a cache it had.
+        let mining = trainer.cfg.mining_every_epochs.is_some();
+        if let (true, Some(epoch), Some(t)) =
+            (mining, loaded.meta.mining_epoch, loaded.state.get("mining"))
+        {
+            let frames = trainer.training_frames();
+            let (n, dim) = t.dims2()?;
+            if n != frames.len() || dim != trainer.model_cfg.stpdfa.descriptor_dim {
+                return Err(Error::Checkpoint(format!(
+                    "the mining cache is {n} x {dim}, the data has {} training frames",
+                    frames.len()
+                )));
+            }
+            trainer.mining = Some(MiningCache {
+                epoch,
+                dim,
+                descriptors: t.flatten_all()?.to_vec1::<f32>()?,
+                row: frames.iter().enumerate().map(|(k, f)| (*f, k)).collect(),
+            });
+        }
         Ok(trainer)
     }
 

@@ -97,6 +97,25 @@ fn windows_of_simulated_scans_give_unit_descriptors() {
         .to_scalar::<f32>()
         .unwrap();
     assert!(diff < 1e-5, "{diff}");
+    // Streaming's path: each scan encoded alone, the window aggregated
+    // from the kept maps, gives the same descriptor to the bit.
+    let maps: Vec<_> = windows[1]
+        .iter()
+        .map(|f| model.encode(f).unwrap())
+        .collect();
+    let motions = vec![windows[1].iter().map(|f| f.motion).collect::<Vec<_>>()];
+    let streamed = model.describe_maps(maps, &motions, None).unwrap();
+    let one: Vec<f32> = model
+        .describe(&windows[1..2], None)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    assert_eq!(
+        streamed.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        one
+    );
     // The plain variant (Table II's first row) runs too.
     let (_vars, plain) = net(ModelConfig::tiny().plain());
     assert_eq!(plain.describe(&windows, None).unwrap().dims(), &[3, 256]);

@@ -132,3 +132,49 @@ fn fit_logs_every_step_and_epoch_and_keeps_latest_and_best() {
         .unwrap();
     assert!(more.is_empty());
 }
+
+#[test]
+fn hard_negative_mining_changes_training_and_resumes_exactly() {
+    let seqs = sequences();
+    // One traversal: each refresh describes fewer frames.
+    let train = [0];
+    let dir = tempfile::tempdir().unwrap();
+    let mined = TrainConfig {
+        steps_per_epoch: 2,
+        mining_every_epochs: Some(1),
+        ..train_cfg()
+    };
+    let random = TrainConfig {
+        mining_every_epochs: None,
+        ..mined.clone()
+    };
+    let mut plain = Trainer::new(small_model(), random, &seqs, &train).unwrap();
+    let mut whole = Trainer::new(small_model(), mined.clone(), &seqs, &train).unwrap();
+    let mut logs = Vec::new();
+    for _ in 0..4 {
+        plain.step().unwrap();
+        logs.push(whole.step().unwrap());
+    }
+    assert_ne!(
+        plain.weights_hash().unwrap(),
+        whole.weights_hash().unwrap(),
+        "mined negatives are other negatives"
+    );
+    // Stopped mid-epoch, after the cache of epoch 1 was computed: the
+    // checkpoint carries the cache, so the rest is the same.
+    let mut first = Trainer::new(small_model(), mined.clone(), &seqs, &train).unwrap();
+    for _ in 0..3 {
+        first.step().unwrap();
+    }
+    first.save(dir.path(), "latest", BTreeMap::new()).unwrap();
+    let meta = tdfa::checkpoint::read_meta(dir.path(), "latest").unwrap();
+    assert_eq!(meta.mining_epoch, Some(1));
+    drop(first);
+    let mut resumed = Trainer::resume(dir.path(), "latest", mined, &seqs, &train).unwrap();
+    let last = resumed.step().unwrap();
+    assert_eq!(last, logs[3]);
+    assert_eq!(
+        resumed.weights_hash().unwrap(),
+        whole.weights_hash().unwrap()
+    );
+}
