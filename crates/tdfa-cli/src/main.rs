@@ -5,8 +5,8 @@
 //! tdfa render --dataset DIR --sequence 1-1 --out view.png [--scan K]
 //! ```
 
-mod demo;
 mod ego;
+mod experiment;
 mod map;
 mod progress;
 mod render;
@@ -116,29 +116,23 @@ enum Command {
     ///
     /// Example: tdfa demo --out target/demo-run
     Demo {
-        /// The output folder (dataset/, runs/, reports/, report.md,
-        /// summary.json).
-        #[arg(long, default_value = "target/demo-run")]
-        out: PathBuf,
-        /// The simulated world: tiny, demo or paper.
-        #[arg(long, default_value = "demo")]
-        world: String,
-        /// The model: a config file or a preset name (tiny, paper).
-        #[arg(long, default_value = "tiny")]
-        model: String,
-        /// Epochs of training (the learning rate decays per epoch).
-        #[arg(long, default_value_t = 3)]
-        epochs: usize,
-        /// Steps (tuples) per epoch.
-        #[arg(long, default_value_t = 40)]
-        steps_per_epoch: usize,
-        /// Seed of the world (added to the preset's), the initialisation
-        /// and the sampling.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Evaluate every n-th query of each set (the databases whole).
-        #[arg(long, default_value_t = 4)]
-        query_stride: usize,
+        #[command(flatten)]
+        run: RunArgs,
+    },
+    /// Reproduce one of the paper's tables on a simulated world: every
+    /// variant trained with the same seed and budget (or continued from
+    /// `--out`), scored per sequence and on "All" by the same queries;
+    /// report.md and summary.json in `--out` (default target/<name>).
+    /// `ablation` is Table II (plain, -DPR, -DPR-FA, -DPR-FA-TSP, the full
+    /// model); `baselines` is Table I (ScanContext, a single-scan model,
+    /// the plain sequential variant, the full model).
+    ///
+    /// Example: tdfa experiment ablation --epochs 6 --steps-per-epoch 100
+    Experiment {
+        /// ablation or baselines.
+        name: String,
+        #[command(flatten)]
+        run: RunArgs,
     },
     /// The radar's ego-velocity per scan (RANSAC, least-squares refit),
     /// from radar files or every scan of a dataset.
@@ -201,6 +195,48 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+}
+
+/// What a demo or an experiment runs on, and how long it trains.
+#[derive(clap::Args)]
+struct RunArgs {
+    /// The output folder (dataset/, runs/, reports/, report.md,
+    /// summary.json); default target/demo-run or target/<experiment>.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// The simulated world: tiny, demo or paper.
+    #[arg(long, default_value = "demo")]
+    world: String,
+    /// The model: a config file or a preset name (tiny, paper).
+    #[arg(long, default_value = "tiny")]
+    model: String,
+    /// Epochs of training (the learning rate decays per epoch).
+    #[arg(long, default_value_t = 3)]
+    epochs: usize,
+    /// Steps (tuples) per epoch.
+    #[arg(long, default_value_t = 40)]
+    steps_per_epoch: usize,
+    /// Seed of the world (added to the preset's), the initialisation and
+    /// the sampling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Evaluate every n-th query of each set (the databases whole).
+    #[arg(long, default_value_t = 4)]
+    query_stride: usize,
+}
+
+impl RunArgs {
+    fn into_args(self, default_out: &str) -> experiment::DemoArgs {
+        experiment::DemoArgs {
+            out: self.out.unwrap_or_else(|| PathBuf::from(default_out)),
+            world: self.world,
+            model: self.model,
+            epochs: self.epochs,
+            steps_per_epoch: self.steps_per_epoch,
+            seed: self.seed,
+            query_stride: self.query_stride,
+        }
+    }
 }
 
 /// A trained model and the sequences it describes.
@@ -356,23 +392,11 @@ fn run(command: Command) -> Result<()> {
                 json,
             } => map::query(&map, &dataset, &sequences, top, json),
         },
-        Command::Demo {
-            out,
-            world,
-            model,
-            epochs,
-            steps_per_epoch,
-            seed,
-            query_stride,
-        } => demo::demo(&demo::DemoArgs {
-            out,
-            world,
-            model,
-            epochs,
-            steps_per_epoch,
-            seed,
-            query_stride,
-        }),
+        Command::Demo { run } => experiment::demo(&run.into_args("target/demo-run")),
+        Command::Experiment { name, run } => {
+            let which = experiment::Experiment::named(&name)?;
+            experiment::run(which, &run.into_args(&format!("target/{name}")))
+        }
         Command::Simulate { preset, out, seed } => {
             let Some(mut cfg) = SimConfig::preset(&preset) else {
                 bail!("unknown preset `{preset}` (tiny, demo, paper)");

@@ -492,3 +492,66 @@ fn ego_velocity_prints_a_json_line_per_scan_and_bad_files_are_one_line_errors() 
         assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
     }
 }
+
+#[test]
+fn the_experiments_train_and_score_every_variant_of_both_tables() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let exe = env!("CARGO_BIN_EXE_tdfa");
+    let model = small_config(dir.path());
+    for (name, methods) in [
+        (
+            "ablation",
+            &[
+                "TDFANet (plain)",
+                "TDFANet-DPR",
+                "TDFANet-DPR-FA",
+                "TDFANet-DPR-FA-TSP",
+                "TDFANet-DPR-FA-TSP-DA",
+            ][..],
+        ),
+        (
+            "baselines",
+            &[
+                "ScanContext",
+                "TDFANet, one scan (small)",
+                "plain sequential (small)",
+                "TDFANet (small)",
+            ][..],
+        ),
+    ] {
+        let out_dir = dir.path().join(name);
+        let out = Command::new(exe)
+            .args(["experiment", name, "--world", "tiny", "--epochs", "1"])
+            .args(["--steps-per-epoch", "1", "--query-stride", "16", "--model"])
+            .arg(&model)
+            .arg("--out")
+            .arg(&out_dir)
+            .output()
+            .expect("run tdfa");
+        assert!(
+            out.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let summary: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out_dir.join("summary.json")).expect("summary.json"),
+        )
+        .expect("JSON");
+        let got: Vec<&str> = summary
+            .as_array()
+            .expect("an array")
+            .iter()
+            .map(|m| m["method"].as_str().expect("method"))
+            .collect();
+        assert_eq!(got, methods, "{name}");
+        let report = std::fs::read_to_string(out_dir.join("report.md")).expect("report.md");
+        assert!(report.starts_with(&format!("# tdfa {name}")), "{report}");
+        assert!(report.contains("| 1-2 |"), "per sequence: {report}");
+    }
+    let out = Command::new(exe)
+        .args(["experiment", "table3"])
+        .output()
+        .expect("run tdfa");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown experiment `table3`"));
+}

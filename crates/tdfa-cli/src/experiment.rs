@@ -11,14 +11,15 @@ use anyhow::{Context, Result, bail};
 use tdfa::baselines::ScanContextConfig;
 use tdfa::data::{Dataset, Radii, TupleConfig};
 use tdfa::eval::{EvalPlan, scancontext_report};
+use tdfa::radar::{EgoVelocityEstimator, RadarScan, remove_dynamic_points, scan_rng};
 use tdfa::retrieval::Report;
 use tdfa::sim::SimConfig;
-use tdfa::{FitData, TrainConfig, Trainer, checkpoint};
+use tdfa::{FitData, ModelConfig, TrainConfig, Trainer, checkpoint};
 
 use crate::progress::Bars;
 use crate::train::{load, model_config};
 
-/// What `tdfa demo` takes.
+/// What `tdfa demo` and `tdfa experiment` take.
 pub(crate) struct DemoArgs {
     pub(crate) out: PathBuf,
     pub(crate) world: String,
@@ -73,7 +74,117 @@ fn world(dir: &Path, world: &str, seed: u64) -> Result<()> {
     Ok(())
 }
 
+/// What an experiment compares.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Experiment {
+    /// The model, its plain variant, ScanContext.
+    Demo,
+    /// Table II: plain, +DPR, +DPR+FA, +DPR+FA+TSP, the full model.
+    Ablation,
+    /// Table I: ScanContext, a single-scan model (K = 1), the plain
+    /// sequential variant, the full model.
+    Baselines,
+}
+
+impl Experiment {
+    /// By name: demo, ablation, baselines.
+    pub(crate) fn named(name: &str) -> Result<Self> {
+        Ok(match name {
+            "demo" => Self::Demo,
+            "ablation" => Self::Ablation,
+            "baselines" => Self::Baselines,
+            other => bail!("unknown experiment `{other}` (ablation, baselines)"),
+        })
+    }
+
+    /// The methods: a name, a run folder, a model (`None`: ScanContext).
+    fn variants(
+        self,
+        full: &ModelConfig,
+        label: &str,
+    ) -> Vec<(String, String, Option<ModelConfig>)> {
+        let v =
+            |name: &str, slug: &str, m: ModelConfig| (name.to_string(), slug.to_string(), Some(m));
+        let plain = full.clone().plain();
+        let with = |f: &dyn Fn(&mut ModelConfig)| {
+            let mut m = plain.clone();
+            f(&mut m);
+            m
+        };
+        let single = {
+            let mut m = full.clone();
+            m.frames = 1;
+            m
+        };
+        let sc = ("ScanContext".to_string(), String::new(), None);
+        match self {
+            Self::Demo => vec![
+                v(&format!("TDFANet ({label})"), "tdfanet", full.clone()),
+                v(&format!("plain TDFANet ({label})"), "plain", plain),
+                sc,
+            ],
+            Self::Ablation => vec![
+                v("TDFANet (plain)", "plain", plain.clone()),
+                v("TDFANet-DPR", "dpr", with(&|m| m.dpr = true)),
+                v(
+                    "TDFANet-DPR-FA",
+                    "dpr-fa",
+                    with(&|m| {
+                        m.dpr = true;
+                        m.alignment = true;
+                    }),
+                ),
+                v(
+                    "TDFANet-DPR-FA-TSP",
+                    "dpr-fa-tsp",
+                    with(&|m| {
+                        m.dpr = true;
+                        m.alignment = true;
+                        m.stpdfa.pyramid = true;
+                    }),
+                ),
+                v("TDFANet-DPR-FA-TSP-DA", "tdfanet", full.clone()),
+            ],
+            Self::Baselines => vec![
+                sc,
+                v(&format!("TDFANet, one scan ({label})"), "single", single),
+                v(&format!("plain sequential ({label})"), "plain", plain),
+                v(&format!("TDFANet ({label})"), "tdfanet", full.clone()),
+            ],
+        }
+    }
+}
+
+/// The static points of every scan (DPR with tdfa-radar's defaults, seeded
+/// per scan), for ScanContext: what TDFANet's DPR gives the model.
+fn static_scans(seqs: &[tdfa::data::Sequence], seed: u64) -> Result<Vec<Vec<RadarScan>>> {
+    use rayon::prelude::*;
+    let est = EgoVelocityEstimator::new(Default::default())?;
+    Ok(seqs
+        .iter()
+        .enumerate()
+        .map(|(s, seq)| {
+            seq.scans
+                .par_iter()
+                .enumerate()
+                .map(|(k, scan)| {
+                    let mut rng = scan_rng(seed ^ (s as u64 + 1).wrapping_mul(0x5c5c), k);
+                    remove_dynamic_points(scan, &est, &mut rng)
+                        .map_or_else(|_| scan.clone(), |d| d.static_scan)
+                })
+                .collect()
+        })
+        .collect())
+}
+
 pub(crate) fn demo(a: &DemoArgs) -> Result<()> {
+    run(Experiment::Demo, a)
+}
+
+/// Trains every model of `experiment` with the same seed and budget (or
+/// continues the checkpoints in `--out`), scores each and ScanContext by
+/// the same plan, and writes the report.
+pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
     let started = Instant::now();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let dataset = a.out.join("dataset");
@@ -93,15 +204,21 @@ pub(crate) fn demo(a: &DemoArgs) -> Result<()> {
     let label = Path::new(&a.model)
         .file_stem()
         .map_or(a.model.clone(), |s| s.to_string_lossy().into_owned());
-    let variants = [
-        (format!("TDFANet ({label})"), "tdfanet", full.clone()),
-        (format!("plain TDFANet ({label})"), "plain", full.plain()),
-    ];
     let mut reports: Vec<(String, Report, f64)> = Vec::new();
-    let mut statics = None;
-    for (method, slug, model) in variants {
+    for (method, slug, model) in experiment.variants(&full, &label) {
         let t = Instant::now();
-        let dir = a.out.join("runs").join(slug);
+        let Some(model) = model else {
+            let statics = static_scans(&seqs, a.seed)?;
+            let sc = scancontext_report(&method, &plan, &statics, &ScanContextConfig::default())?;
+            let (r1, r5, r10, _) = all_row(&sc);
+            println!(
+                "{method}: evaluated in {:.0} s; All: R@1 {r1:.1}, R@5 {r5:.1}, R@10 {r10:.1}",
+                t.elapsed().as_secs_f64()
+            );
+            reports.push((method, sc, t.elapsed().as_secs_f64()));
+            continue;
+        };
+        let dir = a.out.join("runs").join(&slug);
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         let cfg = TrainConfig {
             steps_per_epoch: a.steps_per_epoch,
@@ -138,37 +255,18 @@ pub(crate) fn demo(a: &DemoArgs) -> Result<()> {
             trainer.steps() - before,
             t.elapsed().as_secs_f64()
         );
-        if statics.is_none() {
-            // ScanContext gets the full model's static points (DPR).
-            statics = Some(
-                trainer
-                    .front_ends()
-                    .iter()
-                    .map(|s| s.iter().map(|f| f.scan.clone()).collect::<Vec<_>>())
-                    .collect::<Vec<_>>(),
-            );
-        }
         reports.push((method, report, t.elapsed().as_secs_f64()));
     }
-    let t = Instant::now();
-    let statics = statics.unwrap_or_default();
-    let sc = scancontext_report(
-        "ScanContext",
-        &plan,
-        &statics,
-        &ScanContextConfig::default(),
-    )?;
-    let (r1, r5, r10, _) = all_row(&sc);
-    println!(
-        "ScanContext: evaluated in {:.0} s; All: R@1 {r1:.1}, R@5 {r5:.1}, R@10 {r10:.1}",
-        t.elapsed().as_secs_f64()
-    );
-    reports.push(("ScanContext".to_string(), sc, t.elapsed().as_secs_f64()));
-    write_outputs(a, &reports, started.elapsed().as_secs_f64())
+    write_outputs(experiment, a, &reports, started.elapsed().as_secs_f64())
 }
 
 /// The table, `report.md`, `reports/*.json` and `summary.json`.
-fn write_outputs(a: &DemoArgs, reports: &[(String, Report, f64)], secs: f64) -> Result<()> {
+fn write_outputs(
+    experiment: Experiment,
+    a: &DemoArgs,
+    reports: &[(String, Report, f64)],
+    secs: f64,
+) -> Result<()> {
     let mut table = String::new();
     let names: Vec<&str> = reports
         .first()
@@ -212,7 +310,8 @@ fn write_outputs(a: &DemoArgs, reports: &[(String, Report, f64)], secs: f64) -> 
     }
     println!("\n{table}");
     let mut md = format!(
-        "# tdfa demo\n\nWorld `{}`, model `{}`, {} epochs of {} steps, seed {}, every {} query; {:.0} s in all.\n\n{table}\n",
+        "# tdfa {}\n\nWorld `{}`, model `{}`, {} epochs of {} steps, seed {}, every {} query; {:.0} s in all.\n\n{table}\n",
+        format!("{experiment:?}").to_lowercase(),
         a.world,
         a.model,
         a.epochs,
