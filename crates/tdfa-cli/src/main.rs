@@ -5,6 +5,7 @@
 //! tdfa render --dataset DIR --sequence 1-1 --out view.png [--scan K]
 //! ```
 
+mod bench;
 mod ego;
 mod experiment;
 mod map;
@@ -176,6 +177,27 @@ enum Command {
     Map {
         #[command(subcommand)]
         command: MapCommand,
+    },
+    /// Time the model for `tiny` and `paper`: inference per window,
+    /// streaming through the PlaceRecognizer, one training step (query, 1
+    /// positive, 2 negatives, 1 other), each case in its own process with
+    /// its peak resident memory; a table, and JSON lines to `--out`.
+    ///
+    /// Example: tdfa bench --preset tiny --runs 5
+    Bench {
+        /// Only these presets (repeat it; default: tiny and paper).
+        #[arg(long)]
+        preset: Vec<String>,
+        /// Timed runs per case (the median is reported).
+        #[arg(long, default_value_t = 5)]
+        runs: usize,
+        /// Where the JSON lines go.
+        #[arg(long, default_value = "target/bench.jsonl")]
+        out: PathBuf,
+        /// Run one case here (inference, streaming, training); used by the
+        /// parent run.
+        #[arg(long, hide = true)]
+        case: Option<String>,
     },
     /// Evaluate a checkpoint by the protocol: Recall@1/5/10 per query
     /// sequence and "All".
@@ -392,6 +414,17 @@ fn run(command: Command) -> Result<()> {
                 json,
             } => map::query(&map, &dataset, &sequences, top, json),
         },
+        Command::Bench {
+            preset,
+            runs,
+            out,
+            case,
+        } => bench::bench(&bench::BenchArgs {
+            case,
+            preset,
+            runs,
+            out,
+        }),
         Command::Demo { run } => experiment::demo(&run.into_args("target/demo-run")),
         Command::Experiment { name, run } => {
             let which = experiment::Experiment::named(&name)?;

@@ -555,3 +555,35 @@ fn the_experiments_train_and_score_every_variant_of_both_tables() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown experiment `table3`"));
 }
+
+#[test]
+fn a_bench_case_prints_its_median_and_peak_memory() {
+    let exe = env!("CARGO_BIN_EXE_tdfa");
+    let out = Command::new(exe)
+        .args([
+            "bench",
+            "--case",
+            "inference",
+            "--preset",
+            "tiny",
+            "--runs",
+            "1",
+        ])
+        .output()
+        .expect("run tdfa");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let line: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+    assert_eq!(line["case"], "inference");
+    assert!(line["median_ms"].as_f64().expect("median") > 0.0);
+    assert!(line["peak_rss_bytes"].as_u64().expect("peak RSS") > 1 << 20);
+    let out = Command::new(exe)
+        .args(["bench", "--case", "juggling", "--preset", "tiny"])
+        .output()
+        .expect("run tdfa");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown case `juggling`"));
+}

@@ -26,6 +26,8 @@ use std::path::Path;
 
 /// The tensor library the model runs on (its `Device`, `Tensor`).
 pub use candle;
+/// Its layers and variable store (`VarMap`, `VarBuilder`).
+pub use candle_nn;
 pub use tdfa_data as data;
 pub use tdfa_radar as radar;
 pub use tdfa_sim as sim;

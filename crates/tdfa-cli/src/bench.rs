@@ -1,0 +1,206 @@
+//! `tdfa bench`: the performance issue's table. For `tiny` and `paper`:
+//! descriptor inference per window, streaming throughput through the
+//! `PlaceRecognizer`, and one training step on a tuple of query + 1
+//! positive + 2 negatives + 1 other, each in a process of its own so that
+//! its peak resident memory is its own.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use tdfa::candle::{DType, Device};
+use tdfa::candle_nn::VarMap;
+use tdfa::data::{Sequence, TupleConfig};
+use tdfa::{
+    FrontEnd, ModelConfig, PlaceRecognizer, RecognizerConfig, TdfaNet, TrainConfig, Trainer,
+    seeded_var_builder,
+};
+
+/// The cases, in table order: (preset, what).
+const CASES: [(&str, &str); 6] = [
+    ("tiny", "inference"),
+    ("tiny", "streaming"),
+    ("tiny", "training"),
+    ("paper", "inference"),
+    ("paper", "streaming"),
+    ("paper", "training"),
+];
+
+/// Peak resident memory of this process (`VmHWM`), bytes.
+fn peak_rss() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+/// The `demo` world's first two traversals of town 1 (about 400 scans
+/// each, the sizes the PyTorch figures used).
+fn world() -> Result<Vec<Sequence>> {
+    let mut cfg = tdfa::sim::SimConfig::preset("demo").context("the demo preset")?;
+    cfg.scenarios.truncate(1);
+    cfg.scenarios[0].traversals.truncate(2);
+    let mount = cfg.sensor.mount_height_m;
+    Ok(tdfa::sim::simulate(&cfg)?
+        .into_iter()
+        .map(|s| tdfa::sequence_from_sim(s, mount))
+        .collect())
+}
+
+/// Runs one case in this process and prints its JSON line.
+pub(crate) fn case(preset: &str, what: &str, runs: usize) -> Result<()> {
+    let model = ModelConfig::preset(preset).with_context(|| format!("no preset `{preset}`"))?;
+    let seqs = world()?;
+    let runs = runs.max(1);
+    let (median_ms, unit) = match what {
+        "inference" => {
+            let vars = VarMap::new();
+            let net = TdfaNet::new(
+                model,
+                seeded_var_builder(&vars, 0, DType::F32, &Device::Cpu),
+            )?;
+            let fronts: Vec<FrontEnd> = tdfa::front_ends(&net, &seqs[0], 0, 0);
+            let k = net.config().frames;
+            let mut times = Vec::new();
+            // One warm-up, then `runs` windows along the route.
+            for r in 0..=runs {
+                let end = (k + r * 7) % fronts.len().max(k);
+                let w = &fronts[end.max(k) - k..end.max(k)];
+                let t = Instant::now();
+                let d = net.describe(&[w], None)?;
+                std::hint::black_box(d.flatten_all()?.to_vec1::<f32>()?);
+                if r > 0 {
+                    times.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+            (median(times), "ms per descriptor")
+        }
+        "streaming" => {
+            let vars = VarMap::new();
+            let net = TdfaNet::new(
+                model,
+                seeded_var_builder(&vars, 0, DType::F32, &Device::Cpu),
+            )?;
+            let mut rec = PlaceRecognizer::new(
+                net,
+                RecognizerConfig::default(),
+                tdfa::radar::scan_rng(0, 0),
+            )?;
+            let scans = &seqs[0].scans;
+            let n = (runs * 3).clamp(6, scans.len());
+            // The first K - 1 scans fill the history; time the rest.
+            let k = ModelConfig::preset(preset).map_or(3, |m| m.frames);
+            for s in &scans[..k - 1] {
+                rec.push(s, None)?;
+            }
+            let t = Instant::now();
+            for s in &scans[k - 1..n] {
+                rec.push(s, None)?;
+            }
+            let per = t.elapsed().as_secs_f64() * 1e3 / (n - (k - 1)) as f64;
+            (per, "ms per scan (1000 / this = scans per second)")
+        }
+        "training" => {
+            let cfg = TrainConfig {
+                steps_per_epoch: 1000,
+                tuple: TupleConfig {
+                    positives: 1,
+                    negatives: 2,
+                    ..TupleConfig::default()
+                },
+                ..Default::default()
+            };
+            let mut trainer = Trainer::new(model, cfg, &seqs, &[0, 1])?;
+            let mut times = Vec::new();
+            for r in 0..=runs {
+                let t = Instant::now();
+                trainer.step()?;
+                if r > 0 {
+                    times.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+            (median(times), "ms per step (5 windows)")
+        }
+        other => bail!("unknown case `{other}` (inference, streaming, training)"),
+    };
+    let line = serde_json::json!({
+        "preset": preset, "case": what, "median_ms": median_ms, "unit": unit,
+        "runs": runs, "peak_rss_bytes": peak_rss(),
+        "threads": rayon_threads(),
+    });
+    crate::emit(line)
+}
+
+fn rayon_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// Runs every case in a child process, prints the table and writes the
+/// JSON lines to `out`.
+pub(crate) fn all(presets: &[String], runs: usize, out: &Path) -> Result<()> {
+    let exe = std::env::current_exe().context("finding the tdfa binary")?;
+    let mut rows: Vec<serde_json::Value> = Vec::new();
+    for (preset, what) in CASES {
+        if !presets.is_empty() && !presets.iter().any(|p| p == preset) {
+            continue;
+        }
+        eprintln!("bench: {preset} {what} ...");
+        let o = std::process::Command::new(&exe)
+            .args(["bench", "--case", what, "--preset", preset, "--runs"])
+            .arg(runs.to_string())
+            .output()
+            .with_context(|| format!("running {}", exe.display()))?;
+        if !o.status.success() {
+            bail!(
+                "bench case {preset} {what} failed: {}",
+                String::from_utf8_lossy(&o.stderr).trim()
+            );
+        }
+        let line: serde_json::Value = serde_json::from_slice(&o.stdout)
+            .with_context(|| format!("the output of case {preset} {what}"))?;
+        rows.push(line);
+    }
+    println!("| preset | case | median | peak RSS |\n|---|---|---|---|");
+    for r in &rows {
+        let rss = r["peak_rss_bytes"]
+            .as_f64()
+            .map_or("-".to_string(), |b| format!("{:.2} GB", b / 1e9));
+        println!(
+            "| {} | {} | {:.1} {} | {rss} |",
+            r["preset"].as_str().unwrap_or("?"),
+            r["case"].as_str().unwrap_or("?"),
+            r["median_ms"].as_f64().unwrap_or(f64::NAN),
+            r["unit"].as_str().unwrap_or(""),
+        );
+    }
+    let text: String = rows.iter().map(|r| format!("{r}\n")).collect();
+    tdfa::data::fsutil::write_atomic(out, text.as_bytes())
+        .with_context(|| format!("writing {}", out.display()))?;
+    println!("JSON lines: {}", out.display());
+    Ok(())
+}
+
+/// What `tdfa bench` takes.
+pub(crate) struct BenchArgs {
+    pub(crate) case: Option<String>,
+    pub(crate) preset: Vec<String>,
+    pub(crate) runs: usize,
+    pub(crate) out: PathBuf,
+}
+
+pub(crate) fn bench(a: &BenchArgs) -> Result<()> {
+    match &a.case {
+        Some(case_name) => {
+            let [preset] = a.preset.as_slice() else {
+                bail!("--case takes one --preset");
+            };
+            case(preset, case_name, a.runs)
+        }
+        None => all(&a.preset, a.runs, &a.out),
+    }
+}
