@@ -77,6 +77,39 @@ impl Aligner {
         sample_bilinear(maps, &coords)
     }
 
+    /// Warps maps at a coarser level of a stride-2 pyramid built on this
+    /// grid, `[N, C, H / 2^level, W / 2^level]` (rounded up): the offsets'
+    /// translations in cells divided by `2^level` (a cell of level `l` sits
+    /// over cell `2^l i` of the grid). Translations only: an offset that
+    /// rotates is an error (warp the full-resolution map instead).
+    pub fn warp_level(&self, maps: &Tensor, offsets: &[FrameOffset], level: u32) -> Result<Tensor> {
+        let (n, _, h, w) = maps.dims4()?;
+        let scale = f64::from(1u32 << level.min(16));
+        let expect = (
+            self.grid.rows.div_ceil(1 << level.min(16)),
+            self.grid.cols.div_ceil(1 << level.min(16)),
+        );
+        if (h, w) != expect || offsets.len() != n {
+            return Err(Error::Mismatch(format!(
+                "level-{level} maps {:?} with {} offsets, expected {} x {}",
+                maps.dims(),
+                offsets.len(),
+                expect.0,
+                expect.1
+            )));
+        }
+        if !offsets.iter().all(FrameOffset::is_translation) {
+            return Err(Error::Mismatch(
+                "a coarser level can only be translated, and an offset rotates".into(),
+            ));
+        }
+        let shifts: Vec<[f64; 2]> = offsets
+            .iter()
+            .map(|o| [o.shift_cells[0] / scale, o.shift_cells[1] / scale])
+            .collect();
+        translate(maps, &shifts, self.path)
+    }
+
     /// Aligns one window: `maps[k]` is frame k's map `[1, C, H, W]` (or a
     /// batch of windows' frame k, `[N, C, H, W]`, with one trajectory per
     /// window), oldest first. Returns the maps with every older frame

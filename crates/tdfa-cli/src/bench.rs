@@ -17,12 +17,14 @@ use tdfa::{
 };
 
 /// The cases, in table order: (preset, what).
-const CASES: [(&str, &str); 6] = [
+const CASES: [(&str, &str); 8] = [
     ("tiny", "inference"),
     ("tiny", "streaming"),
+    ("tiny", "streaming-cached"),
     ("tiny", "training"),
     ("paper", "inference"),
     ("paper", "streaming"),
+    ("paper", "streaming-cached"),
     ("paper", "training"),
 ];
 
@@ -126,7 +128,9 @@ pub(crate) fn case(preset: &str, what: &str, runs: usize) -> Result<()> {
             }
             (median(times), "ms per step (5 windows)")
         }
-        other => bail!("unknown case `{other}` (inference, streaming, training)"),
+        other => bail!(
+            "unknown case `{other}` (inference, streaming, streaming-cached, training)"
+        ),
     };
     let line = serde_json::json!({
         "preset": preset, "case": what, "median_ms": median_ms, "unit": unit,

@@ -216,6 +216,14 @@ enum Command {
         /// One JSON object a line instead of a markdown table.
         #[arg(long)]
         json: bool,
+        /// Describe by the cached streaming path (each scan's pyramid
+        /// levels computed once and translated per level) instead of the
+        /// exact one, to measure the recall it keeps.
+        #[arg(long)]
+        cached_pyramid: bool,
+        /// Evaluate every n-th query of each set (the databases whole).
+        #[arg(long, default_value_t = 1)]
+        query_stride: usize,
     },
 }
 
@@ -387,7 +395,16 @@ fn run(command: Command) -> Result<()> {
             run,
             checkpoint,
             json,
-        } => train::eval(&dataset, &run, &checkpoint, json),
+            cached_pyramid,
+            query_stride,
+        } => train::eval(&train::EvalArgs {
+            dataset,
+            run,
+            checkpoint,
+            json,
+            cached_pyramid,
+            query_stride,
+        }),
         Command::EgoVelocity {
             files,
             format,

@@ -101,7 +101,18 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-pub(crate) fn eval(dataset: &Path, run: &Path, name: &str, json: bool) -> Result<()> {
+/// What `tdfa eval` takes.
+pub(crate) struct EvalArgs {
+    pub(crate) dataset: PathBuf,
+    pub(crate) run: PathBuf,
+    pub(crate) checkpoint: String,
+    pub(crate) json: bool,
+    pub(crate) cached_pyramid: bool,
+    pub(crate) query_stride: usize,
+}
+
+pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
+    let (dataset, run, name) = (&a.dataset, &a.run, a.checkpoint.as_str());
     let (ds, seqs, train) = load(dataset)?;
     let cfg = TrainConfig {
         tuple: TupleConfig::tiny(),
@@ -109,16 +120,21 @@ pub(crate) fn eval(dataset: &Path, run: &Path, name: &str, json: bool) -> Result
     };
     let trainer = Trainer::resume(run, name, cfg, &seqs, &train)
         .with_context(|| format!("loading checkpoint `{name}` of {}", run.display()))?;
-    let title = format!("TDFANet ({}) on {}", name, dataset.display());
+    let path = if a.cached_pyramid { ", cached pyramid" } else { "" };
+    let title = format!("TDFANet ({name}{path}) on {}", dataset.display());
     let plan = tdfa::eval::EvalPlan::new(
         &seqs,
         &ds.manifest().train_only_scenarios,
         tdfa::data::Radii::default(),
-        1,
+        a.query_stride,
     );
-    let report =
-        trainer.evaluate_plan_with(&plan, &title, &mut crate::progress::Bars::new("tdfa eval"))?;
-    if json {
+    let mut bars = crate::progress::Bars::new("tdfa eval");
+    let report = if a.cached_pyramid {
+        trainer.evaluate_plan_cached(&plan, &title, &mut bars)?
+    } else {
+        trainer.evaluate_plan_with(&plan, &title, &mut bars)?
+    };
+    if a.json {
         for set in &report.sets {
             let e = &set.evaluation;
             let at = |n: usize| e.recall.get(n - 1).copied().unwrap_or(0.0);

@@ -83,12 +83,12 @@ impl Stpdfa {
     /// frame k's map `[B, C, H, W]`, oldest first, the newest last.
     /// Training is `rng` (BatchNorm on batch statistics, dropout masks from
     /// it); `None` is evaluation.
-    pub fn forward(&self, frames: &[Tensor], mut rng: Option<&mut ChaCha8Rng>) -> Result<Tensor> {
+    pub fn forward(&self, frames: &[Tensor], rng: Option<&mut ChaCha8Rng>) -> Result<Tensor> {
         let train = rng.is_some();
         let Some(newest) = frames.last() else {
             return Err(Error::Mismatch("a window of no frames".into()));
         };
-        let (b, c, _, _) = newest.dims4()?;
+        let (_, c, _, _) = newest.dims4()?;
         if c != self.cfg.channels || frames.iter().any(|f| f.dims() != newest.dims()) {
             return Err(Error::Mismatch(format!(
                 "frames of {:?}, expected equal [B, {}, H, W]",
@@ -98,13 +98,42 @@ impl Stpdfa {
         }
         let k = frames.len();
         let batch = Tensor::cat(frames, 0)?;
-        let levels = match &self.pyramid {
-            Some(p) => p.forward(&batch, train)?,
-            None => vec![batch],
+        let levels = self.levels(&batch, train)?;
+        self.forward_levels(&levels, k, rng)
+    }
+
+    /// The pyramid's levels of maps `[N, C, H, W]` (finest first; the maps
+    /// alone without the pyramid). In evaluation each item's levels depend
+    /// on it alone, so streaming can compute a scan's levels once.
+    pub fn levels(&self, maps: &Tensor, train: bool) -> Result<Vec<Tensor>> {
+        match &self.pyramid {
+            Some(p) => p.forward(maps, train),
+            None => Ok(vec![maps.clone()]),
+        }
+    }
+
+    /// The DFA layers and the head on given levels: `levels[l]` holds K
+    /// frames of B windows at level `l`, `[K B, C_l, H_l, W_l]`, frame-major
+    /// (all windows' oldest frame first), the newest frame last.
+    pub fn forward_levels(
+        &self,
+        levels: &[Tensor],
+        k: usize,
+        mut rng: Option<&mut ChaCha8Rng>,
+    ) -> Result<Tensor> {
+        let need = if self.pyramid.is_some() { LEVELS } else { 1 };
+        let Some(first) = levels.first().filter(|_| levels.len() == need && k > 0) else {
+            return Err(Error::Mismatch(format!(
+                "{} levels of {k} frames, the aggregator takes {need}",
+                levels.len()
+            )));
         };
+        let b = first.dim(0)? / k;
         let mut above: Option<(Tensor, (usize, usize))> = None;
         for (l, layer) in &self.layers {
-            let level = &levels[*l];
+            let level = levels
+                .get(*l)
+                .ok_or_else(|| Error::Mismatch(format!("no level {l}")))?;
             let (_, _, h, w) = level.dims4()?;
             let tokens = to_tokens(level)?;
             let current = tokens.narrow(0, (k - 1) * b, b)?;

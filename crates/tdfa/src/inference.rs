@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use candle::{DType, Device};
+use candle::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use rayon::prelude::*;
 use tdfa_data::{FrameRef, Sequence};
@@ -63,6 +63,63 @@ pub fn describe_frames(
         let d = net.describe(&windows, None)?;
         out.extend(d.flatten_all()?.to_vec1::<f32>()?);
         progress.advance(i * batch + chunk.len(), "");
+    }
+    progress.finish();
+    Ok(out)
+}
+
+/// [`describe_frames`] the way the cached streaming path computes them
+/// ([`TdfaNet::describe_cached`]): each sequence is walked in order, each
+/// scan's pyramid levels computed once and kept for the next K - 1
+/// windows. `frames` must be sorted (as [`crate::eval::EvalPlan`] keeps
+/// them).
+pub fn describe_frames_cached(
+    net: &TdfaNet,
+    fronts: &[Vec<FrontEnd>],
+    frames: &[FrameRef],
+    progress: &mut dyn Progress,
+) -> Result<Vec<f32>> {
+    if frames.windows(2).any(|w| w[0] > w[1]) {
+        return Err(Error::Model("frames to describe must be sorted".into()));
+    }
+    let k = net.config().frames.max(1);
+    let mut out = Vec::with_capacity(frames.len() * net.config().stpdfa.descriptor_dim);
+    progress.start("describing", 0, frames.len());
+    let mut done = 0;
+    let mut start = 0;
+    while start < frames.len() {
+        let seq = frames[start].sequence;
+        let end = start + frames[start..].partition_point(|f| f.sequence == seq);
+        let fs = fronts
+            .get(seq)
+            .ok_or_else(|| Error::Model(format!("no sequence {seq}")))?;
+        // (scan, its levels) of the last K scans walked.
+        let mut kept: std::collections::VecDeque<(usize, Vec<Tensor>)> =
+            std::collections::VecDeque::with_capacity(k);
+        for f in &frames[start..end] {
+            let w = window(fronts, k, *f)?;
+            let newest = f.scan.max(k - 1).min(fs.len() - 1);
+            let first = newest + 1 - w.len();
+            // Walk forward to `newest`, encoding each scan once.
+            let mut next = kept.back().map_or(first, |(s, _)| s + 1).max(first);
+            while next <= newest {
+                if kept.len() == k {
+                    kept.pop_front();
+                }
+                kept.push_back((next, net.encode_levels(&fs[next])?));
+                next += 1;
+            }
+            while kept.front().is_some_and(|(s, _)| *s < first) {
+                kept.pop_front();
+            }
+            let levels: Vec<Vec<Tensor>> = kept.iter().map(|(_, l)| l.clone()).collect();
+            let motions: Vec<_> = w.iter().map(|f| f.motion).collect();
+            let d = net.describe_cached(&levels, &motions)?;
+            out.extend(d.flatten_all()?.to_vec1::<f32>()?);
+            done += 1;
+            progress.advance(done, "");
+        }
+        start = end;
     }
     progress.finish();
     Ok(out)

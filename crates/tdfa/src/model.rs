@@ -283,6 +283,62 @@ impl TdfaNet {
             .ok_or_else(|| Error::Model("the BEV encoder returned no map".into()))
     }
 
+    /// The pyramid levels `[1, C_l, H_l, W_l]` of one front-end scan's BEV
+    /// map, unaligned, in evaluation mode: what the cached streaming path
+    /// keeps per scan (just the map when the pyramid is off).
+    pub fn encode_levels(&self, front: &FrontEnd) -> Result<Vec<Tensor>> {
+        let map = self.encode(front)?;
+        Ok(self.aggregator.levels(&map, false)?)
+    }
+
+    /// One window's descriptor `[1, d]` from its scans' cached levels
+    /// (`levels[f]` from [`Self::encode_levels`], oldest first): each older
+    /// frame's level `l` is translated by its offset divided by `2^l`
+    /// instead of re-running the pyramid on the aligned map. An
+    /// approximation of [`Self::describe`] (a stride-2 pyramid is not
+    /// shift-equivariant), so the recall it keeps is measured
+    /// (docs/benchmarks.md); a trajectory with rotation is an error.
+    pub fn describe_cached(
+        &self,
+        levels: &[Vec<Tensor>],
+        motions: &[MotionSample],
+    ) -> Result<Tensor> {
+        let k = self.cfg.frames;
+        if levels.len() != k || motions.len() != k {
+            return Err(Error::Model(format!(
+                "{} frames of levels and {} motion samples, the model takes {k}",
+                levels.len(),
+                motions.len()
+            )));
+        }
+        let n_levels = levels[0].len();
+        let offsets = if self.cfg.alignment && k > 1 {
+            Some(self.aligner.trajectory(motions)?.offsets)
+        } else {
+            None
+        };
+        let mut per_level = Vec::with_capacity(n_levels);
+        for l in 0..n_levels {
+            let frames = levels
+                .iter()
+                .enumerate()
+                .map(|(f, lv)| {
+                    let t = lv.get(l).ok_or_else(|| {
+                        Error::Model(format!("frame {f} has {} levels, not {n_levels}", lv.len()))
+                    })?;
+                    match &offsets {
+                        Some(o) if f + 1 < k => {
+                            Ok(self.aligner.warp_level(t, &o[f..=f], l as u32)?)
+                        }
+                        _ => Ok(t.clone()),
+                    }
+                })
+                .collect::<Result<Vec<Tensor>>>()?;
+            per_level.push(Tensor::cat(&frames, 0)?);
+        }
+        Ok(self.aggregator.forward_levels(&per_level, k, None)?)
+    }
+
     /// The second half of [`Self::describe`]: `frames[f]` is frame `f`'s
     /// BEV maps `[B, C, H, W]` of B windows (oldest first), `motions[b]`
     /// window b's K motion samples; with alignment on, the older frames are

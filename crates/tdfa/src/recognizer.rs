@@ -23,6 +23,12 @@ pub struct RecognizerConfig {
     pub max_distance_sq: Option<f32>,
     /// The index's search (exact flat scan by default).
     pub backend: Backend,
+    /// Keep each scan's pyramid levels and translate them per level
+    /// ([`TdfaNet::describe_cached`]) instead of keeping its BEV map and
+    /// re-running the pyramid on every aligned window: the pyramid runs
+    /// once per scan, not K times. An approximation; its recall against
+    /// the exact path is in docs/benchmarks.md.
+    pub cached_pyramid: bool,
 }
 
 impl Default for RecognizerConfig {
@@ -32,6 +38,7 @@ impl Default for RecognizerConfig {
             exclude_recent_secs: 30.0,
             max_distance_sq: None,
             backend: Backend::Flat,
+            cached_pyramid: false,
         }
     }
 }
@@ -64,9 +71,10 @@ pub struct Recognition {
 pub struct PlaceRecognizer {
     net: TdfaNet,
     cfg: RecognizerConfig,
-    /// The last K - 1 (then K) scans' motion and BEV map: each scan is
-    /// encoded once, when it arrives.
-    history: VecDeque<(MotionSample, Tensor)>,
+    /// The last K - 1 (then K) scans' motion and BEV map (with
+    /// `cached_pyramid`, its pyramid levels): each scan is encoded once,
+    /// when it arrives.
+    history: VecDeque<(MotionSample, Vec<Tensor>)>,
     index: DescriptorIndex,
     times: Vec<f64>,
     positions: Vec<Option<[f64; 3]>>,
@@ -121,17 +129,26 @@ impl PlaceRecognizer {
     ) -> Result<Option<Recognition>> {
         let k = self.net.config().frames;
         let front = self.net.front_end(scan, &mut self.rng);
-        let map = self.net.encode(&front)?;
+        let kept = if self.cfg.cached_pyramid {
+            self.net.encode_levels(&front)?
+        } else {
+            vec![self.net.encode(&front)?]
+        };
         if self.history.len() == k {
             self.history.pop_front();
         }
-        self.history.push_back((front.motion, map));
+        self.history.push_back((front.motion, kept));
         if self.history.len() < k {
             return Ok(None);
         }
-        let (motions, frames): (Vec<MotionSample>, Vec<Tensor>) =
+        let (motions, kept): (Vec<MotionSample>, Vec<Vec<Tensor>>) =
             self.history.iter().map(|(m, t)| (*m, t.clone())).unzip();
-        let d = self.net.describe_maps(frames, &[motions], None)?;
+        let d = if self.cfg.cached_pyramid {
+            self.net.describe_cached(&kept, &motions)?
+        } else {
+            let frames = kept.into_iter().flatten().collect();
+            self.net.describe_maps(frames, &[motions], None)?
+        };
         let d: Vec<f32> = d.flatten_all()?.to_vec1()?;
         let now = scan.timestamp_secs();
         let candidates = if now.is_finite() && !self.index.is_empty() {

@@ -420,6 +420,24 @@ impl Trainer {
         self.evaluate_plan_with(plan, title, &mut NoProgress)
     }
 
+    /// [`Self::evaluate_plan_with`] by the cached streaming path
+    /// ([`crate::describe_frames_cached`]): to measure the recall it
+    /// keeps.
+    pub fn evaluate_plan_cached(
+        &self,
+        plan: &EvalPlan,
+        title: &str,
+        progress: &mut dyn Progress,
+    ) -> Result<Report> {
+        let all = crate::inference::describe_frames_cached(
+            &self.net,
+            &self.fronts,
+            &plan.frames,
+            progress,
+        )?;
+        descriptor_report(title, plan, &all, self.model_cfg.stpdfa.descriptor_dim)
+    }
+
     /// [`Self::evaluate_plan`], reporting to `progress`.
     pub fn evaluate_plan_with(
         &self,

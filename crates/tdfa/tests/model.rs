@@ -192,3 +192,51 @@ fn the_loss_reaches_every_variable_of_the_model() {
     assert!(data.keys().any(|k| k.starts_with("bev.")));
     assert!(data.keys().any(|k| k.starts_with("stpdfa.dfa0.attention")));
 }
+
+#[test]
+fn the_cached_pyramid_path_equals_the_exact_one_where_it_should() {
+    let max_diff = |a: &[f32], b: &[f32]| {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    };
+    let vec = |t: candle::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    // Without the pyramid there is nothing to approximate: the walk over a
+    // sequence (early scans, gaps, repeats) gives describe_frames' values.
+    let mut cfg = ModelConfig::tiny();
+    cfg.stpdfa.pyramid = false;
+    let (_vars, flat) = net(cfg);
+    let fronts = vec![front_ends(&flat)];
+    let frames: Vec<tdfa::data::FrameRef> = [0, 1, 2, 3, 9, 10, 40, 41, 42, 90]
+        .iter()
+        .map(|&scan| tdfa::data::FrameRef { sequence: 0, scan })
+        .collect();
+    let exact = tdfa::describe_frames(&flat, &fronts, &frames, 4, &mut tdfa::NoProgress).unwrap();
+    let cached =
+        tdfa::describe_frames_cached(&flat, &fronts, &frames, &mut tdfa::NoProgress).unwrap();
+    assert!(max_diff(&exact, &cached) < 1e-6);
+    // With the pyramid and a car at rest (no shift), levels of the maps
+    // are the levels of the aligned maps.
+    let (_vars, full) = net(ModelConfig::tiny());
+    let mut still: Vec<FrontEnd> = front_ends(&full)[20..23].to_vec();
+    for f in &mut still {
+        f.motion.velocity_mps = [0.0; 3];
+    }
+    let levels: Vec<Vec<candle::Tensor>> = still
+        .iter()
+        .map(|f| full.encode_levels(f).unwrap())
+        .collect();
+    assert_eq!(levels[0].len(), 4);
+    let motions: Vec<_> = still.iter().map(|f| f.motion).collect();
+    let cached = vec(full.describe_cached(&levels, &motions).unwrap());
+    let exact = vec(full.describe(&[&still[..]], None).unwrap());
+    assert!(
+        max_diff(&exact, &cached) < 1e-5,
+        "{}",
+        max_diff(&exact, &cached)
+    );
+    // A window of the wrong length is an error.
+    assert!(full.describe_cached(&levels[..2], &motions[..2]).is_err());
+}

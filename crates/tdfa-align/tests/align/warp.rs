@@ -202,3 +202,38 @@ fn bad_warp_inputs_are_errors() {
     assert!(translate(&flat, &[[0.0, 0.0]], WarpPath::Auto).is_err());
     assert!(sample_bilinear(&map, &[vec![[0.0, 0.0]; 16]]).is_err());
 }
+
+#[test]
+fn a_coarser_level_moves_by_the_shift_over_its_stride() {
+    let grid = Grid {
+        x_min_m: 0.0,
+        y_min_m: -4.0,
+        cell_m: [1.0, 1.0],
+        rows: 9,
+        cols: 8,
+    };
+    let aligner = Aligner::new(AlignConfig::default(), grid).unwrap();
+    let offset = FrameOffset {
+        shift_m: [3.0, -2.0],
+        shift_cells: [3.0, -2.0],
+        yaw_rad: 0.0,
+    };
+    // Level 1 of a 9 x 8 grid is 5 x 4; the shift there is half.
+    let level1 = noise_map((1, 2, 5, 4), 3, DType::F64);
+    let got = aligner.warp_level(&level1, &[offset], 1).unwrap();
+    let want = translate(&level1, &[[1.5, -1.0]], WarpPath::Auto).unwrap();
+    assert_eq!(values(&got), values(&want));
+    // Level 0 is the warp itself.
+    let level0 = noise_map((1, 2, 9, 8), 4, DType::F64);
+    assert_eq!(
+        values(&aligner.warp_level(&level0, &[offset], 0).unwrap()),
+        values(&aligner.warp(&level0, &[offset]).unwrap())
+    );
+    // The wrong size for the level, or a rotation, is an error.
+    assert!(aligner.warp_level(&level0, &[offset], 1).is_err());
+    let turning = FrameOffset {
+        yaw_rad: 0.1,
+        ..offset
+    };
+    assert!(aligner.warp_level(&level1, &[turning], 1).is_err());
+}
