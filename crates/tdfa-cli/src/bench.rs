@@ -128,9 +128,7 @@ pub(crate) fn case(preset: &str, what: &str, runs: usize) -> Result<()> {
             }
             (median(times), "ms per step (5 windows)")
         }
-        other => bail!(
-            "unknown case `{other}` (inference, streaming, streaming-cached, training)"
-        ),
+        other => bail!("unknown case `{other}` (inference, streaming, streaming-cached, training)"),
     };
     let line = serde_json::json!({
         "preset": preset, "case": what, "median_ms": median_ms, "unit": unit,

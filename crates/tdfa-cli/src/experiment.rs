@@ -10,16 +10,19 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use tdfa::baselines::ScanContextConfig;
 use tdfa::data::{Dataset, Radii, TupleConfig};
-use tdfa::eval::{EvalPlan, scancontext_report};
+use tdfa::eval::{EvalPlan, descriptor_report, scancontext_report};
 use tdfa::radar::{EgoVelocityEstimator, RadarScan, remove_dynamic_points, scan_rng};
 use tdfa::retrieval::Report;
 use tdfa::sim::SimConfig;
-use tdfa::{FitData, ModelConfig, TrainConfig, Trainer, checkpoint};
+use tdfa::{
+    Describer, FitData, FrontEnd, ModelConfig, TrainConfig, Trainer, checkpoint, describe_frames,
+};
 
 use crate::progress::Bars;
 use crate::train::{load, model_config};
 
 /// What `tdfa demo` and `tdfa experiment` take.
+#[derive(Debug, Clone)]
 pub(crate) struct DemoArgs {
     pub(crate) out: PathBuf,
     pub(crate) world: String,
@@ -28,6 +31,8 @@ pub(crate) struct DemoArgs {
     pub(crate) steps_per_epoch: usize,
     pub(crate) seed: u64,
     pub(crate) query_stride: usize,
+    /// Also score every model on the held-out world.
+    pub(crate) held_out: bool,
 }
 
 /// The "All" row of a report: (R@1, R@5, R@10, queries).
@@ -43,8 +48,33 @@ fn all_row(report: &Report) -> (f64, f64, f64, usize) {
     })
 }
 
+/// The held-out check's world: the same preset with another seed and
+/// stronger appearance change (twice the vegetation change and moved
+/// parked cars, up to all of them, and twice the traffic).
+fn held_out_config(world: &str, seed: u64) -> Result<SimConfig> {
+    let Some(mut cfg) = SimConfig::preset(world) else {
+        bail!("unknown world `{world}` (tiny, demo, paper)");
+    };
+    cfg.seed = cfg.seed.wrapping_add(seed).wrapping_add(1_000_003);
+    cfg.world.vegetation_change = (2.0 * cfg.world.vegetation_change).min(1.0);
+    cfg.world.parked_car_change = (2.0 * cfg.world.parked_car_change).min(1.0);
+    cfg.traffic.cars_per_km *= 2.0;
+    cfg.traffic.cyclists_per_km *= 2.0;
+    cfg.traffic.pedestrians_per_km *= 2.0;
+    Ok(cfg)
+}
+
 /// The dataset in `dir`, simulated from `world` when `dir` holds none.
 fn world(dir: &Path, world: &str, seed: u64) -> Result<()> {
+    let Some(mut cfg) = SimConfig::preset(world) else {
+        bail!("unknown world `{world}` (tiny, demo, paper)");
+    };
+    cfg.seed = cfg.seed.wrapping_add(seed);
+    simulated(dir, world, &cfg)
+}
+
+/// The dataset in `dir`, simulated from `cfg` when `dir` holds none.
+fn simulated(dir: &Path, world: &str, cfg: &SimConfig) -> Result<()> {
     if dir.join("manifest.toml").exists() {
         let ds = Dataset::open(dir).with_context(|| format!("opening {}", dir.display()))?;
         if ds.manifest().name != world {
@@ -57,16 +87,13 @@ fn world(dir: &Path, world: &str, seed: u64) -> Result<()> {
         println!("world: reusing {}", dir.display());
         return Ok(());
     }
-    let Some(mut cfg) = SimConfig::preset(world) else {
-        bail!("unknown world `{world}` (tiny, demo, paper)");
-    };
-    cfg.seed = cfg.seed.wrapping_add(seed);
     let started = Instant::now();
-    let ds = tdfa::write_simulated_dataset(&cfg, dir)
+    let ds = tdfa::write_simulated_dataset(cfg, dir)
         .with_context(|| format!("writing {}", dir.display()))?;
     let scans: usize = ds.manifest().sequences.iter().map(|s| s.scans).sum();
     println!(
-        "world: simulated `{world}` into {} ({} sequences, {scans} scans) in {:.1} s",
+        "world: simulated `{world}` (seed {}) into {} ({} sequences, {scans} scans) in {:.1} s",
+        cfg.seed,
         dir.display(),
         ds.manifest().sequences.len(),
         started.elapsed().as_secs_f64()
@@ -204,6 +231,21 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
     let label = Path::new(&a.model)
         .file_stem()
         .map_or(a.model.clone(), |s| s.to_string_lossy().into_owned());
+    let held = if a.held_out {
+        let dir = a.out.join("held-out-dataset");
+        simulated(&dir, &a.world, &held_out_config(&a.world, a.seed)?)?;
+        let (hds, hseqs, _) = load(&dir)?;
+        let hplan = EvalPlan::new(
+            &hseqs,
+            &hds.manifest().train_only_scenarios,
+            Radii::default(),
+            a.query_stride,
+        );
+        Some((hseqs, hplan))
+    } else {
+        None
+    };
+    let mut held_reports: Vec<(String, Report, f64)> = Vec::new();
     let mut reports: Vec<(String, Report, f64)> = Vec::new();
     for (method, slug, model) in experiment.variants(&full, &label) {
         let t = Instant::now();
@@ -215,6 +257,13 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
                 "{method}: evaluated in {:.0} s; All: R@1 {r1:.1}, R@5 {r5:.1}, R@10 {r10:.1}",
                 t.elapsed().as_secs_f64()
             );
+            if let Some((hseqs, hplan)) = &held {
+                let t = Instant::now();
+                let statics = static_scans(hseqs, a.seed)?;
+                let hsc =
+                    scancontext_report(&method, hplan, &statics, &ScanContextConfig::default())?;
+                held_reports.push((method.clone(), hsc, t.elapsed().as_secs_f64()));
+            }
             reports.push((method, sc, t.elapsed().as_secs_f64()));
             continue;
         };
@@ -255,9 +304,37 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
             trainer.steps() - before,
             t.elapsed().as_secs_f64()
         );
+        if let Some((hseqs, hplan)) = &held {
+            let t = Instant::now();
+            let model = Describer::from_checkpoint(&dir, "latest")?;
+            let fronts: Vec<Vec<FrontEnd>> = hseqs
+                .iter()
+                .enumerate()
+                .map(|(i, s)| tdfa::front_ends(model.net(), s, i, a.seed))
+                .collect();
+            let d = describe_frames(model.net(), &fronts, &hplan.frames, 8, &mut bars)?;
+            let dim = model.net().config().stpdfa.descriptor_dim;
+            let hr = descriptor_report(&method, hplan, &d, dim)?;
+            let (r1, _, _, _) = all_row(&hr);
+            println!("{method} on the held-out world: All R@1 {r1:.1}");
+            held_reports.push((method.clone(), hr, t.elapsed().as_secs_f64()));
+        }
         reports.push((method, report, t.elapsed().as_secs_f64()));
     }
-    write_outputs(experiment, a, &reports, started.elapsed().as_secs_f64())
+    write_outputs(experiment, a, &reports, started.elapsed().as_secs_f64())?;
+    if held.is_some() {
+        let held_args = DemoArgs {
+            out: a.out.join("held-out"),
+            ..a.clone()
+        };
+        write_outputs(
+            experiment,
+            &held_args,
+            &held_reports,
+            started.elapsed().as_secs_f64(),
+        )?;
+    }
+    Ok(())
 }
 
 /// The table, `report.md`, `reports/*.json` and `summary.json`.

@@ -253,6 +253,10 @@ struct RunArgs {
     /// Evaluate every n-th query of each set (the databases whole).
     #[arg(long, default_value_t = 4)]
     query_stride: usize,
+    /// Also score every model on a held-out world: another seed, twice the
+    /// appearance change and the traffic (report in `<out>/held-out/`).
+    #[arg(long)]
+    held_out: bool,
 }
 
 impl RunArgs {
@@ -265,6 +269,7 @@ impl RunArgs {
             steps_per_epoch: self.steps_per_epoch,
             seed: self.seed,
             query_stride: self.query_stride,
+            held_out: self.held_out,
         }
     }
 }

@@ -120,7 +120,11 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
     };
     let trainer = Trainer::resume(run, name, cfg, &seqs, &train)
         .with_context(|| format!("loading checkpoint `{name}` of {}", run.display()))?;
-    let path = if a.cached_pyramid { ", cached pyramid" } else { "" };
+    let path = if a.cached_pyramid {
+        ", cached pyramid"
+    } else {
+        ""
+    };
     let title = format!("TDFANet ({name}{path}) on {}", dataset.display());
     let plan = tdfa::eval::EvalPlan::new(
         &seqs,

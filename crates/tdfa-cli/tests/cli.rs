@@ -526,6 +526,11 @@ fn the_experiments_train_and_score_every_variant_of_both_tables() {
             .arg(&model)
             .arg("--out")
             .arg(&out_dir)
+            .args(if name == "baselines" {
+                &["--held-out"][..]
+            } else {
+                &[]
+            })
             .output()
             .expect("run tdfa");
         assert!(
@@ -547,6 +552,17 @@ fn the_experiments_train_and_score_every_variant_of_both_tables() {
         let report = std::fs::read_to_string(out_dir.join("report.md")).expect("report.md");
         assert!(report.starts_with(&format!("# tdfa {name}")), "{report}");
         assert!(report.contains("| 1-2 |"), "per sequence: {report}");
+        if name == "baselines" {
+            // The held-out world: the same methods, scored again.
+            let held: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(out_dir.join("held-out/summary.json"))
+                    .expect("held-out/summary.json"),
+            )
+            .expect("JSON");
+            assert_eq!(held.as_array().expect("an array").len(), methods.len());
+            let stdout = String::from_utf8_lossy(&out.stdout);
+            assert!(stdout.contains("on the held-out world"), "{stdout}");
+        }
     }
     let out = Command::new(exe)
         .args(["experiment", "table3"])
