@@ -39,6 +39,7 @@ mod dfa;
 mod error;
 mod gem;
 mod head;
+mod layer_norm;
 mod nn;
 mod op;
 mod pyramid;

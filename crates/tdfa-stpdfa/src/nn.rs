@@ -2,17 +2,20 @@
 //! (CANDLE-NOTES.md: the fused LayerNorm has none, nor does
 //! `upsample_bilinear2d`).
 
-use candle::{D, Device, Tensor};
+use candle::{D, DType, Device, Tensor};
 use candle_nn::{Init, Linear, Module, VarBuilder};
 
 use crate::error::Result;
 
-/// LayerNorm over the last dimension, from primitive ops.
+/// LayerNorm over the last dimension: one fused op with its own backward
+/// on the CPU (f32, f64), the composition of primitive ops elsewhere or
+/// with [`LayerNorm::composed`] (the reference, tested equal).
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
     weight: Tensor,
     bias: Tensor,
     eps: f64,
+    composed: bool,
 }
 
 impl LayerNorm {
@@ -22,12 +25,37 @@ impl LayerNorm {
             weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?,
             bias: vb.get_with_hints(dim, "bias", Init::Const(0.0))?,
             eps,
+            composed: false,
         })
+    }
+
+    /// The same layer by the composed primitive ops (the reference).
+    pub fn composed(mut self) -> Self {
+        self.composed = true;
+        self
     }
 }
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
+        let fast = !self.composed
+            && x.device().is_cpu()
+            && matches!(x.dtype(), DType::F32 | DType::F64)
+            && x.dtype() == self.weight.dtype();
+        if fast {
+            let c = self.weight.elem_count();
+            if x.dims().last() != Some(&c) {
+                return Err(candle::Error::Msg(format!(
+                    "layer norm of {c} channels on {:?}",
+                    x.dims()
+                )));
+            }
+            return x.contiguous()?.apply_op3(
+                &self.weight.contiguous()?,
+                &self.bias.contiguous()?,
+                crate::layer_norm::FusedLayerNorm { eps: self.eps },
+            );
+        }
         let mean = x.mean_keepdim(D::Minus1)?;
         let centred = x.broadcast_sub(&mean)?;
         let var = centred.sqr()?.mean_keepdim(D::Minus1)?;

@@ -425,3 +425,55 @@ fn dropout_keeps_the_mean_and_follows_its_seed() {
         values(&x)
     );
 }
+
+#[test]
+fn the_fused_layer_norm_equals_the_composed_ops_in_values_and_gradients() {
+    use candle::Module;
+    use tdfa_stpdfa::LayerNorm;
+    for dtype in [DType::F32, DType::F64] {
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, dtype, &Device::Cpu);
+        let fused = LayerNorm::new(12, 1e-5, vb.pp("ln")).unwrap();
+        // Weights and biases away from 1 and 0, rows of very different scale
+        // (one nearly constant, as an empty BEV cell's token is).
+        for (name, v) in vars.data().lock().unwrap().iter() {
+            let seed = if name.ends_with("weight") { 1 } else { 2 };
+            v.set(&uniform(&[12], 0.5, 1.5, seed, dtype)).unwrap();
+        }
+        let composed = fused.clone().composed();
+        let mut x = values(&uniform(&[3, 700, 12], -2.0, 2.0, 3, dtype));
+        for v in &mut x[..12] {
+            *v = 0.25 + *v * 1e-4;
+        }
+        let x = Var::from_tensor(
+            &Tensor::from_vec(x, (3, 700, 12), &Device::Cpu)
+                .unwrap()
+                .to_dtype(dtype)
+                .unwrap(),
+        )
+        .unwrap();
+        let probe = uniform(&[3, 700, 12], -1.0, 1.0, 4, dtype);
+        let mut results = Vec::new();
+        for ln in [&fused, &composed] {
+            let out = ln.forward(x.as_tensor()).unwrap();
+            let grads = (&out * &probe)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let mut parts = vec![values(&out), values(grads.get(x.as_tensor()).unwrap())];
+            for (_, v) in vars.data().lock().unwrap().iter() {
+                parts.push(values(grads.get(v.as_tensor()).unwrap()));
+            }
+            results.push(parts);
+        }
+        // f32: the composed ops round at every step (the near-constant row
+        // amplifies it: 3e-5 measured); the fused op sums in f64.
+        let tol = if dtype == DType::F32 { 1e-4 } else { 1e-9 };
+        let diffs: Vec<f64> = (0..results[0].len())
+            .map(|k| max_diff(&results[0][k], &results[1][k]))
+            .collect();
+        assert!(diffs.iter().all(|&d| d < tol), "{dtype:?}: {diffs:?}");
+    }
+}
