@@ -82,17 +82,17 @@ pub(crate) fn case(preset: &str, what: &str, runs: usize) -> Result<()> {
             }
             (median(times), "ms per descriptor")
         }
-        "streaming" => {
+        "streaming" | "streaming-cached" => {
             let vars = VarMap::new();
             let net = TdfaNet::new(
                 model,
                 seeded_var_builder(&vars, 0, DType::F32, &Device::Cpu),
             )?;
-            let mut rec = PlaceRecognizer::new(
-                net,
-                RecognizerConfig::default(),
-                tdfa::radar::scan_rng(0, 0),
-            )?;
+            let rc = RecognizerConfig {
+                cached_pyramid: what == "streaming-cached",
+                ..Default::default()
+            };
+            let mut rec = PlaceRecognizer::new(net, rc, tdfa::radar::scan_rng(0, 0))?;
             let scans = &seqs[0].scans;
             let n = (runs * 3).clamp(6, scans.len());
             // The first K - 1 scans fill the history; time the rest.

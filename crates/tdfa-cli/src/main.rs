@@ -241,10 +241,10 @@ struct RunArgs {
     #[arg(long, default_value = "tiny")]
     model: String,
     /// Epochs of training (the learning rate decays per epoch).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 2)]
     epochs: usize,
     /// Steps (tuples) per epoch.
-    #[arg(long, default_value_t = 40)]
+    #[arg(long, default_value_t = 25)]
     steps_per_epoch: usize,
     /// Seed of the world (added to the preset's), the initialisation and
     /// the sampling.

@@ -597,6 +597,25 @@ fn a_bench_case_prints_its_median_and_peak_memory() {
     assert!(line["median_ms"].as_f64().expect("median") > 0.0);
     assert!(line["peak_rss_bytes"].as_u64().expect("peak RSS") > 1 << 20);
     let out = Command::new(exe)
+        .args([
+            "bench",
+            "--case",
+            "streaming-cached",
+            "--preset",
+            "tiny",
+            "--runs",
+            "2",
+        ])
+        .output()
+        .expect("run tdfa");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let line: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+    assert_eq!(line["case"], "streaming-cached");
+    let out = Command::new(exe)
         .args(["bench", "--case", "juggling", "--preset", "tiny"])
         .output()
         .expect("run tdfa");
