@@ -4,7 +4,8 @@
 //! alone at `paper`'s level 0; and the aggregator's forward (pyramid, DFA
 //! layers, head) for a window of K = 3 maps of `tiny` and `paper`, with
 //! frozen weights as inference runs, and two of its parts: the pyramid
-//! over the three frames and the head on the newest frame's level 0.
+//! over the three frames and the head on the newest frame's level 0; and
+//! candle's matrix product at the head's shape (`matmul`).
 
 use std::collections::HashMap;
 
@@ -134,5 +135,21 @@ fn bench_aggregator(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_op, bench_aggregator);
+/// candle's matrix product at the head's `fc2` shape (13392 x 256 times
+/// 256 x 256, 1.76 GFLOP): with `gemm`'s `x86-v4` feature it runs the
+/// AVX-512 kernels where the processor has them.
+fn bench_matmul(c: &mut Criterion) {
+    let mut group = c.benchmark_group("matmul");
+    group.sample_size(20);
+    let dev = &Device::Cpu;
+    let a = Tensor::rand(0f32, 1.0, (13392, 256), dev).expect("rand");
+    let b = Tensor::rand(0f32, 1.0, (256, 256), dev).expect("rand");
+    let bt = b.t().expect("t");
+    group.bench_function("13392x256x256", |bench| {
+        bench.iter(|| black_box(a.matmul(&bt).expect("matmul")))
+    });
+    group.finish();
+}
+
+criterion_group!(benches, bench_op, bench_aggregator, bench_matmul);
 criterion_main!(benches);
