@@ -56,6 +56,26 @@ fn aligned_maps_of_a_static_scene_correlate_far_better_than_unaligned() {
     let vars = VarMap::new();
     let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
     let net = PillarFeatureNet::new(bev.clone(), vb).unwrap();
+    // candle draws initial weights from an unseeded generator: replace the
+    // random ones (the linear layer's) with seeded draws of the same
+    // uniform law, so that the figures below are the same every run.
+    for (name, var) in vars.data().lock().unwrap().iter() {
+        if let [out, inp] = var.dims() {
+            let bound = 1.0 / (*inp as f64).sqrt();
+            let mut state = 0x9e37_79b9_7f4a_7c15_u64 ^ name.len() as u64;
+            let v: Vec<f32> = (0..out * inp)
+                .map(|_| {
+                    state = state
+                        .wrapping_mul(6_364_136_223_846_793_005)
+                        .wrapping_add(1_442_695_040_888_963_407);
+                    let u = (state >> 11) as f64 / (1u64 << 53) as f64;
+                    ((2.0 * u - 1.0) * bound) as f32
+                })
+                .collect();
+            var.set(&Tensor::from_vec(v, (*out, *inp), &Device::Cpu).unwrap())
+                .unwrap();
+        }
+    }
     let (rows, cols) = bev.grid();
     let grid = Grid {
         x_min_m: f64::from(bev.x_range_m[0]),
