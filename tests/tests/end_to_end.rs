@@ -99,7 +99,7 @@ fn simulate_train_stop_resume_and_evaluate_on_a_tiny_world() -> Result<()> {
 
     // The evaluation report: one set per query sequence and "All".
     let plan = EvalPlan::new(&seqs, &train_only, Radii::default(), 1);
-    let report = resumed.evaluate_plan(&plan, "end to end")?;
+    let report = resumed.evaluate_plan(&plan, "end to end", &mut NoProgress)?;
     let sets: Vec<&str> = report.sets.iter().map(|s| s.name.as_str()).collect();
     assert_eq!(sets, ["1-2", "All"]);
     for s in &report.sets {

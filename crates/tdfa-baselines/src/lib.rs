@@ -185,11 +185,14 @@ pub enum Error {
 }
 
 impl ScanContextDatabase {
-    /// Builds the database of `scans`.
-    pub fn new(scans: &[RadarScan], cfg: ScanContextConfig) -> Result<Self, Error> {
+    /// Builds the database of `scans` (owned or borrowed).
+    pub fn new<S: std::borrow::Borrow<RadarScan> + Sync>(
+        scans: &[S],
+        cfg: ScanContextConfig,
+    ) -> Result<Self, Error> {
         let contexts: Vec<ScanContext> = scans
             .par_iter()
-            .map(|s| ScanContext::new(s, &cfg))
+            .map(|s| ScanContext::new(s.borrow(), &cfg))
             .collect();
         let flat: Vec<f32> = contexts.iter().flat_map(|c| c.ring_key()).collect();
         let keys = DescriptorIndex::from_batch(cfg.rings.max(1), &flat, None, Backend::Flat)?;

@@ -133,13 +133,9 @@ pub(crate) fn case(preset: &str, what: &str, runs: usize) -> Result<()> {
     let line = serde_json::json!({
         "preset": preset, "case": what, "median_ms": median_ms, "unit": unit,
         "runs": runs, "peak_rss_bytes": peak_rss(),
-        "threads": rayon_threads(),
+        "threads": rayon::current_num_threads(),
     });
     crate::emit(line)
-}
-
-fn rayon_threads() -> usize {
-    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 /// Runs every case in a child process, prints the table and writes the
@@ -188,11 +184,21 @@ pub(crate) fn all(presets: &[String], runs: usize, out: &Path) -> Result<()> {
 }
 
 /// What `tdfa bench` takes.
+#[derive(clap::Args)]
 pub(crate) struct BenchArgs {
-    pub(crate) case: Option<String>,
+    /// Only these presets (repeat it; default: tiny and paper).
+    #[arg(long)]
     pub(crate) preset: Vec<String>,
+    /// Timed runs per case (the median is reported).
+    #[arg(long, default_value_t = 5)]
     pub(crate) runs: usize,
+    /// Where the JSON lines go.
+    #[arg(long, default_value = "target/bench.jsonl")]
     pub(crate) out: PathBuf,
+    /// Run one case here (inference, streaming, training); used by the
+    /// parent run.
+    #[arg(long, hide = true)]
+    pub(crate) case: Option<String>,
 }
 
 pub(crate) fn bench(a: &BenchArgs) -> Result<()> {

@@ -9,12 +9,26 @@ use tdfa::data::formats::{aimotive, vod};
 use tdfa::radar::{EgoVelocityEstimator, Error as RadarError, Observability, RadarScan, scan_rng};
 
 /// What `tdfa ego-velocity` takes.
+#[derive(clap::Args)]
 pub(crate) struct EgoArgs {
+    /// Radar files of `--format`.
     pub(crate) files: Vec<PathBuf>,
+    /// The files' format: vod (View-of-Delft `.bin`) or aimotive
+    /// (a radar frame's JSON).
+    #[arg(long, default_value = "vod")]
     pub(crate) format: String,
+    /// A dataset folder instead of files.
+    #[arg(long)]
     pub(crate) dataset: Option<PathBuf>,
+    /// With --dataset: only this sequence.
+    #[arg(long)]
     pub(crate) sequence: Option<String>,
+    /// One JSON object a line: file, timestamp, vx, vy, vz, points,
+    /// inliers, status.
+    #[arg(long)]
     pub(crate) json: bool,
+    /// Seed of RANSAC (per scan).
+    #[arg(long, default_value_t = 0)]
     pub(crate) seed: u64,
 }
 

@@ -10,28 +10,44 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use tdfa::baselines::ScanContextConfig;
 use tdfa::data::{Dataset, Radii, TupleConfig};
-use tdfa::eval::{EvalPlan, descriptor_report, scancontext_report};
+use tdfa::eval::{EvalPlan, scancontext_report};
 use tdfa::radar::{EgoVelocityEstimator, RadarScan, remove_dynamic_points, scan_rng};
 use tdfa::retrieval::Report;
 use tdfa::sim::SimConfig;
-use tdfa::{
-    Describer, FitData, FrontEnd, ModelConfig, TrainConfig, Trainer, checkpoint, describe_frames,
-};
+use tdfa::{DescribePath, Describer, FitData, ModelConfig, TrainConfig, checkpoint};
 
 use crate::progress::Bars;
-use crate::train::{load, model_config};
+use crate::train::{load, model_config, open_run, training};
 
 /// What `tdfa demo` and `tdfa experiment` take.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, clap::Args)]
 pub(crate) struct DemoArgs {
-    pub(crate) out: PathBuf,
+    /// The output folder (dataset/, runs/, reports/, report.md,
+    /// summary.json); default target/demo-run or target/<experiment>.
+    #[arg(long)]
+    pub(crate) out: Option<PathBuf>,
+    /// The simulated world: tiny, demo or paper.
+    #[arg(long, default_value = "demo")]
     pub(crate) world: String,
+    /// The model: a config file or a preset name (tiny, paper).
+    #[arg(long, default_value = "tiny")]
     pub(crate) model: String,
+    /// Epochs of training (the learning rate decays per epoch).
+    #[arg(long, default_value_t = 2)]
     pub(crate) epochs: usize,
+    /// Steps (tuples) per epoch.
+    #[arg(long, default_value_t = 25)]
     pub(crate) steps_per_epoch: usize,
+    /// Seed of the world (added to the preset's), the initialisation and
+    /// the sampling.
+    #[arg(long, default_value_t = 0)]
     pub(crate) seed: u64,
+    /// Evaluate every n-th query of each set (the databases whole).
+    #[arg(long, default_value_t = 4)]
     pub(crate) query_stride: usize,
-    /// Also score every model on the held-out world.
+    /// Also score every model on a held-out world: another seed, twice the
+    /// appearance change and the traffic (report in `<out>/held-out/`).
+    #[arg(long)]
     pub(crate) held_out: bool,
 }
 
@@ -114,13 +130,22 @@ pub(crate) enum Experiment {
 }
 
 impl Experiment {
+    /// Where its outputs go without `--out`.
+    fn default_out(self) -> PathBuf {
+        PathBuf::from(match self {
+            Self::Demo => "target/demo-run",
+            Self::Ablation => "target/ablation",
+            Self::Baselines => "target/baselines",
+        })
+    }
+
     /// By name: demo, ablation, baselines.
     pub(crate) fn named(name: &str) -> Result<Self> {
         Ok(match name {
             "demo" => Self::Demo,
             "ablation" => Self::Ablation,
             "baselines" => Self::Baselines,
-            other => bail!("unknown experiment `{other}` (ablation, baselines)"),
+            other => bail!("unknown experiment `{other}` (ablation, baselines, demo)"),
         })
     }
 
@@ -204,19 +229,17 @@ fn static_scans(seqs: &[tdfa::data::Sequence], seed: u64) -> Result<Vec<Vec<Rada
         .collect())
 }
 
-pub(crate) fn demo(a: &DemoArgs) -> Result<()> {
-    run(Experiment::Demo, a)
-}
-
 /// Trains every model of `experiment` with the same seed and budget (or
 /// continues the checkpoints in `--out`), scores each and ScanContext by
 /// the same plan, and writes the report.
 pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
     let started = Instant::now();
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let dataset = a.out.join("dataset");
+    let out = a.out.clone().unwrap_or_else(|| experiment.default_out());
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let dataset = out.join("dataset");
     world(&dataset, &a.world, a.seed)?;
-    let (ds, seqs, train) = load(&dataset)?;
+    let (ds, seqs) = load(&dataset)?;
+    let train = training(&ds)?;
     let train_only = ds.manifest().train_only_scenarios.clone();
     let plan = EvalPlan::new(&seqs, &train_only, Radii::default(), a.query_stride);
     println!(
@@ -232,9 +255,9 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
         .file_stem()
         .map_or(a.model.clone(), |s| s.to_string_lossy().into_owned());
     let held = if a.held_out {
-        let dir = a.out.join("held-out-dataset");
+        let dir = out.join("held-out-dataset");
         simulated(&dir, &a.world, &held_out_config(&a.world, a.seed)?)?;
-        let (hds, hseqs, _) = load(&dir)?;
+        let (hds, hseqs) = load(&dir)?;
         let hplan = EvalPlan::new(
             &hseqs,
             &hds.manifest().train_only_scenarios,
@@ -267,26 +290,15 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
             reports.push((method, sc, t.elapsed().as_secs_f64()));
             continue;
         };
-        let dir = a.out.join("runs").join(&slug);
-        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let dir = out.join("runs").join(&slug);
         let cfg = TrainConfig {
             steps_per_epoch: a.steps_per_epoch,
             seed: a.seed,
             tuple: TupleConfig::tiny(),
             ..Default::default()
         };
-        let mut trainer = if checkpoint::read_meta(&dir, "latest").is_ok() {
-            Trainer::resume(&dir, "latest", cfg, &seqs, &train)
-                .with_context(|| format!("resuming {}", dir.display()))?
-        } else {
-            Trainer::new(model, cfg, &seqs, &train)?
-        };
-        let log_path = dir.join("train.jsonl");
-        let mut log = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&log_path)
-            .with_context(|| format!("opening {}", log_path.display()))?;
+        let resume = checkpoint::read_meta(&dir, "latest").is_ok();
+        let (mut trainer, mut log) = open_run(&dir, resume, || Ok(model), cfg, &seqs, &train)?;
         let data = FitData {
             sequences: &seqs,
             train_only_scenarios: &train_only,
@@ -296,7 +308,7 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
         let mut bars = Bars::new(&method);
         let before = trainer.steps();
         trainer.fit(a.epochs, &dir, &data, &mut log, &mut bars)?;
-        let report = trainer.evaluate_plan_with(&plan, &method, &mut bars)?;
+        let report = trainer.evaluate_plan(&plan, &method, &mut bars)?;
         let (r1, r5, r10, _) = all_row(&report);
         println!(
             "{method}: {} steps ({} in this run), trained and evaluated in {:.0} s; All: R@1 {r1:.1}, R@5 {r5:.1}, R@10 {r10:.1}",
@@ -307,32 +319,24 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
         if let Some((hseqs, hplan)) = &held {
             let t = Instant::now();
             let model = Describer::from_checkpoint(&dir, "latest")?;
-            let fronts: Vec<Vec<FrontEnd>> = hseqs
-                .iter()
-                .enumerate()
-                .map(|(i, s)| tdfa::front_ends(model.net(), s, i, a.seed))
-                .collect();
-            let d = describe_frames(model.net(), &fronts, &hplan.frames, 8, &mut bars)?;
-            let dim = model.net().config().stpdfa.descriptor_dim;
-            let hr = descriptor_report(&method, hplan, &d, dim)?;
+            let hr = model.evaluate(
+                hseqs,
+                hplan,
+                &method,
+                a.seed,
+                DescribePath::Exact,
+                &mut bars,
+            )?;
             let (r1, _, _, _) = all_row(&hr);
             println!("{method} on the held-out world: All R@1 {r1:.1}");
             held_reports.push((method.clone(), hr, t.elapsed().as_secs_f64()));
         }
         reports.push((method, report, t.elapsed().as_secs_f64()));
     }
-    write_outputs(experiment, a, &reports, started.elapsed().as_secs_f64())?;
+    let secs = started.elapsed().as_secs_f64();
+    write_outputs(experiment, a, &out, &reports, secs)?;
     if held.is_some() {
-        let held_args = DemoArgs {
-            out: a.out.join("held-out"),
-            ..a.clone()
-        };
-        write_outputs(
-            experiment,
-            &held_args,
-            &held_reports,
-            started.elapsed().as_secs_f64(),
-        )?;
+        write_outputs(experiment, a, &out.join("held-out"), &held_reports, secs)?;
     }
     Ok(())
 }
@@ -341,6 +345,7 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
 fn write_outputs(
     experiment: Experiment,
     a: &DemoArgs,
+    out: &Path,
     reports: &[(String, Report, f64)],
     secs: f64,
 ) -> Result<()> {
@@ -397,7 +402,7 @@ fn write_outputs(
         a.query_stride.max(1),
         secs
     );
-    let dir = a.out.join("reports");
+    let dir = out.join("reports");
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     for (method, report, method_secs) in reports {
         let _ = write!(md, "\n{}\n({method_secs:.0} s)\n", report.to_markdown());
@@ -411,10 +416,10 @@ fn write_outputs(
         tdfa::data::fsutil::write_atomic(&path, report.to_json().as_bytes())
             .with_context(|| format!("writing {}", path.display()))?;
     }
-    let report_path = a.out.join("report.md");
+    let report_path = out.join("report.md");
     tdfa::data::fsutil::write_atomic(&report_path, md.as_bytes())
         .with_context(|| format!("writing {}", report_path.display()))?;
-    let summary_path = a.out.join("summary.json");
+    let summary_path = out.join("summary.json");
     let text = serde_json::to_string_pretty(&summary)?;
     tdfa::data::fsutil::write_atomic(&summary_path, text.as_bytes())
         .with_context(|| format!("writing {}", summary_path.display()))?;

@@ -75,40 +75,7 @@ enum Command {
     /// the output folder.
     ///
     /// Example: tdfa train --dataset target/demo --config configs/tiny.toml --out target/run --epochs 2
-    Train {
-        /// The dataset folder.
-        #[arg(long)]
-        dataset: PathBuf,
-        /// A model config file, or a preset name (tiny, paper).
-        #[arg(long, default_value = "tiny")]
-        config: String,
-        /// The run folder.
-        #[arg(long)]
-        out: PathBuf,
-        /// Epochs to complete.
-        #[arg(long, default_value_t = 1)]
-        epochs: usize,
-        /// Steps (tuples) per epoch.
-        #[arg(long, default_value_t = 200)]
-        steps_per_epoch: usize,
-        /// Seed of initialisation, sampling, dropout and RANSAC.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Continue the run in `--out` from its `latest` checkpoint.
-        #[arg(long)]
-        resume: bool,
-        /// Skip the validation after each epoch.
-        #[arg(long)]
-        no_validate: bool,
-        /// Validate on every n-th query.
-        #[arg(long, default_value_t = 5)]
-        query_stride: usize,
-        /// Hard-negative mining: describe the training frames every this
-        /// many epochs and take the nearest of the drawn candidates as
-        /// negatives (default: random negatives).
-        #[arg(long)]
-        mine_every: Option<usize>,
-    },
+    Train(train::TrainArgs),
     /// The whole job on the built-in world: simulate it (or reuse it from
     /// `--out`), train the model and its plain variant (all components
     /// off) for a fixed number of steps (or continue their checkpoints),
@@ -118,7 +85,7 @@ enum Command {
     /// Example: tdfa demo --out target/demo-run
     Demo {
         #[command(flatten)]
-        run: RunArgs,
+        run: experiment::DemoArgs,
     },
     /// Reproduce one of the paper's tables on a simulated world: every
     /// variant trained with the same seed and budget (or continued from
@@ -133,33 +100,13 @@ enum Command {
         /// ablation or baselines.
         name: String,
         #[command(flatten)]
-        run: RunArgs,
+        run: experiment::DemoArgs,
     },
     /// The radar's ego-velocity per scan (RANSAC, least-squares refit),
     /// from radar files or every scan of a dataset.
     ///
     /// Example: tdfa ego-velocity --format vod --json radar/training/velodyne/00549.bin
-    EgoVelocity {
-        /// Radar files of `--format`.
-        files: Vec<PathBuf>,
-        /// The files' format: vod (View-of-Delft `.bin`) or aimotive
-        /// (a radar frame's JSON).
-        #[arg(long, default_value = "vod")]
-        format: String,
-        /// A dataset folder instead of files.
-        #[arg(long)]
-        dataset: Option<PathBuf>,
-        /// With --dataset: only this sequence.
-        #[arg(long)]
-        sequence: Option<String>,
-        /// One JSON object a line: file, timestamp, vx, vy, vz, points,
-        /// inliers, status.
-        #[arg(long)]
-        json: bool,
-        /// Seed of RANSAC (per scan).
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-    },
+    EgoVelocity(ego::EgoArgs),
     /// Describe every window of a dataset's sequences with a trained
     /// checkpoint: a safetensors file with `descriptors` [n, d], `scan`
     /// [n] and `position` [n, 3].
@@ -167,7 +114,7 @@ enum Command {
     /// Example: tdfa describe --dataset target/demo --run target/run --sequence 1-1 --out 1-1.safetensors
     Describe {
         #[command(flatten)]
-        source: SourceArgs,
+        source: map::Source,
         /// The safetensors file to write.
         #[arg(long)]
         out: PathBuf,
@@ -184,126 +131,12 @@ enum Command {
     /// its peak resident memory; a table, and JSON lines to `--out`.
     ///
     /// Example: tdfa bench --preset tiny --runs 5
-    Bench {
-        /// Only these presets (repeat it; default: tiny and paper).
-        #[arg(long)]
-        preset: Vec<String>,
-        /// Timed runs per case (the median is reported).
-        #[arg(long, default_value_t = 5)]
-        runs: usize,
-        /// Where the JSON lines go.
-        #[arg(long, default_value = "target/bench.jsonl")]
-        out: PathBuf,
-        /// Run one case here (inference, streaming, training); used by the
-        /// parent run.
-        #[arg(long, hide = true)]
-        case: Option<String>,
-    },
+    Bench(bench::BenchArgs),
     /// Evaluate a checkpoint by the protocol: Recall@1/5/10 per query
     /// sequence and "All".
     ///
     /// Example: tdfa eval --dataset target/demo --run target/run --json
-    Eval {
-        /// The dataset folder.
-        #[arg(long)]
-        dataset: PathBuf,
-        /// The run folder with the checkpoint.
-        #[arg(long)]
-        run: PathBuf,
-        /// The checkpoint: best or latest.
-        #[arg(long, default_value = "best")]
-        checkpoint: String,
-        /// One JSON object a line instead of a markdown table.
-        #[arg(long)]
-        json: bool,
-        /// Describe by the cached streaming path (each scan's pyramid
-        /// levels computed once and translated per level) instead of the
-        /// exact one, to measure the recall it keeps.
-        #[arg(long)]
-        cached_pyramid: bool,
-        /// Evaluate every n-th query of each set (the databases whole).
-        #[arg(long, default_value_t = 1)]
-        query_stride: usize,
-    },
-}
-
-/// What a demo or an experiment runs on, and how long it trains.
-#[derive(clap::Args)]
-struct RunArgs {
-    /// The output folder (dataset/, runs/, reports/, report.md,
-    /// summary.json); default target/demo-run or target/<experiment>.
-    #[arg(long)]
-    out: Option<PathBuf>,
-    /// The simulated world: tiny, demo or paper.
-    #[arg(long, default_value = "demo")]
-    world: String,
-    /// The model: a config file or a preset name (tiny, paper).
-    #[arg(long, default_value = "tiny")]
-    model: String,
-    /// Epochs of training (the learning rate decays per epoch).
-    #[arg(long, default_value_t = 2)]
-    epochs: usize,
-    /// Steps (tuples) per epoch.
-    #[arg(long, default_value_t = 25)]
-    steps_per_epoch: usize,
-    /// Seed of the world (added to the preset's), the initialisation and
-    /// the sampling.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Evaluate every n-th query of each set (the databases whole).
-    #[arg(long, default_value_t = 4)]
-    query_stride: usize,
-    /// Also score every model on a held-out world: another seed, twice the
-    /// appearance change and the traffic (report in `<out>/held-out/`).
-    #[arg(long)]
-    held_out: bool,
-}
-
-impl RunArgs {
-    fn into_args(self, default_out: &str) -> experiment::DemoArgs {
-        experiment::DemoArgs {
-            out: self.out.unwrap_or_else(|| PathBuf::from(default_out)),
-            world: self.world,
-            model: self.model,
-            epochs: self.epochs,
-            steps_per_epoch: self.steps_per_epoch,
-            seed: self.seed,
-            query_stride: self.query_stride,
-            held_out: self.held_out,
-        }
-    }
-}
-
-/// A trained model and the sequences it describes.
-#[derive(clap::Args)]
-struct SourceArgs {
-    /// The dataset folder.
-    #[arg(long)]
-    dataset: PathBuf,
-    /// The run folder with the checkpoint.
-    #[arg(long)]
-    run: PathBuf,
-    /// The checkpoint: latest or best.
-    #[arg(long, default_value = "latest")]
-    checkpoint: String,
-    /// A sequence to describe (repeat it; default: every sequence).
-    #[arg(long = "sequence")]
-    sequences: Vec<String>,
-    /// Seed of the front end's RANSAC.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-}
-
-impl SourceArgs {
-    fn into_source(self) -> map::Source {
-        map::Source {
-            dataset: self.dataset,
-            run: self.run,
-            checkpoint: self.checkpoint,
-            sequences: self.sequences,
-            seed: self.seed,
-        }
-    }
+    Eval(train::EvalArgs),
 }
 
 #[derive(Subcommand)]
@@ -313,7 +146,7 @@ enum MapCommand {
     /// Example: tdfa map build --dataset target/demo --run target/run --sequence 1-1 --out target/map-1
     Build {
         #[command(flatten)]
-        source: SourceArgs,
+        source: map::Source,
         /// The map folder to write.
         #[arg(long)]
         out: PathBuf,
@@ -372,62 +205,12 @@ pub(crate) fn emit(line: impl std::fmt::Display) -> Result<()> {
 
 fn run(command: Command) -> Result<()> {
     match command {
-        Command::Train {
-            dataset,
-            config,
-            out,
-            epochs,
-            steps_per_epoch,
-            seed,
-            resume,
-            no_validate,
-            query_stride,
-            mine_every,
-        } => train::train(train::TrainArgs {
-            dataset,
-            config,
-            out,
-            epochs,
-            steps_per_epoch,
-            seed,
-            resume,
-            validate: !no_validate,
-            query_stride,
-            mine_every,
-        }),
-        Command::Eval {
-            dataset,
-            run,
-            checkpoint,
-            json,
-            cached_pyramid,
-            query_stride,
-        } => train::eval(&train::EvalArgs {
-            dataset,
-            run,
-            checkpoint,
-            json,
-            cached_pyramid,
-            query_stride,
-        }),
-        Command::EgoVelocity {
-            files,
-            format,
-            dataset,
-            sequence,
-            json,
-            seed,
-        } => ego::ego_velocity(&ego::EgoArgs {
-            files,
-            format,
-            dataset,
-            sequence,
-            json,
-            seed,
-        }),
-        Command::Describe { source, out } => map::describe(&source.into_source(), &out),
+        Command::Train(a) => train::train(a),
+        Command::Eval(a) => train::eval(&a),
+        Command::EgoVelocity(a) => ego::ego_velocity(&a),
+        Command::Describe { source, out } => map::describe(&source, &out),
         Command::Map { command } => match command {
-            MapCommand::Build { source, out } => map::build(&source.into_source(), &out),
+            MapCommand::Build { source, out } => map::build(&source, &out),
             MapCommand::Query {
                 map,
                 dataset,
@@ -436,21 +219,11 @@ fn run(command: Command) -> Result<()> {
                 json,
             } => map::query(&map, &dataset, &sequences, top, json),
         },
-        Command::Bench {
-            preset,
-            runs,
-            out,
-            case,
-        } => bench::bench(&bench::BenchArgs {
-            case,
-            preset,
-            runs,
-            out,
-        }),
-        Command::Demo { run } => experiment::demo(&run.into_args("target/demo-run")),
+        Command::Bench(a) => bench::bench(&a),
+        Command::Demo { run } => experiment::run(experiment::Experiment::Demo, &run),
         Command::Experiment { name, run } => {
             let which = experiment::Experiment::named(&name)?;
-            experiment::run(which, &run.into_args(&format!("target/{name}")))
+            experiment::run(which, &run)
         }
         Command::Simulate { preset, out, seed } => {
             let Some(mut cfg) = SimConfig::preset(&preset) else {

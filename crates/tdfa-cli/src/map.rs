@@ -15,11 +15,22 @@ use tdfa::retrieval::{Backend, DescriptorIndex, Exclude};
 use crate::progress::Bars;
 
 /// The model and the sequences to describe.
+#[derive(clap::Args)]
 pub(crate) struct Source {
+    /// The dataset folder.
+    #[arg(long)]
     pub(crate) dataset: PathBuf,
+    /// The run folder with the checkpoint.
+    #[arg(long)]
     pub(crate) run: PathBuf,
+    /// The checkpoint: latest or best.
+    #[arg(long, default_value = "latest")]
     pub(crate) checkpoint: String,
+    /// A sequence to describe (repeat it; default: every sequence).
+    #[arg(long = "sequence")]
     pub(crate) sequences: Vec<String>,
+    /// Seed of the front end's RANSAC.
+    #[arg(long, default_value_t = 0)]
     pub(crate) seed: u64,
 }
 
@@ -149,7 +160,6 @@ pub(crate) fn build(src: &Source, out: &Path) -> Result<()> {
     let (model, seqs, d) = describe_source(src)?;
     let dim = model.net().config().stpdfa.descriptor_dim;
     let mut places = Vec::new();
-    let mut times = Vec::new();
     for s in &seqs {
         for (k, scan) in s.scans.iter().enumerate() {
             let t = scan.timestamp_secs();
@@ -162,10 +172,10 @@ pub(crate) fn build(src: &Source, out: &Path) -> Result<()> {
                 y: p.map(|p| p[1]),
                 z: p.map(|p| p[2]),
             });
-            times.push(places.len() as f64 - 1.0);
         }
     }
-    let index = DescriptorIndex::from_batch(dim, &d, Some(&times), Backend::default())
+    // An entry's time is its position: the map never excludes by time.
+    let index = DescriptorIndex::from_batch(dim, &d, None, Backend::default())
         .context("building the index")?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     index.save(&out.join(INDEX_FILE))?;

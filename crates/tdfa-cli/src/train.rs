@@ -5,34 +5,63 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use tdfa::data::{Dataset, Sequence, TupleConfig};
-use tdfa::{FitData, ModelConfig, TrainConfig, Trainer};
+use tdfa::{DescribePath, Describer, FitData, ModelConfig, TrainConfig, Trainer};
 
-/// The dataset's sequences, in manifest order, and the indices that train.
-pub(crate) fn load(dataset: &Path) -> Result<(Dataset, Vec<Sequence>, Vec<usize>)> {
+/// The dataset's sequences, in manifest order.
+pub(crate) fn load(dataset: &Path) -> Result<(Dataset, Vec<Sequence>)> {
     let ds = Dataset::open(dataset).with_context(|| format!("opening {}", dataset.display()))?;
-    let names: Vec<String> = ds
+    let seqs = ds
         .manifest()
         .sequences
         .iter()
-        .map(|s| s.name.clone())
-        .collect();
-    let seqs = names
-        .iter()
-        .map(|n| ds.read_sequence(n))
+        .map(|s| ds.read_sequence(&s.name))
         .collect::<Result<Vec<_>, _>>()?;
-    let train: Vec<usize> = ds
-        .manifest()
+    Ok((ds, seqs))
+}
+
+/// The positions (in manifest order) of the sequences the manifest
+/// trains on; an error when it names none.
+pub(crate) fn training(ds: &Dataset) -> Result<Vec<usize>> {
+    let m = ds.manifest();
+    let train: Vec<usize> = m
         .train
         .iter()
-        .filter_map(|t| names.iter().position(|n| n == t))
+        .filter_map(|t| m.sequences.iter().position(|s| &s.name == t))
         .collect();
     if train.is_empty() {
         bail!(
             "{}: the manifest names no training sequence",
-            dataset.display()
+            ds.root().display()
         );
     }
-    Ok((ds, seqs, train))
+    Ok(train)
+}
+
+/// The trainer of run folder `dir` (continued from its `latest`
+/// checkpoint with `resume`, else fresh from `model`) and its
+/// `train.jsonl`, opened for appending.
+pub(crate) fn open_run(
+    dir: &Path,
+    resume: bool,
+    model: impl FnOnce() -> Result<ModelConfig>,
+    cfg: TrainConfig,
+    seqs: &[Sequence],
+    train: &[usize],
+) -> Result<(Trainer, std::fs::File)> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let trainer = if resume {
+        Trainer::resume(dir, "latest", cfg, seqs, train)
+            .with_context(|| format!("resuming from {}", dir.display()))?
+    } else {
+        Trainer::new(model()?, cfg, seqs, train)?
+    };
+    let log_path = dir.join("train.jsonl");
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
+    Ok((trainer, log))
 }
 
 /// A model config from a TOML file or a preset name.
@@ -45,21 +74,45 @@ pub(crate) fn model_config(config: &str) -> Result<ModelConfig> {
 }
 
 /// What `tdfa train` takes.
+#[derive(clap::Args)]
 pub(crate) struct TrainArgs {
+    /// The dataset folder.
+    #[arg(long)]
     pub(crate) dataset: PathBuf,
+    /// A model config file, or a preset name (tiny, paper).
+    #[arg(long, default_value = "tiny")]
     pub(crate) config: String,
+    /// The run folder.
+    #[arg(long)]
     pub(crate) out: PathBuf,
+    /// Epochs to complete.
+    #[arg(long, default_value_t = 1)]
     pub(crate) epochs: usize,
+    /// Steps (tuples) per epoch.
+    #[arg(long, default_value_t = 200)]
     pub(crate) steps_per_epoch: usize,
+    /// Seed of initialisation, sampling, dropout and RANSAC.
+    #[arg(long, default_value_t = 0)]
     pub(crate) seed: u64,
+    /// Continue the run in `--out` from its `latest` checkpoint.
+    #[arg(long)]
     pub(crate) resume: bool,
-    pub(crate) validate: bool,
+    /// Skip the validation after each epoch.
+    #[arg(long)]
+    pub(crate) no_validate: bool,
+    /// Validate on every n-th query.
+    #[arg(long, default_value_t = 5)]
     pub(crate) query_stride: usize,
+    /// Hard-negative mining: describe the training frames every this
+    /// many epochs and take the nearest of the drawn candidates as
+    /// negatives (default: random negatives).
+    #[arg(long)]
     pub(crate) mine_every: Option<usize>,
 }
 
 pub(crate) fn train(a: TrainArgs) -> Result<()> {
-    let (ds, seqs, train) = load(&a.dataset)?;
+    let (ds, seqs) = load(&a.dataset)?;
+    let train = training(&ds)?;
     let cfg = TrainConfig {
         steps_per_epoch: a.steps_per_epoch,
         seed: a.seed,
@@ -67,23 +120,12 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         mining_every_epochs: a.mine_every,
         ..Default::default()
     };
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let mut trainer = if a.resume {
-        Trainer::resume(&a.out, "latest", cfg, &seqs, &train)
-            .with_context(|| format!("resuming from {}", a.out.display()))?
-    } else {
-        Trainer::new(model_config(&a.config)?, cfg, &seqs, &train)?
-    };
-    let log_path = a.out.join("train.jsonl");
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&log_path)
-        .with_context(|| format!("opening {}", log_path.display()))?;
+    let model = || model_config(&a.config);
+    let (mut trainer, mut log) = open_run(&a.out, a.resume, model, cfg, &seqs, &train)?;
     let data = FitData {
         sequences: &seqs,
         train_only_scenarios: &ds.manifest().train_only_scenarios,
-        validate: a.validate,
+        validate: !a.no_validate,
         query_stride: a.query_stride,
     };
     let started = std::time::Instant::now();
@@ -102,42 +144,50 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
 }
 
 /// What `tdfa eval` takes.
+#[derive(clap::Args)]
 pub(crate) struct EvalArgs {
+    /// The dataset folder.
+    #[arg(long)]
     pub(crate) dataset: PathBuf,
+    /// The run folder with the checkpoint.
+    #[arg(long)]
     pub(crate) run: PathBuf,
+    /// The checkpoint: best or latest.
+    #[arg(long, default_value = "best")]
     pub(crate) checkpoint: String,
+    /// One JSON object a line instead of a markdown table.
+    #[arg(long)]
     pub(crate) json: bool,
+    /// Describe by the cached streaming path (each scan's pyramid
+    /// levels computed once and translated per level) instead of the
+    /// exact one, to measure the recall it keeps.
+    #[arg(long)]
     pub(crate) cached_pyramid: bool,
+    /// Evaluate every n-th query of each set (the databases whole).
+    #[arg(long, default_value_t = 1)]
     pub(crate) query_stride: usize,
 }
 
 pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
     let (dataset, run, name) = (&a.dataset, &a.run, a.checkpoint.as_str());
-    let (ds, seqs, train) = load(dataset)?;
-    let cfg = TrainConfig {
-        tuple: TupleConfig::tiny(),
-        ..Default::default()
-    };
-    let trainer = Trainer::resume(run, name, cfg, &seqs, &train)
+    let (ds, seqs) = load(dataset)?;
+    let model = Describer::from_checkpoint(run, name)
         .with_context(|| format!("loading checkpoint `{name}` of {}", run.display()))?;
-    let path = if a.cached_pyramid {
-        ", cached pyramid"
+    let (path, label) = if a.cached_pyramid {
+        (DescribePath::CachedPyramid, ", cached pyramid")
     } else {
-        ""
+        (DescribePath::Exact, "")
     };
-    let title = format!("TDFANet ({name}{path}) on {}", dataset.display());
+    let title = format!("TDFANet ({name}{label}) on {}", dataset.display());
     let plan = tdfa::eval::EvalPlan::new(
         &seqs,
         &ds.manifest().train_only_scenarios,
         tdfa::data::Radii::default(),
         a.query_stride,
     );
+    // The front end seeded as a run of seed 0 seeds it.
     let mut bars = crate::progress::Bars::new("tdfa eval");
-    let report = if a.cached_pyramid {
-        trainer.evaluate_plan_cached(&plan, &title, &mut bars)?
-    } else {
-        trainer.evaluate_plan_with(&plan, &title, &mut bars)?
-    };
+    let report = model.evaluate(&seqs, &plan, &title, 0, path, &mut bars)?;
     if a.json {
         for set in &report.sets {
             let e = &set.evaluation;

@@ -1,5 +1,6 @@
 //! The evaluation protocol as one plan that every method is scored on:
-//! the model ([`crate::Trainer::evaluate_sampled`]), ScanContext
+//! the model ([`crate::Trainer::evaluate_plan`] in training,
+//! [`crate::Describer::evaluate`] from a checkpoint), ScanContext
 //! ([`scancontext_report`]) and anything that can describe a frame
 //! ([`descriptor_report`]) see the same databases and the same queries.
 
@@ -96,32 +97,47 @@ pub fn descriptor_report(
             .map_err(|_| Error::Model(format!("frame {f:?} is not in the plan")))?;
         Ok(&descriptors[k * dim..(k + 1) * dim])
     };
-    let mut report = Report {
-        title: title.to_string(),
-        positive_radius_m: plan.radii.positive_m,
-        sets: Vec::new(),
-    };
-    for set in &plan.sets {
+    report_by(title, plan, |set| {
         let mut db = Vec::with_capacity(set.database.len() * dim);
         for f in &set.database {
             db.extend_from_slice(row(f)?);
         }
         let index = DescriptorIndex::from_batch(dim, &db, None, Backend::Flat)
             .map_err(|e| Error::Model(format!("descriptor index: {e}")))?;
-        let results = set
-            .queries
+        set.queries
             .iter()
             .map(|q| {
                 let hits = index
                     .search(row(&q.frame)?, MAX_N, Exclude::None)
                     .map_err(|e| Error::Model(format!("search: {e}")))?;
-                Ok(QueryResult {
-                    retrieved: hits.iter().map(|n| (n.index, n.distance_sq)).collect(),
-                    positives: q.positives.clone(),
-                    same_direction: q.same_direction,
-                })
+                Ok(hits.iter().map(|n| (n.index, n.distance_sq)).collect())
             })
-            .collect::<Result<Vec<_>>>()?;
+            .collect()
+    })
+}
+
+/// The report of a method that, given a set, returns each query's
+/// retrieved database entries `(index, distance)`, best first.
+fn report_by(
+    title: &str,
+    plan: &EvalPlan,
+    mut retrieve: impl FnMut(&EvalSet) -> Result<Vec<Vec<(usize, f32)>>>,
+) -> Result<Report> {
+    let mut report = Report {
+        title: title.to_string(),
+        positive_radius_m: plan.radii.positive_m,
+        sets: Vec::new(),
+    };
+    for set in &plan.sets {
+        let results: Vec<QueryResult> = retrieve(set)?
+            .into_iter()
+            .zip(&set.queries)
+            .map(|(retrieved, q)| QueryResult {
+                retrieved,
+                positives: q.positives.clone(),
+                same_direction: q.same_direction,
+            })
+            .collect();
         report.sets.push(SetReport {
             name: set.name.clone(),
             evaluation: evaluate(&results, set.left_out, MAX_N),
@@ -145,36 +161,20 @@ pub fn scancontext_report(
             .and_then(|s| s.get(f.scan))
             .ok_or_else(|| Error::Model(format!("no scan for frame {f:?}")))
     };
-    let mut report = Report {
-        title: title.to_string(),
-        positive_radius_m: plan.radii.positive_m,
-        sets: Vec::new(),
-    };
-    for set in &plan.sets {
+    report_by(title, plan, |set| {
         let db_scans = set
             .database
             .iter()
-            .map(|f| scan(f).cloned())
-            .collect::<Result<Vec<_>>>()?;
+            .map(scan)
+            .collect::<Result<Vec<&RadarScan>>>()?;
         let db = ScanContextDatabase::new(&db_scans, cfg.clone())
             .map_err(|e| Error::Model(format!("ScanContext database: {e}")))?;
-        let results = set
-            .queries
+        set.queries
             .iter()
             .map(|q| {
-                Ok(QueryResult {
-                    retrieved: db
-                        .query(scan(&q.frame)?, MAX_N)
-                        .map_err(|e| Error::Model(format!("ScanContext query: {e}")))?,
-                    positives: q.positives.clone(),
-                    same_direction: q.same_direction,
-                })
+                db.query(scan(&q.frame)?, MAX_N)
+                    .map_err(|e| Error::Model(format!("ScanContext query: {e}")))
             })
-            .collect::<Result<Vec<_>>>()?;
-        report.sets.push(SetReport {
-            name: set.name.clone(),
-            evaluation: evaluate(&results, set.left_out, MAX_N),
-        });
-    }
-    Ok(report)
+            .collect()
+    })
 }

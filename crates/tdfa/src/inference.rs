@@ -6,15 +6,17 @@
 use std::path::Path;
 
 use candle::{DType, Device, Tensor};
-use candle_nn::VarMap;
+use candle_nn::VarBuilder;
 use rayon::prelude::*;
 use tdfa_data::{FrameRef, Sequence};
 use tdfa_radar::random::scan_rng;
 
+use tdfa_retrieval::Report;
+
 use crate::checkpoint::{self, CheckpointMeta};
-use crate::init::seeded_var_builder;
+use crate::eval::{EvalPlan, descriptor_report};
 use crate::model::{FrontEnd, TdfaNet};
-use crate::progress::{NoProgress, Progress};
+use crate::progress::Progress;
 use crate::{Error, Result};
 
 /// The front end of every scan of `seq`, the `index`-th sequence of a
@@ -125,13 +127,13 @@ pub fn describe_frames_cached(
     Ok(out)
 }
 
-/// A trained model for inference: the network with a checkpoint's weights
-/// (no optimiser state).
+/// A trained model for inference: the network with a checkpoint's
+/// weights as plain tensors (no optimiser state, no variables: no forward
+/// pass records a gradient graph that would keep its intermediate maps
+/// alive until the descriptor is dropped).
 pub struct Describer {
     net: TdfaNet,
     meta: CheckpointMeta,
-    // The weights the network reads.
-    _vars: VarMap,
 }
 
 impl std::fmt::Debug for Describer {
@@ -143,18 +145,28 @@ impl std::fmt::Debug for Describer {
     }
 }
 
+/// How to describe the windows of a plan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DescribePath {
+    /// Each window's maps aligned, then the pyramid and the DFA layers
+    /// ([`describe_frames`]).
+    #[default]
+    Exact,
+    /// Each scan's pyramid levels once, translated per level
+    /// ([`describe_frames_cached`]).
+    CachedPyramid,
+}
+
 impl Describer {
     /// The model of checkpoint `name` in `dir`, on the CPU.
     pub fn from_checkpoint(dir: &Path, name: &str) -> Result<Self> {
         let loaded = checkpoint::load(dir, name, &Device::Cpu)?;
-        let vars = VarMap::new();
-        let vb = seeded_var_builder(&vars, 0, DType::F32, &Device::Cpu);
-        let net = TdfaNet::new(loaded.config()?, vb)?;
-        loaded.restore(&vars, None)?;
+        let cfg = loaded.config()?;
+        let vb = VarBuilder::from_tensors(loaded.weights, DType::F32, &Device::Cpu);
+        let net = TdfaNet::new(cfg, vb)?;
         Ok(Self {
             net,
             meta: loaded.meta,
-            _vars: vars,
         })
     }
 
@@ -198,13 +210,37 @@ impl Describer {
         describe_frames(&self.net, &fronts, &frames, 8, progress)
     }
 
-    /// [`Self::describe_sequences`] with no progress.
-    pub fn describe(
+    /// The model scored by `plan`, built on `sequences` (a dataset's, in
+    /// order): the front ends of the sequences the plan uses, seeded by
+    /// `seed` as the trainer seeds them, every frame described once by
+    /// `path`.
+    pub fn evaluate(
         &self,
-        sequences: &[&Sequence],
-        indices: &[usize],
+        sequences: &[Sequence],
+        plan: &EvalPlan,
+        title: &str,
         seed: u64,
-    ) -> Result<Vec<f32>> {
-        self.describe_sequences(sequences, indices, seed, &mut NoProgress)
+        path: DescribePath,
+        progress: &mut dyn Progress,
+    ) -> Result<Report> {
+        let fronts: Vec<Vec<FrontEnd>> = sequences
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let used = plan.frames.iter().any(|f| f.sequence == i);
+                if used {
+                    front_ends(&self.net, s, i, seed)
+                } else {
+                    Vec::new()
+                }
+            })
+            .collect();
+        let d = match path {
+            DescribePath::Exact => describe_frames(&self.net, &fronts, &plan.frames, 8, progress)?,
+            DescribePath::CachedPyramid => {
+                describe_frames_cached(&self.net, &fronts, &plan.frames, progress)?
+            }
+        };
+        descriptor_report(title, plan, &d, self.net.config().stpdfa.descriptor_dim)
     }
 }

@@ -44,7 +44,9 @@ mod progress;
 mod recognizer;
 mod train;
 
-pub use inference::{Describer, describe_frames, describe_frames_cached, front_ends, window};
+pub use inference::{
+    DescribePath, Describer, describe_frames, describe_frames_cached, front_ends, window,
+};
 pub use init::seeded_var_builder;
 pub use model::{FrontEnd, ModelConfig, MotionStatus, TdfaNet, lazy_quadruplet_loss};
 pub use optim::{Adam, AdamConfig};

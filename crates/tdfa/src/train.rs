@@ -69,6 +69,23 @@ struct MiningCache {
     row: std::collections::HashMap<tdfa_data::FrameRef, usize>,
 }
 
+impl MiningCache {
+    /// The cache of `descriptors`, one row of `dim` per frame of `frames`.
+    fn new(
+        epoch: usize,
+        dim: usize,
+        frames: &[tdfa_data::FrameRef],
+        descriptors: Vec<f32>,
+    ) -> Self {
+        Self {
+            epoch,
+            dim,
+            descriptors,
+            row: frames.iter().enumerate().map(|(k, f)| (*f, k)).collect(),
+        }
+    }
+}
+
 impl tdfa_data::NegativeMiner for MiningCache {
     /// Nearer in descriptor space is harder.
     fn hardness(&self, query: tdfa_data::FrameRef, candidate: tdfa_data::FrameRef) -> f64 {
@@ -239,13 +256,9 @@ impl Trainer {
             return Ok(());
         }
         let frames = self.training_frames();
-        let descriptors = self.describe_frames(&frames, 8)?;
-        self.mining = Some(MiningCache {
-            epoch,
-            dim: self.model_cfg.stpdfa.descriptor_dim,
-            descriptors,
-            row: frames.iter().enumerate().map(|(k, f)| (*f, k)).collect(),
-        });
+        let descriptors = describe_frames(&self.net, &self.fronts, &frames, 8, &mut NoProgress)?;
+        let dim = self.model_cfg.stpdfa.descriptor_dim;
+        self.mining = Some(MiningCache::new(epoch, dim, &frames, descriptors));
         Ok(())
     }
 
@@ -352,100 +365,22 @@ impl Trainer {
                     frames.len()
                 )));
             }
-            trainer.mining = Some(MiningCache {
-                epoch,
-                dim,
-                descriptors: t.flatten_all()?.to_vec1::<f32>()?,
-                row: frames.iter().enumerate().map(|(k, f)| (*f, k)).collect(),
-            });
+            let descriptors = t.flatten_all()?.to_vec1::<f32>()?;
+            trainer.mining = Some(MiningCache::new(epoch, dim, &frames, descriptors));
         }
         Ok(trainer)
     }
 
-    /// The descriptors `[n, d]` (row-major) of the windows ending at
-    /// `frames`, `batch` windows at a time, in evaluation mode.
-    pub fn describe_frames(
-        &self,
-        frames: &[tdfa_data::FrameRef],
-        batch: usize,
-    ) -> Result<Vec<f32>> {
-        self.describe_frames_with(frames, batch, &mut NoProgress)
-    }
-
-    /// [`Self::describe_frames`], reporting each batch to `progress`
-    /// (phase `"describing"`, in frames).
-    pub fn describe_frames_with(
-        &self,
-        frames: &[tdfa_data::FrameRef],
-        batch: usize,
-        progress: &mut dyn Progress,
-    ) -> Result<Vec<f32>> {
-        describe_frames(&self.net, &self.fronts, frames, batch, progress)
-    }
-
-    /// Evaluates the model by DESIGN.md's protocol on `sequences` (the
-    /// ones it was built with): one set per query sequence and "All",
-    /// Recall@1..25 with same/opposite direction, the PR curve.
-    pub fn evaluate(
-        &self,
-        sequences: &[Sequence],
-        train_only_scenarios: &[u32],
-        title: &str,
-    ) -> Result<Report> {
-        self.evaluate_sampled(sequences, train_only_scenarios, title, 1)
-    }
-
-    /// [`Self::evaluate`] on every `query_stride`-th query of each set (the
-    /// databases whole): a quicker validation.
-    pub fn evaluate_sampled(
-        &self,
-        sequences: &[Sequence],
-        train_only_scenarios: &[u32],
-        title: &str,
-        query_stride: usize,
-    ) -> Result<Report> {
-        let plan = EvalPlan::new(
-            sequences,
-            train_only_scenarios,
-            self.cfg.tuple.radii,
-            query_stride,
-        );
-        self.evaluate_plan(&plan, title)
-    }
-
     /// The model scored by `plan` (built on the sequences the trainer was
-    /// built with): each frame is described once, whatever the number of
-    /// sets it appears in.
-    pub fn evaluate_plan(&self, plan: &EvalPlan, title: &str) -> Result<Report> {
-        self.evaluate_plan_with(plan, title, &mut NoProgress)
-    }
-
-    /// [`Self::evaluate_plan_with`] by the cached streaming path
-    /// ([`crate::describe_frames_cached`]): to measure the recall it
-    /// keeps.
-    pub fn evaluate_plan_cached(
+    /// built with, as [`Self::fit`]'s validation does): each frame is
+    /// described once, whatever the number of sets it appears in.
+    pub fn evaluate_plan(
         &self,
         plan: &EvalPlan,
         title: &str,
         progress: &mut dyn Progress,
     ) -> Result<Report> {
-        let all = crate::inference::describe_frames_cached(
-            &self.net,
-            &self.fronts,
-            &plan.frames,
-            progress,
-        )?;
-        descriptor_report(title, plan, &all, self.model_cfg.stpdfa.descriptor_dim)
-    }
-
-    /// [`Self::evaluate_plan`], reporting to `progress`.
-    pub fn evaluate_plan_with(
-        &self,
-        plan: &EvalPlan,
-        title: &str,
-        progress: &mut dyn Progress,
-    ) -> Result<Report> {
-        let all = self.describe_frames_with(&plan.frames, 8, progress)?;
+        let all = describe_frames(&self.net, &self.fronts, &plan.frames, 8, progress)?;
         descriptor_report(title, plan, &all, self.model_cfg.stpdfa.descriptor_dim)
     }
 
@@ -494,7 +429,7 @@ impl Trainer {
                     self.cfg.tuple.radii,
                     data.query_stride,
                 );
-                let report = self.evaluate_plan_with(&plan, "validation", progress)?;
+                let report = self.evaluate_plan(&plan, "validation", progress)?;
                 let all = report
                     .sets
                     .iter()
