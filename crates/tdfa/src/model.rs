@@ -297,7 +297,7 @@ impl TdfaNet {
     /// instead of re-running the pyramid on the aligned map. An
     /// approximation of [`Self::describe`] (a stride-2 pyramid is not
     /// shift-equivariant), so the recall it keeps is measured
-    /// (docs/benchmarks.md); a trajectory with rotation is an error.
+    /// (docs/results.md, "Streaming"); a trajectory with rotation is an error.
     pub fn describe_cached(
         &self,
         levels: &[Vec<Tensor>],

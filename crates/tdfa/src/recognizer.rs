@@ -27,7 +27,7 @@ pub struct RecognizerConfig {
     /// ([`TdfaNet::describe_cached`]) instead of keeping its BEV map and
     /// re-running the pyramid on every aligned window: the pyramid runs
     /// once per scan, not K times. An approximation; its recall against
-    /// the exact path is in docs/benchmarks.md.
+    /// the exact path is in docs/results.md ("Streaming").
     pub cached_pyramid: bool,
 }
 
