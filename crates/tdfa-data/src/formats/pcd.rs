@@ -12,40 +12,7 @@ use tdfa_radar::{RadarPoint, RadarScan};
 
 use crate::error::{Error, Result};
 
-/// Which PCD fields become the range rate and the RCS.
-#[derive(Debug, Clone, PartialEq)]
-pub enum FieldMap {
-    /// A range-rate field and an RCS-like field, by name (the first name
-    /// present wins; a missing RCS reads as 0).
-    Named {
-        /// Candidate names of the range rate, e.g. `velocity`, `doppler`.
-        doppler: Vec<String>,
-        /// Candidate names of the RCS, e.g. `rcs`, `intensity`, `power`.
-        rcs: Vec<String>,
-    },
-    /// nuScenes radar: `v_r = (x vx + y vy) / |(x, y)|` from the named
-    /// velocity fields (`vx_comp`/`vy_comp` for ego-compensated, `vx`/`vy`
-    /// for raw), and `rcs`.
-    NuScenes {
-        /// The x velocity field.
-        vx: String,
-        /// The y velocity field.
-        vy: String,
-    },
-}
-
-impl Default for FieldMap {
-    fn default() -> Self {
-        Self::Named {
-            doppler: ["velocity", "doppler", "v_r", "vel", "radial_velocity"]
-                .map(String::from)
-                .to_vec(),
-            rcs: ["rcs", "intensity", "power", "snr"]
-                .map(String::from)
-                .to_vec(),
-        }
-    }
-}
+pub use super::FieldMap;
 
 #[derive(Debug, Clone)]
 struct Field {

@@ -1,10 +1,11 @@
 use std::path::{Path, PathBuf};
 
 use tdfa_data::Error;
-use tdfa_data::formats::{aimotive, poses, vod};
+use tdfa_data::formats::ros::RadarTopic;
+use tdfa_data::formats::{aimotive, poses, rosbag, vod};
 
 /// `../shared/data/real/<sub>` (or `$TDFA_REAL_DATA/<sub>`), or `None` with a message.
-fn real(sub: &str) -> Option<PathBuf> {
+pub(crate) fn real(sub: &str) -> Option<PathBuf> {
     let base = std::env::var_os("TDFA_REAL_DATA")
         .map(PathBuf::from)
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/real"));
@@ -68,6 +69,7 @@ fn real_samples_cut_or_flipped_never_panic() {
         dir.join("vod-example/radar/training/pose/00549.json"),
         dir.join("aimotive-highway-night/sensor/calibration/calibration.json"),
         dir.join("aimotive-highway-night/sensor/radar/F_LRR_C/F_LRR_C_0033643.json"),
+        dir.join("ti-iwr6843-handheld/ti_mmwave_rospkg_demo.bag"),
     ];
     for f in files {
         let Ok(good) = std::fs::read(&f) else {
@@ -88,6 +90,12 @@ fn real_samples_cut_or_flipped_never_panic() {
                 let _ = vod::read_pose_json(&path);
                 let _ = aimotive::read_radar_frame(&path, 0.0);
                 let _ = aimotive::read_calibration(&path);
+                let mut topic = RadarTopic::new("/ti_mmwave/radar_scan_pcl");
+                topic.time_topic = Some("/sensor_platform/radar_right/trigger".into());
+                let bag = rosbag::read_radar_scans(&path, &topic);
+                // A cut bag never reads: it always loses a record, or
+                // the index that the bag header points at.
+                assert!(bag.is_err(), "cut at {cut}");
             }
         }
     }

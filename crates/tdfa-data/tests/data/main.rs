@@ -7,6 +7,7 @@
 mod formats;
 mod malformed;
 mod protocol;
+mod ros;
 
 use tdfa_data::{MANIFEST_VERSION, Manifest, Pose, SensorInfo, Sequence, SequenceInfo};
 use tdfa_radar::{RadarPoint, RadarScan};
