@@ -5,6 +5,7 @@
 //! binary_compressed; nuScenes radar fields); TUM, KITTI and GPS poses.
 
 pub mod aimotive;
+pub mod mcap;
 pub mod pcd;
 pub mod poses;
 pub mod ros;

@@ -6,6 +6,7 @@
 
 mod formats;
 mod malformed;
+mod mcap;
 mod protocol;
 mod ros;
 
