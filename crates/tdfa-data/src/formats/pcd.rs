@@ -414,3 +414,124 @@ pub fn parse_pcd(
     }
     Ok(scan)
 }
+
+/// How [`encode_pcd`] stores the points.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PcdData {
+    /// One text line a point (shortest round-trip float text).
+    Ascii,
+    /// Point-major little-endian f32.
+    Binary,
+    /// Field-major f32, LZF-compressed.
+    BinaryCompressed,
+}
+
+/// LZF compression (the format [`lzf`] reads): literal runs of up to 32
+/// bytes and back references of 3-264 bytes within 8 KiB, found with a
+/// hash of the next three bytes.
+fn lzf_compress(input: &[u8]) -> Vec<u8> {
+    const MAX_OFF: usize = 1 << 13;
+    const MAX_REF: usize = (1 << 8) + (1 << 3);
+    let mut out = Vec::with_capacity(input.len() + input.len() / 32 + 8);
+    let mut table = vec![usize::MAX; 1 << 14];
+    let mut lit: Vec<u8> = Vec::with_capacity(32);
+    let flush = |out: &mut Vec<u8>, lit: &mut Vec<u8>| {
+        if !lit.is_empty() {
+            out.push((lit.len() - 1) as u8);
+            out.append(lit);
+        }
+    };
+    let mut i = 0;
+    while i < input.len() {
+        let mut matched = 0;
+        let mut back = 0;
+        if i + 2 < input.len() {
+            let h = ((usize::from(input[i]) << 16
+                | usize::from(input[i + 1]) << 8
+                | usize::from(input[i + 2]))
+            .wrapping_mul(2_654_435_761)
+                >> 18)
+                & ((1 << 14) - 1);
+            let cand = table[h];
+            table[h] = i;
+            if cand != usize::MAX && i - cand <= MAX_OFF && input[cand..cand + 3] == input[i..i + 3]
+            {
+                let limit = (input.len() - i).min(MAX_REF);
+                matched = 3;
+                while matched < limit && input[cand + matched] == input[i + matched] {
+                    matched += 1;
+                }
+                back = i - cand - 1;
+            }
+        }
+        if matched >= 3 {
+            flush(&mut out, &mut lit);
+            let len = matched - 2;
+            if len < 7 {
+                out.push(((len << 5) | (back >> 8)) as u8);
+            } else {
+                out.push(((7 << 5) | (back >> 8)) as u8);
+                out.push((len - 7) as u8);
+            }
+            out.push((back & 0xff) as u8);
+            i += matched;
+        } else {
+            lit.push(input[i]);
+            if lit.len() == 32 {
+                flush(&mut out, &mut lit);
+            }
+            i += 1;
+        }
+    }
+    flush(&mut out, &mut lit);
+    out
+}
+
+/// The bytes of a PCD v0.7 file of a scan: fields `x y z velocity rcs`
+/// (f32), which [`parse_pcd`] with the default [`FieldMap`] reads back
+/// exactly, in any of the three encodings.
+pub fn encode_pcd(scan: &RadarScan, data: PcdData) -> Vec<u8> {
+    let n = scan.len();
+    let cols = [scan.x(), scan.y(), scan.z(), scan.v_r(), scan.rcs()];
+    let name = match data {
+        PcdData::Ascii => "ascii",
+        PcdData::Binary => "binary",
+        PcdData::BinaryCompressed => "binary_compressed",
+    };
+    let mut out = format!(
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z velocity rcs\nSIZE 4 4 4 4 4\nTYPE F F F F F\nCOUNT 1 1 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {name}\n"
+    )
+    .into_bytes();
+    match data {
+        PcdData::Ascii => {
+            for i in 0..n {
+                let line: Vec<String> = cols.iter().map(|c| c[i].to_string()).collect();
+                out.extend_from_slice(line.join(" ").as_bytes());
+                out.push(b'\n');
+            }
+        }
+        PcdData::Binary => {
+            for i in 0..n {
+                for c in &cols {
+                    out.extend_from_slice(&c[i].to_le_bytes());
+                }
+            }
+        }
+        PcdData::BinaryCompressed => {
+            let raw: Vec<u8> = cols
+                .iter()
+                .flat_map(|c| c.iter().flat_map(|v| v.to_le_bytes()))
+                .collect();
+            let packed = lzf_compress(&raw);
+            out.extend_from_slice(&(packed.len() as u32).to_le_bytes());
+            out.extend_from_slice(&(raw.len() as u32).to_le_bytes());
+            out.extend_from_slice(&packed);
+        }
+    }
+    out
+}
+
+/// Writes a PCD file atomically (see [`encode_pcd`]).
+pub fn write_pcd(path: &Path, scan: &RadarScan, data: PcdData) -> Result<()> {
+    crate::fsutil::write_atomic(path, &encode_pcd(scan, data))
+}

@@ -82,6 +82,47 @@ pub fn parse_radar_bin(path: &Path, bytes: &[u8], timestamp_secs: f64) -> Result
     })
 }
 
+/// The bytes of a VoD radar `.bin` of a scan: `v_r_compensated` and the
+/// per-point time from `vod` when given (they must match the scan's
+/// length), else 0.
+pub fn encode_radar_bin(vod: &VodRadarScan) -> Result<Vec<u8>> {
+    let n = vod.scan.len();
+    let extra = |v: &[f32], name: &str| {
+        if v.is_empty() || v.len() == n {
+            Ok(())
+        } else {
+            Err(Error::invalid(format!(
+                "{name} has {} values for {n} points",
+                v.len()
+            )))
+        }
+    };
+    extra(&vod.v_r_compensated, "v_r_compensated")?;
+    extra(&vod.time, "time")?;
+    let s = &vod.scan;
+    let mut out = Vec::with_capacity(n * RECORD_LEN);
+    for i in 0..n {
+        let at = |v: &[f32]| v.get(i).copied().unwrap_or(0.0);
+        for v in [
+            s.x()[i],
+            s.y()[i],
+            s.z()[i],
+            s.rcs()[i],
+            s.v_r()[i],
+            at(&vod.v_r_compensated),
+            at(&vod.time),
+        ] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    Ok(out)
+}
+
+/// Writes a VoD radar `.bin` atomically (see [`encode_radar_bin`]).
+pub fn write_radar_bin(path: &Path, vod: &VodRadarScan) -> Result<()> {
+    crate::fsutil::write_atomic(path, &encode_radar_bin(vod)?)
+}
+
 /// A KITTI calibration file: each `key: numbers` line.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct KittiCalib {

@@ -330,3 +330,86 @@ mod pcd_fixtures {
         );
     }
 }
+
+mod writers {
+    use std::path::Path;
+
+    use proptest::prelude::*;
+    use tdfa_data::formats::pcd::{FieldMap, PcdData, encode_pcd, parse_pcd};
+    use tdfa_data::formats::vod::{self, VodRadarScan};
+    use tdfa_radar::{RadarPoint, RadarScan};
+
+    fn scan_of(points: &[(f32, f32, f32, f32, f32)]) -> RadarScan {
+        let pts: Vec<RadarPoint> = points
+            .iter()
+            .map(|&(x, y, z, v_r, rcs)| RadarPoint { x, y, z, v_r, rcs })
+            .collect();
+        RadarScan::from_points(&pts, 4.5)
+    }
+
+    fn same_points(a: &RadarScan, b: &RadarScan) -> bool {
+        let bits = |s: &RadarScan| -> Vec<u32> {
+            [s.x(), s.y(), s.z(), s.v_r(), s.rcs()]
+                .iter()
+                .flat_map(|c| c.iter().map(|v| v.to_bits()))
+                .collect()
+        };
+        bits(a) == bits(b)
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(128))]
+
+        /// Any finite scan survives each PCD encoding and the VoD `.bin`
+        /// bit for bit; repeated values exercise LZF's back references.
+        #[test]
+        fn pcd_and_vod_round_trip(
+            points in proptest::collection::vec(
+                (-100f32..100.0, -100f32..100.0, -5f32..5.0, -30f32..30.0, -20f32..40.0),
+                0..300,
+            ),
+            repeat in 0usize..4,
+        ) {
+            let mut points = points;
+            let copy = points.clone();
+            for _ in 0..repeat {
+                points.extend_from_slice(&copy);
+            }
+            let scan = scan_of(&points);
+            for data in [PcdData::Ascii, PcdData::Binary, PcdData::BinaryCompressed] {
+                let bytes = encode_pcd(&scan, data);
+                let back = parse_pcd(Path::new("w.pcd"), &bytes, &FieldMap::default(), 4.5).unwrap();
+                prop_assert!(same_points(&scan, &back), "{data:?}");
+            }
+            let comp: Vec<f32> = (0..scan.len()).map(|i| i as f32 * 0.5).collect();
+            let v = VodRadarScan { scan: scan.clone(), v_r_compensated: comp.clone(), time: vec![] };
+            let bytes = vod::encode_radar_bin(&v).unwrap();
+            let back = vod::parse_radar_bin(Path::new("w.bin"), &bytes, 4.5).unwrap();
+            prop_assert!(same_points(&scan, &back.scan));
+            prop_assert_eq!(back.v_r_compensated, comp);
+        }
+    }
+
+    #[test]
+    fn lzf_compresses_repetitive_scans_and_writers_are_atomic() {
+        let pts: Vec<_> = (0..500)
+            .map(|i| ((i % 10) as f32, 1.0, 0.0, -2.0, 5.0))
+            .collect();
+        let scan = scan_of(&pts);
+        let raw = encode_pcd(&scan, PcdData::Binary).len();
+        let packed = encode_pcd(&scan, PcdData::BinaryCompressed).len();
+        assert!(packed * 5 < raw, "{packed} vs {raw}");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.pcd");
+        tdfa_data::formats::pcd::write_pcd(&p, &scan, PcdData::BinaryCompressed).unwrap();
+        let back = tdfa_data::formats::pcd::read_pcd(&p, &FieldMap::default(), 4.5).unwrap();
+        assert!(same_points(&scan, &back));
+        let bad = VodRadarScan {
+            scan,
+            v_r_compensated: vec![1.0],
+            time: vec![],
+        };
+        assert!(vod::write_radar_bin(&dir.path().join("b.bin"), &bad).is_err());
+        assert!(!dir.path().join("b.bin").exists());
+    }
+}
