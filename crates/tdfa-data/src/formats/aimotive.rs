@@ -78,3 +78,66 @@ pub fn read_calibration(path: &Path) -> Result<BTreeMap<String, [[f64; 4]; 4]>> 
     }
     Ok(out)
 }
+
+/// A frame's time from `dynamic/box/3d_body/frame_<id>.json`'s `Timestamp`
+/// (nanoseconds, a string or a number), in seconds.
+pub fn read_frame_timestamp(path: &Path) -> Result<f64> {
+    let t = text(path)?;
+    let doc = json(path, &t)?;
+    let ns = match doc.get("Timestamp") {
+        Some(serde_json::Value::String(s)) => s.trim().parse::<f64>().ok(),
+        Some(v) => v.as_f64(),
+        None => None,
+    };
+    ns.filter(|v| v.is_finite() && *v >= 0.0)
+        .map(|ns| ns * 1e-9)
+        .ok_or_else(|| Error::corrupt(path, 0, "no `Timestamp` of nanoseconds"))
+}
+
+/// One radar's frames of an aiMotive sequence folder, in frame order:
+/// `sensor/radar/<radar>/<radar>_<id>.json`, each timed by its
+/// `dynamic/box/3d_body/frame_<id>.json` when that exists, else by the
+/// frame number over `rate_hz` (the count of each is returned as
+/// `(scans, timed by boxes, timed by number)`). Points stay in the
+/// radar's own frame, named `radar`.
+pub fn read_radar_sequence(
+    dir: &Path,
+    radar: &str,
+    rate_hz: f64,
+) -> Result<(Vec<RadarScan>, usize, usize)> {
+    let folder = dir.join("sensor/radar").join(radar);
+    let prefix = format!("{radar}_");
+    let mut ids: Vec<String> = std::fs::read_dir(&folder)
+        .map_err(|e| Error::io(&folder, e))?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            e.file_name()
+                .to_str()
+                .and_then(|n| n.strip_prefix(&prefix))
+                .and_then(|n| n.strip_suffix(".json"))
+                .map(str::to_string)
+        })
+        .collect();
+    ids.sort();
+    let (mut by_box, mut by_number) = (0, 0);
+    let mut scans = Vec::with_capacity(ids.len());
+    for id in &ids {
+        let boxes = dir.join(format!("dynamic/box/3d_body/frame_{id}.json"));
+        let t = if boxes.exists() {
+            by_box += 1;
+            read_frame_timestamp(&boxes)?
+        } else {
+            by_number += 1;
+            let n: u64 = id.parse().map_err(|_| {
+                Error::invalid(format!(
+                    "{}: frame id `{id}` is not a number and has no box file for its time",
+                    folder.display()
+                ))
+            })?;
+            n as f64 / rate_hz
+        };
+        let path = folder.join(format!("{prefix}{id}.json"));
+        scans.push(read_radar_frame(&path, t)?.with_sensor(radar));
+    }
+    Ok((scans, by_box, by_number))
+}

@@ -278,9 +278,21 @@ pub fn radar_scans_in(
     topic: &RadarTopic,
     limits: McapLimits,
 ) -> Result<RadarScans> {
+    radar_scans_with_progress(path, src, topic, limits, |_| {})
+}
+
+/// [`radar_scans_in`], calling `progress(bytes read)` after each wanted message.
+pub fn radar_scans_with_progress(
+    path: &Path,
+    src: impl Read,
+    topic: &RadarTopic,
+    limits: McapLimits,
+    mut progress: impl FnMut(u64),
+) -> Result<RadarScans> {
     let mut c = ScanCollector::new(topic);
     let topics = c.topics();
     for_each_message_in(path, src, Some(&topics), limits, |m| {
+        progress(m.offset);
         let enc = m.channel.encoding(path)?;
         c.message(
             path,

@@ -535,3 +535,52 @@ pub fn encode_pcd(scan: &RadarScan, data: PcdData) -> Vec<u8> {
 pub fn write_pcd(path: &Path, scan: &RadarScan, data: PcdData) -> Result<()> {
     crate::fsutil::write_atomic(path, &encode_pcd(scan, data))
 }
+
+/// A time from a file name's last run of digits: 19 digits are
+/// nanoseconds, 16 microseconds (nuScenes), 13 milliseconds, 10 seconds;
+/// any other run is a frame number over `rate_hz`. `None` without digits.
+pub fn time_from_name(stem: &str, rate_hz: f64) -> Option<f64> {
+    let digits: String = stem
+        .chars()
+        .rev()
+        .skip_while(|c| !c.is_ascii_digit())
+        .take_while(char::is_ascii_digit)
+        .collect::<Vec<_>>()
+        .into_iter()
+        .rev()
+        .collect();
+    let n: u64 = digits.parse().ok()?;
+    Some(match digits.len() {
+        19 => n as f64 * 1e-9,
+        16 => n as f64 * 1e-6,
+        13 => n as f64 * 1e-3,
+        10 => n as f64,
+        _ => n as f64 / rate_hz,
+    })
+}
+
+/// Every `*.pcd` of a folder, in name order, timed by [`time_from_name`]
+/// (a name without digits is an error: its time would be a guess).
+pub fn read_dir(dir: &Path, map: &FieldMap, rate_hz: f64) -> Result<Vec<RadarScan>> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| e.file_name().to_str().map(str::to_string))
+        .filter(|n| n.ends_with(".pcd"))
+        .collect();
+    names.sort();
+    names
+        .iter()
+        .map(|n| {
+            let path = dir.join(n);
+            let stem = n.trim_end_matches(".pcd");
+            let t = time_from_name(stem, rate_hz).ok_or_else(|| {
+                Error::invalid(format!(
+                    "{}: no number in the name to time the scan by",
+                    path.display()
+                ))
+            })?;
+            read_pcd(&path, map, t)
+        })
+        .collect()
+}

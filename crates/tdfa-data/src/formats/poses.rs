@@ -163,3 +163,75 @@ pub fn read_gps_csv(path: &Path) -> Result<Vec<(f64, [f64; 3])>> {
     }
     Ok(out)
 }
+
+/// The pose at time `t` from a trajectory sorted by time: position
+/// linearly, orientation by spherical interpolation between the poses on
+/// either side. `None` outside the trajectory's time span (no
+/// extrapolation) or for an empty one.
+pub fn pose_at(poses: &[Pose], t: f64) -> Option<Pose> {
+    let first = poses.first()?;
+    let last = poses.last()?;
+    if !(t >= first.timestamp_secs && t <= last.timestamp_secs) {
+        return None;
+    }
+    let k = poses.partition_point(|p| p.timestamp_secs <= t);
+    if k == poses.len() {
+        return Some(Pose {
+            timestamp_secs: t,
+            ..*last
+        });
+    }
+    let (a, b) = (&poses[k.saturating_sub(1)], &poses[k]);
+    let span = b.timestamp_secs - a.timestamp_secs;
+    let u = if span > 0.0 {
+        (t - a.timestamp_secs) / span
+    } else {
+        0.0
+    };
+    let position = [0, 1, 2].map(|i| a.position[i] + u * (b.position[i] - a.position[i]));
+    Some(Pose {
+        timestamp_secs: t,
+        position,
+        orientation: slerp(a.orientation, b.orientation, u),
+    })
+}
+
+/// Spherical interpolation of unit quaternions, the short way round.
+fn slerp(a: [f64; 4], b: [f64; 4], u: f64) -> [f64; 4] {
+    let mut d: f64 = (0..4).map(|i| a[i] * b[i]).sum();
+    let b = if d < 0.0 {
+        d = -d;
+        b.map(|v| -v)
+    } else {
+        b
+    };
+    let (wa, wb) = if d > 0.9995 {
+        (1.0 - u, u)
+    } else {
+        let th = d.clamp(-1.0, 1.0).acos();
+        let s = th.sin();
+        (((1.0 - u) * th).sin() / s, (u * th).sin() / s)
+    };
+    let q = [0, 1, 2, 3].map(|i| wa * a[i] + wb * b[i]);
+    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    q.map(|v| v / n)
+}
+
+/// Poses from GPS fixes (as [`read_gps_csv`] gives them): the heading is
+/// the direction of travel between the neighbouring fixes (a fix where the
+/// receiver stood still keeps the previous heading), roll and pitch zero.
+pub fn poses_from_gps(fixes: &[(f64, [f64; 3])]) -> Vec<Pose> {
+    let mut yaw = 0.0;
+    let n = fixes.len();
+    let mut out = Vec::with_capacity(n);
+    for k in 0..n {
+        let (a, b) = (fixes[k.saturating_sub(1)].1, fixes[(k + 1).min(n - 1)].1);
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        if dx.hypot(dy) > 0.05 {
+            yaw = dy.atan2(dx);
+        }
+        let (t, p) = fixes[k];
+        out.push(Pose::planar(t, p[0], p[1], p[2], yaw));
+    }
+    out
+}

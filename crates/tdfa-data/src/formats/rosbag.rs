@@ -850,10 +850,29 @@ pub fn read_radar_scans(path: &Path, topic: &RadarTopic) -> Result<RadarScans> {
 
 /// [`read_radar_scans`] on an open bag.
 pub fn radar_scans<R: Read + Seek>(bag: &mut Bag<R>, topic: &RadarTopic) -> Result<RadarScans> {
+    radar_scans_with_progress(bag, topic, |_, _| {})
+}
+
+/// [`radar_scans`], calling `progress(messages read, messages indexed)` on
+/// the wanted topics after each message (the total is 0 for an unindexed
+/// bag).
+pub fn radar_scans_with_progress<R: Read + Seek>(
+    bag: &mut Bag<R>,
+    topic: &RadarTopic,
+    mut progress: impl FnMut(u64, u64),
+) -> Result<RadarScans> {
     let path = bag.path().to_path_buf();
     let mut c = ScanCollector::new(topic);
     let topics = c.topics();
+    let total: u64 = bag
+        .connections()
+        .filter(|k| topics.contains(&k.topic.as_str()))
+        .map(|k| bag.message_count(k.id))
+        .sum();
+    let mut done = 0u64;
     bag.for_each_message(Some(&topics), |m| {
+        done += 1;
+        progress(done, total);
         c.message(
             &path,
             m.chunk_offset,

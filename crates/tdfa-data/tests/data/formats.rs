@@ -413,3 +413,44 @@ mod writers {
         assert!(!dir.path().join("b.bin").exists());
     }
 }
+
+#[test]
+fn poses_interpolate_and_gps_fixes_get_a_heading() {
+    use tdfa_data::Pose;
+    let a = Pose::planar(1.0, 0.0, 0.0, 0.0, 0.0);
+    let b = Pose::planar(3.0, 4.0, 2.0, 0.0, std::f64::consts::FRAC_PI_2);
+    let traj = [a, b];
+    let mid = poses::pose_at(&traj, 2.0).unwrap();
+    assert_eq!(mid.position, [2.0, 1.0, 0.0]);
+    assert!((mid.yaw() - std::f64::consts::FRAC_PI_4).abs() < 1e-12);
+    assert!(mid.is_valid());
+    assert_eq!(poses::pose_at(&traj, 3.0).unwrap().position, b.position);
+    assert_eq!(poses::pose_at(&traj, 1.0).unwrap().position, a.position);
+    assert!(poses::pose_at(&traj, 0.999).is_none());
+    assert!(poses::pose_at(&traj, 3.001).is_none());
+    assert!(poses::pose_at(&[], 1.0).is_none());
+    // The short way round: from +170 deg to -170 deg passes 180.
+    let c = Pose::planar(0.0, 0.0, 0.0, 0.0, 170f64.to_radians());
+    let d = Pose::planar(1.0, 0.0, 0.0, 0.0, -170f64.to_radians());
+    let yaw = poses::pose_at(&[c, d], 0.5)
+        .unwrap()
+        .yaw()
+        .abs()
+        .to_degrees();
+    assert!((yaw - 180.0).abs() < 1e-9, "{yaw}");
+
+    // Driving north-east, then standing still: the heading is kept.
+    let fixes = [
+        (0.0, [0.0, 0.0, 0.0]),
+        (1.0, [1.0, 1.0, 0.0]),
+        (2.0, [2.0, 2.0, 0.0]),
+        (3.0, [2.0, 2.0, 0.0]),
+    ];
+    let p = poses::poses_from_gps(&fixes);
+    for q in &p {
+        assert!(
+            (q.yaw() - std::f64::consts::FRAC_PI_4).abs() < 1e-12,
+            "{q:?}"
+        );
+    }
+}

@@ -1,0 +1,287 @@
+//! `cargo xtask convert` end to end: the real samples in
+//! `../shared/data/real` (skipped with a message when absent) and PCD
+//! fixtures written here, each converted, re-opened with tdfa-data and
+//! run through the ego-velocity estimator.
+
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use tdfa_data::Dataset;
+use tdfa_data::formats::pcd::{PcdData, write_pcd};
+use tdfa_radar::{EgoVelocityEstimator, RadarPoint, RadarScan, scan_rng};
+
+fn real(sub: &str) -> Option<PathBuf> {
+    let base = std::env::var_os("TDFA_REAL_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/real"));
+    let p = base.join(sub);
+    if p.exists() {
+        Some(p)
+    } else {
+        eprintln!("skipping: real radar sample {} not found", p.display());
+        None
+    }
+}
+
+/// Runs `xtask convert ARGS`; (success, stdout + stderr).
+fn convert(args: &[&str]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_xtask"))
+        .arg("convert")
+        .args(args)
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    (out.status.success(), text)
+}
+
+/// Opens the dataset and estimates every scan's ego-velocity; returns
+/// (scans, estimates that succeeded, the sequence's scans).
+fn estimate_all(root: &Path) -> (usize, usize, Vec<RadarScan>) {
+    let ds = Dataset::open(root).unwrap();
+    let name = ds.manifest().sequences[0].name.clone();
+    let seq = ds.read_sequence(&name).unwrap();
+    let est = EgoVelocityEstimator::new(Default::default()).unwrap();
+    let ok = seq
+        .scans
+        .iter()
+        .enumerate()
+        .filter(|(k, s)| est.estimate(s, &mut scan_rng(0, *k)).is_ok())
+        .count();
+    (seq.scans.len(), ok, seq.scans)
+}
+
+#[test]
+fn ti_bag_vod_and_aimotive_samples_convert_to_datasets_that_load() {
+    let Some(dir) = real("") else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let bag = dir.join("ti-iwr6843-handheld/ti_mmwave_rospkg_demo.bag");
+    let bag = bag.to_str().unwrap();
+
+    // A dry run lists the topics and writes nothing.
+    let (ok, text) = convert(&["--from", "rosbag", "--input", bag, "--dry-run"]);
+    assert!(ok, "{text}");
+    assert!(
+        text.contains("/ti_mmwave/radar_scan_pcl: sensor_msgs/PointCloud2, 412 messages"),
+        "{text}"
+    );
+    assert!(
+        text.contains("--time-topic /sensor_platform/radar_right/trigger"),
+        "{text}"
+    );
+
+    let out = tmp.path().join("ti");
+    let (ok, text) = convert(&[
+        "--from",
+        "rosbag",
+        "--input",
+        bag,
+        "--time-topic",
+        "/sensor_platform/radar_right/trigger",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    assert!(text.contains("times from the trigger topic 412"), "{text}");
+    let (n, estimated, scans) = estimate_all(&out);
+    assert_eq!(n, 412);
+    assert_eq!(estimated, 412, "every TI scan has an estimate");
+    let points: Vec<usize> = scans.iter().map(|s| s.len()).collect();
+    assert_eq!(
+        (points.iter().min(), points.iter().max()),
+        (Some(&19), Some(&87))
+    );
+
+    let out = tmp.path().join("vod");
+    let input = dir.join("vod-example/radar/training");
+    let (ok, text) = convert(&[
+        "--from",
+        "vod",
+        "--input",
+        input.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    assert_eq!(estimate_all(&out).0, 3);
+    assert_eq!(estimate_all(&out).1, 3);
+
+    let out = tmp.path().join("aim");
+    let input = dir.join("aimotive-highway-night");
+    let (ok, text) = convert(&[
+        "--from",
+        "aimotive",
+        "--input",
+        input.to_str().unwrap(),
+        "--topic",
+        "F_LRR_C",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    assert!(text.contains("timed by box files 50"), "{text}");
+    let (n, estimated, scans) = estimate_all(&out);
+    assert_eq!((n, estimated), (50, 50));
+    // Box timestamps: about 15 Hz.
+    let span = scans[49].timestamp_secs() - scans[0].timestamp_secs();
+    assert!((3.0..3.6).contains(&span), "{span}");
+
+    // Bad input: one line naming the problem, a failure exit.
+    let (ok, text) = convert(&[
+        "--from",
+        "rosbag",
+        "--input",
+        bag,
+        "--topic",
+        "/nope",
+        "--dry-run",
+    ]);
+    assert!(!ok && text.contains("no topic /nope"), "{text}");
+    let cut = tmp.path().join("cut.bag");
+    std::fs::write(&cut, &std::fs::read(bag).unwrap()[..100_000]).unwrap();
+    let (ok, text) = convert(&[
+        "--from",
+        "rosbag",
+        "--input",
+        cut.to_str().unwrap(),
+        "--dry-run",
+    ]);
+    assert!(
+        !ok && text.contains("cut.bag") && text.contains("byte"),
+        "{text}"
+    );
+}
+
+/// A radar driving along x at 5 m/s past static points: Doppler
+/// `-(p . v) / |p|`.
+fn drive(k: usize) -> RadarScan {
+    let v = [5.0f32, 0.0, 0.0];
+    let pts: Vec<RadarPoint> = (0..60)
+        .map(|i| {
+            let az = -0.8 + 1.6 * i as f32 / 59.0;
+            let el = 0.2 * ((i % 7) as f32 / 6.0 - 0.5);
+            let r = 10.0 + (i % 5) as f32;
+            let (x, y, z) = (
+                r * el.cos() * az.cos(),
+                r * el.cos() * az.sin(),
+                r * el.sin(),
+            );
+            let v_r = -(x * v[0] + y * v[1] + z * v[2]) / r;
+            RadarPoint {
+                x,
+                y,
+                z,
+                v_r,
+                rcs: k as f32,
+            }
+        })
+        .collect();
+    RadarScan::from_points(&pts, 0.0)
+}
+
+#[test]
+fn pcd_folders_with_tum_poses_and_nuscenes_fields_convert() {
+    let tmp = tempfile::tempdir().unwrap();
+    let pcds = tmp.path().join("pcd");
+    std::fs::create_dir_all(&pcds).unwrap();
+    // Names carry microseconds (16 digits), as nuScenes' do: 10 Hz from t = 1000 s.
+    for k in 0..20 {
+        let us = 1_000_000_000 + 100_000 * k as u64;
+        let data = [PcdData::Ascii, PcdData::Binary, PcdData::BinaryCompressed][k % 3];
+        write_pcd(&pcds.join(format!("radar__{us:016}.pcd")), &drive(k), data).unwrap();
+    }
+    // A TUM trajectory from 1000.15 s to 1001.75 s (scans 2..=17), x = 5 (t - 1000).
+    let tum = tmp.path().join("poses.tum");
+    let text: String = (0..17)
+        .map(|k| {
+            let t = 1000.15 + 0.1 * k as f64;
+            format!("{t} {} 0 0 0 0 0 1\n", 5.0 * (t - 1000.0))
+        })
+        .collect();
+    std::fs::write(&tum, text).unwrap();
+    let out = tmp.path().join("ds");
+    let (ok, text) = convert(&[
+        "--from",
+        "pcd-dir",
+        "--input",
+        pcds.to_str().unwrap(),
+        "--poses",
+        tum.to_str().unwrap(),
+        "--sequence",
+        "2-1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    assert!(text.contains("16 scans posed, 4 outside"), "{text}");
+    let ds = Dataset::open(&out).unwrap();
+    assert!((ds.manifest().frame_rate_hz - 10.0).abs() < 1e-6);
+    let seq = ds.read_sequence("2-1").unwrap();
+    assert_eq!(seq.scans.len(), 16);
+    // Scan 5, at 1000.5 s, interpolated between two poses.
+    assert!((seq.poses[3].position[0] - 2.5).abs() < 1e-6);
+    assert!((seq.scans[0].timestamp_secs() - 1000.2).abs() < 1e-9);
+    let (_, ok_count, _) = estimate_all(&out);
+    assert_eq!(ok_count, 16);
+    let est = EgoVelocityEstimator::new(Default::default()).unwrap();
+    let v = est
+        .estimate(&seq.scans[0], &mut scan_rng(0, 0))
+        .unwrap()
+        .velocity;
+    assert!((v[0] - 5.0).abs() < 1e-3 && v[1].abs() < 1e-3, "{v:?}");
+
+    // nuScenes: the range rate from (vx, vy) along the point's direction.
+    let nu = tmp.path().join("nu");
+    std::fs::create_dir_all(&nu).unwrap();
+    let head = "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z dyn_prop id rcs vx vy vx_comp vy_comp\nSIZE 4 4 4 1 2 4 4 4 4 4\nTYPE F F F I I F F F F F\nCOUNT 1 1 1 1 1 1 1 1 1 1\nWIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\nDATA ascii\n";
+    for k in 0..3 {
+        let body = "3 4 0 1 7 5.5 -3 -4 0 0\n6 -8 0 1 8 2.5 -6 8 0 0\n";
+        std::fs::write(
+            nu.join(format!(
+                "n008__RADAR_FRONT__{:016}.pcd",
+                1_533_151_603_555_991u64 + 75_000 * k
+            )),
+            format!("{head}{body}"),
+        )
+        .unwrap();
+    }
+    let out = tmp.path().join("nu-ds");
+    let (ok, text) = convert(&[
+        "--from",
+        "nuscenes",
+        "--input",
+        nu.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    assert!(text.contains("identity pose"), "{text}");
+    let seq = Dataset::open(&out).unwrap().read_sequence("1-1").unwrap();
+    assert_eq!(seq.scans.len(), 3);
+    // (3, 4) . (-3, -4) / 5 = -5; (6, -8) . (-6, 8) / 10 = -10.
+    assert_eq!(seq.scans[0].v_r(), [-5.0, -10.0]);
+    assert_eq!(seq.scans[0].rcs(), [5.5, 2.5]);
+
+    // A folder with no PCD file, a name with no number.
+    let empty = tmp.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let (ok, text) = convert(&[
+        "--from",
+        "pcd-dir",
+        "--input",
+        empty.to_str().unwrap(),
+        "--dry-run",
+    ]);
+    assert!(!ok && text.contains("no scans"), "{text}");
+    write_pcd(&empty.join("radar.pcd"), &drive(0), PcdData::Binary).unwrap();
+    let (ok, text) = convert(&[
+        "--from",
+        "pcd-dir",
+        "--input",
+        empty.to_str().unwrap(),
+        "--dry-run",
+    ]);
+    assert!(!ok && text.contains("no number"), "{text}");
+}
