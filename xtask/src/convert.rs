@@ -62,6 +62,11 @@ pub(crate) struct Args {
     /// (matched by seq), for sensors that leave header.stamp at zero.
     #[arg(long)]
     time_topic: Option<String>,
+    /// rosbag/mcap: a pose topic of the same recording (nav_msgs/Odometry,
+    /// geometry_msgs/PoseStamped or PoseWithCovarianceStamped), interpolated
+    /// at the scans' times like --poses.
+    #[arg(long, conflicts_with = "poses")]
+    pose_topic: Option<String>,
     /// The field (or channel) that holds the range rate, tried before the
     /// defaults (velocity, doppler, v_r, vel, radial_velocity).
     #[arg(long)]
@@ -178,6 +183,7 @@ fn radar_topic(args: &Args, topic: String) -> RadarTopic {
         topic,
         time_topic: args.time_topic.clone(),
         field_map: field_map(args),
+        pose_topic: args.pose_topic.clone(),
     }
 }
 
@@ -267,7 +273,8 @@ fn read_input(
                 .and_then(|s| s.sensor())
                 .unwrap_or(&topic.topic)
                 .to_string();
-            (got.scans, None, unknown_sensor(name))
+            let poses = topic_poses(args, &got)?;
+            (got.scans, poses, unknown_sensor(name))
         }
         From::Mcap => {
             let summary =
@@ -312,7 +319,8 @@ fn read_input(
                 .and_then(|s| s.sensor())
                 .unwrap_or(&topic.topic)
                 .to_string();
-            (got.scans, None, unknown_sensor(name))
+            let poses = topic_poses(args, &got)?;
+            (got.scans, poses, unknown_sensor(name))
         }
         From::PcdDir | From::Nuscenes => {
             let scans = pcd::read_dir(input, &field_map(args), args.rate_hz)?;
@@ -343,13 +351,30 @@ fn read_input(
     })
 }
 
-/// Poses for each scan: the input's own, `--poses` interpolated (scans
-/// outside dropped), or identity. Returns the kept scans and their poses.
+/// A `--pose-topic`'s poses, as a trajectory to interpolate (`Err` when
+/// the topic had none).
+fn topic_poses(args: &Args, got: &RadarScans) -> Result<Option<Vec<Pose>>> {
+    let Some(t) = &args.pose_topic else {
+        return Ok(None);
+    };
+    if got.poses.is_empty() {
+        bail!("{}: no poses on {t}", args.input.display());
+    }
+    println!("  {} poses on {t}", got.poses.len());
+    Ok(Some(got.poses.clone()))
+}
+
+/// Poses for each scan: the input's own (one per scan for VoD; a pose
+/// topic's trajectory, interpolated), `--poses` interpolated (scans outside
+/// dropped), or identity. Returns the kept scans and their poses.
 fn attach_poses(
     args: &Args,
     scans: Vec<RadarScan>,
     own: Option<Vec<Pose>>,
 ) -> Result<(Vec<RadarScan>, Vec<Pose>)> {
+    if let (Some(t), Some(trajectory)) = (&args.pose_topic, &own) {
+        return interpolate(scans, trajectory, t);
+    }
     let Some(file) = &args.poses else {
         if let Some(p) = own {
             return Ok((scans, p));
@@ -382,11 +407,21 @@ fn attach_poses(
     };
     let mut sorted = trajectory;
     sorted.sort_by(|a, b| a.timestamp_secs.total_cmp(&b.timestamp_secs));
+    interpolate(scans, &sorted, &file.display().to_string())
+}
+
+/// The pose of each scan from a trajectory sorted by time; scans outside
+/// its span are dropped, counted and reported.
+fn interpolate(
+    scans: Vec<RadarScan>,
+    sorted: &[Pose],
+    source: &str,
+) -> Result<(Vec<RadarScan>, Vec<Pose>)> {
     let mut kept = Vec::with_capacity(scans.len());
     let mut out = Vec::with_capacity(scans.len());
     let mut dropped = 0;
     for s in scans {
-        match poses::pose_at(&sorted, s.timestamp_secs()) {
+        match poses::pose_at(sorted, s.timestamp_secs()) {
             Some(p) => {
                 kept.push(s);
                 out.push(p);
@@ -395,15 +430,11 @@ fn attach_poses(
         }
     }
     println!(
-        "  poses from {}: {} scans posed, {dropped} outside the trajectory's time span dropped",
-        file.display(),
+        "  poses from {source}: {} scans posed, {dropped} outside the trajectory's time span dropped",
         kept.len()
     );
     if kept.is_empty() {
-        bail!(
-            "{}: no scan lies within the trajectory's time span",
-            file.display()
-        );
+        bail!("{source}: no scan lies within the trajectory's time span");
     }
     Ok((kept, out))
 }

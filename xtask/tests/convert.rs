@@ -285,3 +285,75 @@ fn pcd_folders_with_tum_poses_and_nuscenes_fields_convert() {
     ]);
     assert!(!ok && text.contains("no number"), "{text}");
 }
+
+#[test]
+fn a_bag_with_a_pose_topic_converts_with_its_trajectory() {
+    use tdfa_data::Pose;
+    use tdfa_data::formats::ros::{encode_odometry, encode_point_cloud2};
+    use tdfa_data::formats::rosbag::{BagMessage, Compression, RosTime, encode_bag};
+
+    let tmp = tempfile::tempdir().unwrap();
+    let mut msgs = Vec::new();
+    // Scans at 10 Hz from t = 50.05 s, odometry at 20 Hz from 50.0 s to 52.0 s:
+    // the last scans (after 52.0 s) have no pose.
+    for k in 0..25u32 {
+        let t = RosTime {
+            sec: 50,
+            nsec: 50_000_000,
+        };
+        let t = RosTime {
+            sec: t.sec + (t.nsec + k * 100_000_000) / 1_000_000_000,
+            nsec: (t.nsec + k * 100_000_000) % 1_000_000_000,
+        };
+        msgs.push(BagMessage {
+            conn: 0,
+            topic: "/radar".into(),
+            msg_type: "sensor_msgs/PointCloud2".into(),
+            time: t,
+            data: encode_point_cloud2(&drive(k as usize), k, t, "radar"),
+        });
+    }
+    for k in 0..=40u32 {
+        let t = 50.0 + 0.05 * f64::from(k);
+        let pose = Pose::planar(t, 5.0 * (t - 50.0), 1.0, 0.0, 0.0);
+        msgs.push(BagMessage {
+            conn: 1,
+            topic: "/odom".into(),
+            msg_type: "nav_msgs/Odometry".into(),
+            time: RosTime {
+                sec: t as u32,
+                nsec: ((t.fract()) * 1e9).round() as u32,
+            },
+            data: encode_odometry(&pose, k, "odom", "base_link"),
+        });
+    }
+    msgs.sort_by_key(|m| m.time);
+    let bag = tmp.path().join("odom.bag");
+    std::fs::write(&bag, encode_bag(&msgs, Compression::Bz2, 4096).unwrap()).unwrap();
+    let out = tmp.path().join("ds");
+    let (ok, text) = convert(&[
+        "--from",
+        "rosbag",
+        "--input",
+        bag.to_str().unwrap(),
+        "--pose-topic",
+        "/odom",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    assert!(text.contains("41 poses on /odom"), "{text}");
+    assert!(text.contains("20 scans posed, 5 outside"), "{text}");
+    let seq = Dataset::open(&out).unwrap().read_sequence("1-1").unwrap();
+    assert_eq!(seq.scans.len(), 20);
+    // Scan 3 at 50.35 s: x = 5 * 0.35 between two odometry poses.
+    assert!(
+        (seq.poses[3].position[0] - 1.75).abs() < 1e-6,
+        "{:?}",
+        seq.poses[3]
+    );
+    assert_eq!(seq.poses[3].position[1], 1.0);
+    assert_eq!(seq.scans[3].v_r(), drive(3).v_r());
+    let (_, ok_count, _) = estimate_all(&out);
+    assert_eq!(ok_count, 20);
+}

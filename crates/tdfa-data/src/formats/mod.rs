@@ -52,6 +52,15 @@ impl Default for FieldMap {
     }
 }
 
+/// Reads all of `r` but never more than `want + 1` bytes, so that a
+/// decompression bomb cannot allocate past the chunk's declared size.
+pub(crate) fn bounded_decode(r: impl std::io::Read, want: u64) -> std::io::Result<Vec<u8>> {
+    use std::io::Read;
+    let mut out = Vec::with_capacity(want.min(1 << 20) as usize);
+    r.take(want + 1).read_to_end(&mut out)?;
+    Ok(out)
+}
+
 /// A file's text, or a typed error (UTF-8 is required).
 pub(crate) fn text(path: &Path) -> Result<String> {
     let bytes = crate::fsutil::read(path)?;

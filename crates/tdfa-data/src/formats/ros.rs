@@ -17,6 +17,7 @@ use tdfa_radar::{RadarPoint, RadarScan};
 use super::FieldMap;
 use super::rosbag::RosTime;
 use crate::error::{Error, Result};
+use crate::pose::Pose;
 
 /// How a message's bytes are laid out.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -439,6 +440,113 @@ pub fn decode_point_cloud(
     })
 }
 
+/// A pose message as a [`Pose`] at its header's stamp (or at `record_time`
+/// where the stamp is zero): `nav_msgs/Odometry`,
+/// `geometry_msgs/PoseStamped` or `geometry_msgs/PoseWithCovarianceStamped`
+/// (ROS1 or ROS2 names). A quaternion that is not of unit length is an error.
+pub fn decode_pose(
+    path: &Path,
+    base: u64,
+    bytes: &[u8],
+    enc: Encoding,
+    msg_type: &str,
+    record_time: RosTime,
+) -> Result<Pose> {
+    let mut w = Wire::new(path, base, bytes, enc)?;
+    let header = w.header()?;
+    match base_type(msg_type).as_str() {
+        "nav_msgs/Odometry" => {
+            w.string()?;
+        }
+        "geometry_msgs/PoseStamped" | "geometry_msgs/PoseWithCovarianceStamped" => {}
+        other => {
+            return Err(Error::invalid(format!(
+                "{}: {other} is not a pose message (nav_msgs/Odometry, geometry_msgs/PoseStamped, geometry_msgs/PoseWithCovarianceStamped)",
+                path.display()
+            )));
+        }
+    }
+    let at = w.at;
+    let v: Vec<f64> = (0..7).map(|_| w.f64()).collect::<Result<_>>()?;
+    let stamp = if header.stamp.is_zero() {
+        record_time
+    } else {
+        header.stamp
+    };
+    let pose = Pose {
+        timestamp_secs: stamp.secs(),
+        position: [v[0], v[1], v[2]],
+        orientation: [v[3], v[4], v[5], v[6]],
+    };
+    if !pose.is_valid() {
+        return Err(w.bad(
+            at,
+            "a pose that is not finite or whose quaternion is not of unit length",
+        ));
+    }
+    Ok(pose)
+}
+
+fn put_ros1_header(b: &mut Vec<u8>, seq: u32, stamp: RosTime, frame_id: &str) {
+    b.extend_from_slice(&seq.to_le_bytes());
+    b.extend_from_slice(&stamp.sec.to_le_bytes());
+    b.extend_from_slice(&stamp.nsec.to_le_bytes());
+    b.extend_from_slice(&(frame_id.len() as u32).to_le_bytes());
+    b.extend_from_slice(frame_id.as_bytes());
+}
+
+/// A ROS1 `sensor_msgs/PointCloud2` of a scan: f32 fields `x y z velocity
+/// rcs` (20-byte points, little-endian), for fixtures and re-packing;
+/// [`decode_point_cloud2`] with the default [`FieldMap`] reads it back.
+pub fn encode_point_cloud2(scan: &RadarScan, seq: u32, stamp: RosTime, frame_id: &str) -> Vec<u8> {
+    let n = scan.len() as u32;
+    let mut b = Vec::with_capacity(128 + 20 * scan.len());
+    put_ros1_header(&mut b, seq, stamp, frame_id);
+    for v in [1, n] {
+        b.extend_from_slice(&v.to_le_bytes());
+    }
+    let names = ["x", "y", "z", "velocity", "rcs"];
+    b.extend_from_slice(&(names.len() as u32).to_le_bytes());
+    for (k, name) in names.iter().enumerate() {
+        b.extend_from_slice(&(name.len() as u32).to_le_bytes());
+        b.extend_from_slice(name.as_bytes());
+        b.extend_from_slice(&(4 * k as u32).to_le_bytes());
+        b.push(7);
+        b.extend_from_slice(&1u32.to_le_bytes());
+    }
+    b.push(0);
+    for v in [20, 20 * n, 20 * n] {
+        b.extend_from_slice(&v.to_le_bytes());
+    }
+    let cols = [scan.x(), scan.y(), scan.z(), scan.v_r(), scan.rcs()];
+    for i in 0..scan.len() {
+        for c in &cols {
+            b.extend_from_slice(&c[i].to_le_bytes());
+        }
+    }
+    b.push(1);
+    b
+}
+
+/// A ROS1 `nav_msgs/Odometry` of a pose (zero covariances and twist), for
+/// fixtures; [`decode_pose`] reads it back.
+pub fn encode_odometry(pose: &Pose, seq: u32, frame_id: &str, child_frame_id: &str) -> Vec<u8> {
+    let t = pose.timestamp_secs.max(0.0);
+    let stamp = RosTime {
+        sec: t.floor() as u32,
+        nsec: ((t - t.floor()) * 1e9).round().min(999_999_999.0) as u32,
+    };
+    let mut b = Vec::with_capacity(700);
+    put_ros1_header(&mut b, seq, stamp, frame_id);
+    b.extend_from_slice(&(child_frame_id.len() as u32).to_le_bytes());
+    b.extend_from_slice(child_frame_id.as_bytes());
+    for v in pose.position.iter().chain(&pose.orientation) {
+        b.extend_from_slice(&v.to_le_bytes());
+    }
+    b.resize(b.len() + 8 * (36 + 6 + 36), 0);
+    b
+}
+
 /// `sensor_msgs/Imu`, without its covariances.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Imu {
@@ -483,6 +591,9 @@ pub struct RadarTopic {
     pub time_topic: Option<String>,
     /// Which fields hold the range rate and the RCS.
     pub field_map: FieldMap,
+    /// A pose topic of the same recording (see [`decode_pose`]), collected
+    /// into [`RadarScans::poses`].
+    pub pose_topic: Option<String>,
 }
 
 impl RadarTopic {
@@ -492,6 +603,7 @@ impl RadarTopic {
             topic: topic.into(),
             time_topic: None,
             field_map: FieldMap::default(),
+            pose_topic: None,
         }
     }
 }
@@ -523,6 +635,8 @@ pub struct RadarScans {
     pub triggers: usize,
     /// Scans whose time went backwards in file order (they are sorted).
     pub reordered: usize,
+    /// The pose topic's poses, in time order (empty without one).
+    pub poses: Vec<Pose>,
 }
 
 /// A message type without ROS2's `/msg/` (`sensor_msgs/msg/Imu` -> `sensor_msgs/Imu`).
@@ -539,6 +653,7 @@ pub(crate) struct ScanCollector<'o> {
     triggers: std::collections::HashMap<u32, RosTime>,
     trigger_count: usize,
     msg_type: String,
+    poses: Vec<Pose>,
 }
 
 impl<'o> ScanCollector<'o> {
@@ -549,6 +664,7 @@ impl<'o> ScanCollector<'o> {
             triggers: Default::default(),
             trigger_count: 0,
             msg_type: String::new(),
+            poses: Vec::new(),
         }
     }
 
@@ -556,6 +672,7 @@ impl<'o> ScanCollector<'o> {
     pub(crate) fn topics(&self) -> Vec<&'o str> {
         let mut t = vec![self.opts.topic.as_str()];
         t.extend(self.opts.time_topic.as_deref());
+        t.extend(self.opts.pose_topic.as_deref());
         t
     }
 
@@ -583,6 +700,11 @@ impl<'o> ScanCollector<'o> {
             if let Some(seq) = h.seq {
                 self.triggers.insert(seq, h.stamp);
             }
+            return Ok(());
+        }
+        if self.opts.pose_topic.as_deref() == Some(topic) {
+            self.poses
+                .push(decode_pose(path, base, bytes, enc, msg_type, record_time)?);
             return Ok(());
         }
         if topic != self.opts.topic {
@@ -642,7 +764,10 @@ impl<'o> ScanCollector<'o> {
             .filter(|w| w[1].timestamp_secs() < w[0].timestamp_secs())
             .count();
         scans.sort_by(|a, b| a.timestamp_secs().total_cmp(&b.timestamp_secs()));
+        let mut poses = self.poses;
+        poses.sort_by(|a, b| a.timestamp_secs.total_cmp(&b.timestamp_secs));
         Ok(RadarScans {
+            poses,
             scans,
             fields,
             msg_type: self.msg_type,

@@ -642,9 +642,11 @@ impl<R: Read + Seek> Bag<R> {
         let at = chunk.data_offset;
         let decoded = match chunk.compression {
             Compression::None => return Ok(raw),
-            Compression::Bz2 => bounded_decode(bzip2::read::BzDecoder::new(raw.as_slice()), want),
+            Compression::Bz2 => {
+                super::bounded_decode(bzip2::read::BzDecoder::new(raw.as_slice()), want)
+            }
             Compression::Lz4 => {
-                bounded_decode(lz4_flex::frame::FrameDecoder::new(raw.as_slice()), want)
+                super::bounded_decode(lz4_flex::frame::FrameDecoder::new(raw.as_slice()), want)
             }
         };
         let out = decoded.map_err(|e| {
@@ -806,14 +808,6 @@ fn connection_from(
     })
 }
 
-/// Reads all of `r` but never more than `want + 1` bytes, so that a
-/// decompression bomb cannot allocate past the chunk's declared size.
-fn bounded_decode(r: impl Read, want: u64) -> std::io::Result<Vec<u8>> {
-    let mut out = Vec::with_capacity(want.min(1 << 20) as usize);
-    r.take(want + 1).read_to_end(&mut out)?;
-    Ok(out)
-}
-
 fn read_exact_at<R: Read + Seek>(
     path: &Path,
     src: &mut R,
@@ -884,4 +878,196 @@ pub fn radar_scans_with_progress<R: Read + Seek>(
         )
     })?;
     c.finish(&path)
+}
+
+/// A message as [`encode_bag`] takes it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BagMessage {
+    /// The connection id (one per topic).
+    pub conn: u32,
+    /// The topic.
+    pub topic: String,
+    /// The message type, e.g. `sensor_msgs/PointCloud2`.
+    pub msg_type: String,
+    /// The record time.
+    pub time: RosTime,
+    /// The serialised message.
+    pub data: Vec<u8>,
+}
+
+fn field(out: &mut Vec<u8>, name: &str, value: &[u8]) {
+    out.extend_from_slice(&((name.len() + 1 + value.len()) as u32).to_le_bytes());
+    out.extend_from_slice(name.as_bytes());
+    out.push(b'=');
+    out.extend_from_slice(value);
+}
+
+fn record(out: &mut Vec<u8>, header: &[(&str, Vec<u8>)], data: &[u8]) {
+    // Lengths are u32: encode_bag keeps chunks, and so records, under 4 GiB.
+    let mut h = Vec::new();
+    for (n, v) in header {
+        field(&mut h, n, v);
+    }
+    out.extend_from_slice(&(h.len() as u32).to_le_bytes());
+    out.extend_from_slice(&h);
+    out.extend_from_slice(&(data.len() as u32).to_le_bytes());
+    out.extend_from_slice(data);
+}
+
+fn time_bytes(t: RosTime) -> Vec<u8> {
+    let mut b = t.sec.to_le_bytes().to_vec();
+    b.extend_from_slice(&t.nsec.to_le_bytes());
+    b
+}
+
+fn connection_record(out: &mut Vec<u8>, m: &BagMessage) {
+    let mut data = Vec::new();
+    field(&mut data, "topic", m.topic.as_bytes());
+    field(&mut data, "type", m.msg_type.as_bytes());
+    field(&mut data, "md5sum", b"*");
+    field(&mut data, "message_definition", b"");
+    record(
+        out,
+        &[
+            ("op", vec![0x07]),
+            ("conn", m.conn.to_le_bytes().to_vec()),
+            ("topic", m.topic.as_bytes().to_vec()),
+        ],
+        &data,
+    );
+}
+
+/// A ROS1 bag v2.0 of `msgs` in chunks of about `chunk_bytes`, as rosbag
+/// lays it out: the bag header padded to 4096 bytes, each chunk followed by
+/// its index records, then the connections and the chunk infos. For
+/// fixtures, round trips and re-packing (a bag's chunks in another
+/// compression); a record over 4 GiB is an error.
+pub fn encode_bag(
+    msgs: &[BagMessage],
+    compression: Compression,
+    chunk_bytes: usize,
+) -> Result<Vec<u8>> {
+    use std::io::Write;
+    let mut out = b"#ROSBAG V2.0\n".to_vec();
+    let header_at = out.len();
+    let mut conns: BTreeMap<u32, &BagMessage> = BTreeMap::new();
+    let mut body = Vec::new();
+    let mut chunk_positions = Vec::new();
+    let mut k = 0;
+    while k < msgs.len() {
+        let mut raw = Vec::new();
+        let mut index: BTreeMap<u32, Vec<(RosTime, u32)>> = BTreeMap::new();
+        let mut seen = Vec::new();
+        while k < msgs.len() && (raw.is_empty() || raw.len() < chunk_bytes) {
+            let m = &msgs[k];
+            if !seen.contains(&m.conn) {
+                connection_record(&mut raw, m);
+                seen.push(m.conn);
+            }
+            conns.entry(m.conn).or_insert(m);
+            index
+                .entry(m.conn)
+                .or_default()
+                .push((m.time, raw.len() as u32));
+            record(
+                &mut raw,
+                &[
+                    ("op", vec![0x02]),
+                    ("conn", m.conn.to_le_bytes().to_vec()),
+                    ("time", time_bytes(m.time)),
+                ],
+                &m.data,
+            );
+            k += 1;
+        }
+        if raw.len() > u32::MAX as usize {
+            return Err(Error::invalid(format!(
+                "a bag chunk of {} bytes: over 4 GiB",
+                raw.len()
+            )));
+        }
+        let packed = match compression {
+            Compression::None => raw.clone(),
+            Compression::Bz2 => {
+                let mut e = bzip2::write::BzEncoder::new(Vec::new(), bzip2::Compression::default());
+                e.write_all(&raw)
+                    .and_then(|_| e.finish())
+                    .map_err(|e| Error::invalid(format!("bz2: {e}")))?
+            }
+            Compression::Lz4 => {
+                let mut e = lz4_flex::frame::FrameEncoder::new(Vec::new());
+                e.write_all(&raw)
+                    .map_err(|e| Error::invalid(format!("lz4: {e}")))?;
+                e.finish()
+                    .map_err(|e| Error::invalid(format!("lz4: {e}")))?
+            }
+        };
+        chunk_positions.push(body.len());
+        record(
+            &mut body,
+            &[
+                ("op", vec![0x05]),
+                ("compression", compression.name().as_bytes().to_vec()),
+                ("size", (raw.len() as u32).to_le_bytes().to_vec()),
+            ],
+            &packed,
+        );
+        for (conn, entries) in index {
+            let mut data = Vec::new();
+            for (t, o) in &entries {
+                data.extend_from_slice(&time_bytes(*t));
+                data.extend_from_slice(&o.to_le_bytes());
+            }
+            record(
+                &mut body,
+                &[
+                    ("op", vec![0x04]),
+                    ("ver", 1u32.to_le_bytes().to_vec()),
+                    ("conn", conn.to_le_bytes().to_vec()),
+                    ("count", (entries.len() as u32).to_le_bytes().to_vec()),
+                ],
+                &data,
+            );
+        }
+    }
+    // The bag header record is padded to 4096 bytes, as rosbag writes it.
+    let header_len = 4096;
+    let index_pos = (header_at + header_len + body.len()) as u64;
+    let mut tail = Vec::new();
+    for m in conns.values() {
+        connection_record(&mut tail, m);
+    }
+    for &pos in &chunk_positions {
+        let chunk_pos = (header_at + header_len + pos) as u64;
+        record(
+            &mut tail,
+            &[
+                ("op", vec![0x06]),
+                ("ver", 1u32.to_le_bytes().to_vec()),
+                ("chunk_pos", chunk_pos.to_le_bytes().to_vec()),
+                ("start_time", vec![0; 8]),
+                ("end_time", vec![0; 8]),
+                ("count", 0u32.to_le_bytes().to_vec()),
+            ],
+            &[],
+        );
+    }
+    let mut head = Vec::new();
+    let fields = [
+        ("op", vec![0x03]),
+        ("index_pos", index_pos.to_le_bytes().to_vec()),
+        ("conn_count", (conns.len() as u32).to_le_bytes().to_vec()),
+        (
+            "chunk_count",
+            (chunk_positions.len() as u32).to_le_bytes().to_vec(),
+        ),
+    ];
+    record(&mut head, &fields, &[]);
+    let pad = header_len - head.len();
+    head.clear();
+    record(&mut head, &fields, &vec![b' '; pad]);
+    out.extend_from_slice(&head);
+    out.extend_from_slice(&body);
+    out.extend_from_slice(&tail);
+    Ok(out)
 }

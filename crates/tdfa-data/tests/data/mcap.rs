@@ -86,8 +86,14 @@ fn points(k: usize) -> Vec<[f32; 4]> {
 
 /// An MCAP of 30 CDR clouds on /radar and a /chatter channel.
 fn fixture(compression: Option<::mcap::Compression>, little: bool) -> Vec<u8> {
+    fixture_with(compression, little, true)
+}
+
+/// [`fixture`], with or without chunk CRCs.
+fn fixture_with(compression: Option<::mcap::Compression>, little: bool, crcs: bool) -> Vec<u8> {
     let mut out = Cursor::new(Vec::new());
     let mut w = ::mcap::WriteOptions::new()
+        .calculate_chunk_crcs(crcs)
         .compression(compression)
         .chunk_size(Some(2048))
         .create(&mut out)
@@ -268,12 +274,28 @@ fn malformed_mcap_files_are_typed_errors() {
         .position(|w| w == b"/radar")
         .expect("the channel record")
         - 4;
+    let corrupt = |b: &[u8]| match read(b, McapLimits::default()) {
+        Err(Error::Corrupt { what, .. }) => what,
+        other => panic!("{other:?}"),
+    };
     let mut b = plain.clone();
     b[at..at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
-    match read(&b, McapLimits::default()) {
-        Err(Error::Corrupt { what, .. }) => assert!(what.contains("ends inside"), "{what}"),
-        other => panic!("{other:?}"),
-    }
+    // The chunk's CRC catches it first...
+    assert!(corrupt(&b).contains("CRC"));
+    // ... and without a CRC the string's bound does.
+    let no_crc = fixture_with(None, true, false);
+    let at = no_crc.windows(6).position(|w| w == b"/radar").unwrap() - 4;
+    let mut b = no_crc.clone();
+    b[at..at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+    let what = corrupt(&b);
+    assert!(what.contains("ends inside"), "{what}");
+    // An inner record longer than its chunk (the mcap crate's own chunk
+    // walk underflows on this one; found by fuzz/ mcap).
+    let len_at = at - 2 - 2 - 8;
+    let mut b = no_crc.clone();
+    b[len_at..len_at + 8].copy_from_slice(&(1u64 << 40).to_le_bytes());
+    let what = corrupt(&b);
+    assert!(what.contains("in a chunk with"), "{what}");
     // A CDR message cut anywhere.
     let msg = cdr_cloud(false, (1, 2), &points(4));
     for cut in 0..msg.len() {

@@ -8,7 +8,9 @@ use std::path::Path;
 use tdfa_data::Error;
 use tdfa_data::formats::FieldMap;
 use tdfa_data::formats::ros::{self, Encoding, RadarTopic};
-use tdfa_data::formats::rosbag::{self, Bag, BagLimits, Compression, RosTime};
+use tdfa_data::formats::rosbag::{
+    self, Bag, BagLimits, BagMessage, Compression, RosTime, encode_bag,
+};
 
 const TI_BAG: &str = "ti-iwr6843-handheld/ti_mmwave_rospkg_demo.bag";
 const TI_TOPIC: &str = "/ti_mmwave/radar_scan_pcl";
@@ -20,184 +22,11 @@ fn ti_topic() -> RadarTopic {
     t
 }
 
-/// A message as the writer takes it.
-#[derive(Clone)]
-pub(crate) struct Msg {
-    conn: u32,
-    topic: String,
-    msg_type: String,
-    time: RosTime,
-    data: Vec<u8>,
-}
-
-fn field(out: &mut Vec<u8>, name: &str, value: &[u8]) {
-    out.extend_from_slice(&((name.len() + 1 + value.len()) as u32).to_le_bytes());
-    out.extend_from_slice(name.as_bytes());
-    out.push(b'=');
-    out.extend_from_slice(value);
-}
-
-fn record(out: &mut Vec<u8>, header: &[(&str, Vec<u8>)], data: &[u8]) {
-    let mut h = Vec::new();
-    for (n, v) in header {
-        field(&mut h, n, v);
-    }
-    out.extend_from_slice(&(h.len() as u32).to_le_bytes());
-    out.extend_from_slice(&h);
-    out.extend_from_slice(&(data.len() as u32).to_le_bytes());
-    out.extend_from_slice(data);
-}
-
-fn time_bytes(t: RosTime) -> Vec<u8> {
-    let mut b = t.sec.to_le_bytes().to_vec();
-    b.extend_from_slice(&t.nsec.to_le_bytes());
-    b
-}
-
-fn connection_record(out: &mut Vec<u8>, m: &Msg) {
-    let mut data = Vec::new();
-    field(&mut data, "topic", m.topic.as_bytes());
-    field(&mut data, "type", m.msg_type.as_bytes());
-    field(&mut data, "md5sum", b"*");
-    field(&mut data, "message_definition", b"");
-    record(
-        out,
-        &[
-            ("op", vec![0x07]),
-            ("conn", m.conn.to_le_bytes().to_vec()),
-            ("topic", m.topic.as_bytes().to_vec()),
-        ],
-        &data,
-    );
-}
-
-/// A ROS1 bag v2.0 of `msgs` in chunks of about `chunk_bytes`, with the
-/// index records after each chunk, the connections and chunk infos at the
-/// end, and a bag header that points at them.
-pub(crate) fn write_bag(msgs: &[Msg], compression: Compression, chunk_bytes: usize) -> Vec<u8> {
-    use std::collections::BTreeMap;
-    use std::io::Write;
-    let mut out = b"#ROSBAG V2.0\n".to_vec();
-    let header_at = out.len();
-    let mut conns: BTreeMap<u32, Msg> = BTreeMap::new();
-    let mut body = Vec::new();
-    let mut chunk_positions = Vec::new();
-    let mut k = 0;
-    while k < msgs.len() {
-        let mut raw = Vec::new();
-        let mut index: BTreeMap<u32, Vec<(RosTime, u32)>> = BTreeMap::new();
-        let mut seen = Vec::new();
-        while k < msgs.len() && (raw.is_empty() || raw.len() < chunk_bytes) {
-            let m = &msgs[k];
-            if !seen.contains(&m.conn) {
-                connection_record(&mut raw, m);
-                seen.push(m.conn);
-            }
-            conns.entry(m.conn).or_insert_with(|| m.clone());
-            index
-                .entry(m.conn)
-                .or_default()
-                .push((m.time, raw.len() as u32));
-            record(
-                &mut raw,
-                &[
-                    ("op", vec![0x02]),
-                    ("conn", m.conn.to_le_bytes().to_vec()),
-                    ("time", time_bytes(m.time)),
-                ],
-                &m.data,
-            );
-            k += 1;
-        }
-        let packed = match compression {
-            Compression::None => raw.clone(),
-            Compression::Bz2 => {
-                let mut e = bzip2::write::BzEncoder::new(Vec::new(), bzip2::Compression::default());
-                e.write_all(&raw).unwrap();
-                e.finish().unwrap()
-            }
-            Compression::Lz4 => {
-                let mut e = lz4_flex::frame::FrameEncoder::new(Vec::new());
-                e.write_all(&raw).unwrap();
-                e.finish().unwrap()
-            }
-        };
-        chunk_positions.push(body.len());
-        record(
-            &mut body,
-            &[
-                ("op", vec![0x05]),
-                ("compression", compression.name().as_bytes().to_vec()),
-                ("size", (raw.len() as u32).to_le_bytes().to_vec()),
-            ],
-            &packed,
-        );
-        for (conn, entries) in index {
-            let mut data = Vec::new();
-            for (t, o) in &entries {
-                data.extend_from_slice(&time_bytes(*t));
-                data.extend_from_slice(&o.to_le_bytes());
-            }
-            record(
-                &mut body,
-                &[
-                    ("op", vec![0x04]),
-                    ("ver", 1u32.to_le_bytes().to_vec()),
-                    ("conn", conn.to_le_bytes().to_vec()),
-                    ("count", (entries.len() as u32).to_le_bytes().to_vec()),
-                ],
-                &data,
-            );
-        }
-    }
-    // The bag header record is padded to 4096 bytes, as rosbag writes it.
-    let header_len = 4096;
-    let index_pos = (header_at + header_len + body.len()) as u64;
-    let mut tail = Vec::new();
-    for m in conns.values() {
-        connection_record(&mut tail, m);
-    }
-    for &pos in &chunk_positions {
-        let chunk_pos = (header_at + header_len + pos) as u64;
-        record(
-            &mut tail,
-            &[
-                ("op", vec![0x06]),
-                ("ver", 1u32.to_le_bytes().to_vec()),
-                ("chunk_pos", chunk_pos.to_le_bytes().to_vec()),
-                ("start_time", vec![0; 8]),
-                ("end_time", vec![0; 8]),
-                ("count", 0u32.to_le_bytes().to_vec()),
-            ],
-            &[],
-        );
-    }
-    let mut head = Vec::new();
-    let fields = [
-        ("op", vec![0x03]),
-        ("index_pos", index_pos.to_le_bytes().to_vec()),
-        ("conn_count", (conns.len() as u32).to_le_bytes().to_vec()),
-        (
-            "chunk_count",
-            (chunk_positions.len() as u32).to_le_bytes().to_vec(),
-        ),
-    ];
-    record(&mut head, &fields, &[]);
-    let pad = header_len - head.len();
-    head.clear();
-    record(&mut head, &fields, &vec![b' '; pad]);
-    assert_eq!(head.len(), header_len);
-    out.extend_from_slice(&head);
-    out.extend_from_slice(&body);
-    out.extend_from_slice(&tail);
-    out
-}
-
 /// Every message of a bag, in file order.
-fn messages<R: std::io::Read + std::io::Seek>(bag: &mut Bag<R>) -> Vec<Msg> {
+fn messages<R: std::io::Read + std::io::Seek>(bag: &mut Bag<R>) -> Vec<BagMessage> {
     let mut out = Vec::new();
     bag.for_each_message(None, |m| {
-        out.push(Msg {
+        out.push(BagMessage {
             conn: m.connection.id,
             topic: m.connection.topic.clone(),
             msg_type: m.connection.msg_type.clone(),
@@ -295,7 +124,7 @@ fn bz2_and_lz4_chunks_give_the_same_messages_as_the_original() {
         }
     }
     for compression in [Compression::None, Compression::Bz2, Compression::Lz4] {
-        let packed = write_bag(&original, compression, 256 << 10);
+        let packed = encode_bag(&original, compression, 256 << 10).unwrap();
         let mut re = Bag::from_bytes(Path::new("re.bag"), &packed, BagLimits::default()).unwrap();
         assert_eq!(
             re.summary().compression.keys().collect::<Vec<_>>(),
@@ -316,7 +145,7 @@ fn bz2_and_lz4_chunks_give_the_same_messages_as_the_original() {
 
 #[test]
 fn malformed_bags_are_typed_errors() {
-    let msg = |conn: u32, topic: &str, sec: u32, data: Vec<u8>| Msg {
+    let msg = |conn: u32, topic: &str, sec: u32, data: Vec<u8>| BagMessage {
         conn,
         topic: topic.into(),
         msg_type: "std_msgs/Header".into(),
@@ -331,15 +160,15 @@ fn malformed_bags_are_typed_errors() {
         b.extend_from_slice(b"base");
         b
     };
-    let msgs: Vec<Msg> = (0..40)
+    let msgs: Vec<BagMessage> = (0..40)
         .map(|k| msg(k % 2, if k % 2 == 0 { "/a" } else { "/b" }, k, header(k, k)))
         .collect();
-    let open = |b: &[u8]| -> Result<Vec<Msg>, Error> {
+    let open = |b: &[u8]| -> Result<Vec<BagMessage>, Error> {
         let mut bag = Bag::from_bytes(Path::new("x.bag"), b, BagLimits::default())?;
         let mut out = Vec::new();
         bag.for_each_message(None, |m| {
             ros::decode_header(Path::new("x.bag"), 0, m.data, Encoding::Ros1)?;
-            out.push(Msg {
+            out.push(BagMessage {
                 conn: m.connection.id,
                 topic: m.connection.topic.clone(),
                 msg_type: m.connection.msg_type.clone(),
@@ -351,7 +180,7 @@ fn malformed_bags_are_typed_errors() {
         Ok(out)
     };
     for compression in [Compression::None, Compression::Bz2, Compression::Lz4] {
-        let good = write_bag(&msgs, compression, 300);
+        let good = encode_bag(&msgs, compression, 300).unwrap();
         assert_eq!(open(&good).unwrap().len(), 40);
         // Cut anywhere, flip any byte: Ok or a typed error, never a panic.
         for cut in (0..good.len()).step_by(7) {
@@ -362,7 +191,7 @@ fn malformed_bags_are_typed_errors() {
         }
     }
 
-    let good = write_bag(&msgs, Compression::None, 300);
+    let good = encode_bag(&msgs, Compression::None, 300).unwrap();
     let corrupt_at = |b: &[u8]| match open(b) {
         Err(Error::Corrupt { offset, what, .. }) => (offset, what),
         other => panic!("expected a Corrupt error, got {:?}", other.map(|m| m.len())),
@@ -398,7 +227,7 @@ fn malformed_bags_are_typed_errors() {
     // past the declared size, whatever it would expand to.
     let mut bomb = msgs.clone();
     bomb[0].data = vec![0; 1 << 20];
-    let bz = write_bag(&bomb[..1], Compression::Bz2, 1 << 21);
+    let bz = encode_bag(&bomb[..1], Compression::Bz2, 1 << 21).unwrap();
     let size_at = bz.windows(5).position(|w| w == b"size=").unwrap() + 5;
     let mut b = bz.clone();
     b[size_at..size_at + 4].copy_from_slice(&1000u32.to_le_bytes());
@@ -581,4 +410,93 @@ fn point_cloud2_of_any_layout_and_point_cloud_with_channels() {
         ros::decode_point_cloud(p, 0, &huge, Encoding::Ros1, &FieldMap::default()),
         Err(Error::Corrupt { .. })
     ));
+}
+
+/// A ROS1 nav_msgs/Odometry at `t` (the TI trigger clock), at x = `x`,
+/// with the given quaternion.
+fn odometry(seq: u32, t: RosTime, x: f64, q: [f64; 4]) -> Vec<u8> {
+    let pose = tdfa_data::Pose {
+        timestamp_secs: t.secs(),
+        position: [x, 0.0, 0.0],
+        orientation: q,
+    };
+    ros::encode_odometry(&pose, seq, "odom", "base_link")
+}
+
+#[test]
+fn a_pose_topic_in_the_same_bag_gives_the_trajectory() {
+    let Some(dir) = crate::formats::real("") else {
+        return;
+    };
+    let bytes = std::fs::read(dir.join(TI_BAG)).unwrap();
+    let mut bag = Bag::from_bytes(Path::new("ti.bag"), &bytes, BagLimits::default()).unwrap();
+    let scans = rosbag::radar_scans(&mut bag, &ti_topic()).unwrap();
+    let mut msgs = messages(&mut bag);
+    // Odometry at 20 Hz on the trigger's clock, over the scans' span.
+    let t0 = scans.scans[0].timestamp_secs().floor() as u32;
+    for k in 0..900u32 {
+        let t = RosTime {
+            sec: t0 + k / 20,
+            nsec: (k % 20) * 50_000_000,
+        };
+        msgs.push(BagMessage {
+            conn: 99,
+            topic: "/odom".into(),
+            msg_type: "nav_msgs/Odometry".into(),
+            time: t,
+            data: odometry(k, t, 0.1 * f64::from(k), [0.0, 0.0, 0.0, 1.0]),
+        });
+    }
+    let packed = encode_bag(&msgs, Compression::Lz4, 1 << 20).unwrap();
+    let mut re = Bag::from_bytes(Path::new("odom.bag"), &packed, BagLimits::default()).unwrap();
+    let mut topic = ti_topic();
+    topic.pose_topic = Some("/odom".into());
+    let got = rosbag::radar_scans(&mut re, &topic).unwrap();
+    assert_eq!(got.scans, scans.scans);
+    assert_eq!(got.poses.len(), 900);
+    assert!(
+        got.poses
+            .windows(2)
+            .all(|w| w[1].timestamp_secs > w[0].timestamp_secs)
+    );
+    // x = 2 m/s * (t - t0).
+    let p = &got.poses[450];
+    assert!((p.position[0] - 2.0 * (p.timestamp_secs - f64::from(t0))).abs() < 1e-6);
+
+    // A quaternion that is not a rotation, and a message of another type.
+    let bad = odometry(0, RosTime::default(), 0.0, [0.0, 0.0, 0.0, 2.0]);
+    let err = ros::decode_pose(
+        Path::new("o"),
+        0,
+        &bad,
+        Encoding::Ros1,
+        "nav_msgs/Odometry",
+        RosTime::default(),
+    )
+    .unwrap_err();
+    assert!(matches!(err, Error::Corrupt { .. }), "{err}");
+    assert!(
+        ros::decode_pose(
+            Path::new("o"),
+            0,
+            &bad,
+            Encoding::Ros1,
+            "std_msgs/Header",
+            RosTime::default()
+        )
+        .is_err()
+    );
+    // A zero stamp takes the record time.
+    let zero = odometry(0, RosTime::default(), 1.0, [0.0, 0.0, 0.0, 1.0]);
+    let rec = RosTime { sec: 7, nsec: 0 };
+    let p = ros::decode_pose(
+        Path::new("o"),
+        0,
+        &zero,
+        Encoding::Ros1,
+        "nav_msgs/msg/Odometry",
+        rec,
+    )
+    .unwrap();
+    assert_eq!(p.timestamp_secs, 7.0);
 }
