@@ -99,6 +99,13 @@ fn real_samples_cut_or_flipped_never_panic() {
             }
         }
     }
+    // No cut or flip made a reader allocate what a broken length claimed.
+    let largest = crate::largest_allocation::largest();
+    eprintln!("largest single allocation so far: {largest} bytes");
+    assert!(
+        largest < crate::largest_allocation::BOUND,
+        "{largest} bytes at once"
+    );
     // A VoD file with a partial point names its offset.
     let path = tmp.path().join("part.bin");
     std::fs::write(&path, vec![0u8; 28 * 3 + 5]).unwrap();

@@ -5,6 +5,7 @@
 #![allow(clippy::unwrap_used)]
 
 mod formats;
+mod largest_allocation;
 mod malformed;
 mod mcap;
 mod protocol;

@@ -262,6 +262,11 @@ fn malformed_mcap_files_are_typed_errors() {
             let _ = read(&b, McapLimits::default());
         }
     }
+    let largest = crate::largest_allocation::largest();
+    assert!(
+        largest < crate::largest_allocation::BOUND,
+        "{largest} bytes at once"
+    );
     // A record over the length limit.
     let small = McapLimits {
         record_length_limit: 64,

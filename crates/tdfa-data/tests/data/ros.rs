@@ -115,6 +115,8 @@ fn bz2_and_lz4_chunks_give_the_same_messages_as_the_original() {
     let mut bag = Bag::from_bytes(Path::new("ti.bag"), &bytes, BagLimits::default()).unwrap();
     let original = messages(&mut bag);
     let scans = rosbag::radar_scans(&mut bag, &ti_topic()).unwrap();
+    // The recording allocator sees real allocations (the bag's bytes).
+    assert!(crate::largest_allocation::largest() >= bytes.len());
     // Any one byte of the real bag flipped: Ok or a typed error.
     for at in (0..bytes.len()).step_by(bytes.len() / 211) {
         let mut b = bytes.clone();
@@ -191,6 +193,11 @@ fn malformed_bags_are_typed_errors() {
         }
     }
 
+    let largest = crate::largest_allocation::largest();
+    assert!(
+        largest < crate::largest_allocation::BOUND,
+        "{largest} bytes at once"
+    );
     let good = encode_bag(&msgs, Compression::None, 300).unwrap();
     let corrupt_at = |b: &[u8]| match open(b) {
         Err(Error::Corrupt { offset, what, .. }) => (offset, what),
