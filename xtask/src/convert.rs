@@ -333,19 +333,30 @@ fn read_input(
         }
         From::Aimotive => {
             let radar = args.topic.as_deref().unwrap_or("F_LRR_C");
-            let (scans, by_box, by_number) =
-                aimotive::read_radar_sequence(input, radar, args.rate_hz)?;
+            let seq = aimotive::read_radar_sequence(input, radar, args.rate_hz)?;
             println!(
-                "{}: aiMotive radar {radar}, {} frames (timed by box files {by_box}, by frame number {by_number})",
+                "{}: aiMotive radar {radar}, {} frames (timed by box files {}, by frame number {}); elevations {}",
                 input.display(),
-                scans.len()
+                seq.scans.len(),
+                seq.timed_by_boxes,
+                seq.timed_by_number,
+                match seq.elevation {
+                    aimotive::Elevation::Measured => "measured",
+                    aimotive::Elevation::Ignored =>
+                        "ignored (no elevation field of view in the calibration)",
+                }
             );
             let sensor = SensorInfo {
                 name: format!("Smartmicro {radar} (aiMotive)"),
                 azimuth_fov_deg: 120.0,
-                elevation_fov_deg: 10.0,
+                elevation_fov_deg: if seq.elevation == aimotive::Elevation::Ignored {
+                    0.0
+                } else {
+                    10.0
+                },
                 max_range_m: 250.0,
             };
+            let scans = seq.scans;
             (scans, None, sensor)
         }
     })

@@ -57,6 +57,27 @@ fn aimotive_frames_and_calibration() {
         }
         assert_eq!(n, 50);
     }
+    // No elevation field of view: the sequence reader ignores elevations,
+    // keeping each target's range and azimuth.
+    let fov =
+        aimotive::read_fields_of_view(&dir.join("sensor/calibration/calibration.json")).unwrap();
+    assert_eq!(fov["F_LRR_C"], (120.0, 0.0));
+    let seq = aimotive::read_radar_sequence(&dir, "F_LRR_C", 15.0).unwrap();
+    assert_eq!(seq.elevation, aimotive::Elevation::Ignored);
+    assert_eq!((seq.scans.len(), seq.timed_by_boxes), (50, 50));
+    let first = dir.join("sensor/radar/F_LRR_C/F_LRR_C_0033643.json");
+    let measured = aimotive::read_radar_frame(&first, 0.0).unwrap();
+    let flat = &seq.scans[0];
+    assert!(flat.z().iter().all(|&z| z == 0.0));
+    assert!(measured.z().iter().any(|&z| z != 0.0));
+    for i in 0..flat.len() {
+        let r = |s: &tdfa_radar::RadarScan| {
+            (s.x()[i].powi(2) + s.y()[i].powi(2) + s.z()[i].powi(2)).sqrt()
+        };
+        assert!((r(flat) - r(&measured)).abs() < 1e-3);
+        let az = |s: &tdfa_radar::RadarScan| s.y()[i].atan2(s.x()[i]);
+        assert!((az(flat) - az(&measured)).abs() < 1e-5);
+    }
 }
 
 #[test]
@@ -90,6 +111,7 @@ fn real_samples_cut_or_flipped_never_panic() {
                 let _ = vod::read_pose_json(&path);
                 let _ = aimotive::read_radar_frame(&path, 0.0);
                 let _ = aimotive::read_calibration(&path);
+                let _ = aimotive::read_fields_of_view(&path);
                 let mut topic = RadarTopic::new("/ti_mmwave/radar_scan_pcl");
                 topic.time_topic = Some("/sensor_platform/radar_right/trigger".into());
                 let bag = rosbag::read_radar_scans(&path, &topic);

@@ -85,9 +85,16 @@ fn aimotive_front_and_back_radars_agree_in_the_body_frame() -> Result<()> {
     let Some(dir) = crate::real_data_dir("aimotive-highway-night") else {
         return Ok(());
     };
-    let calib = aimotive::read_calibration(&dir.join("sensor/calibration/calibration.json"))?;
+    let calib_path = dir.join("sensor/calibration/calibration.json");
+    let calib = aimotive::read_calibration(&calib_path)?;
     let front_tf = body_from_sensor(&calib, "F_LRR_C")?;
     let back_tf = body_from_sensor(&calib, "B_LRR_C")?;
+    // Neither radar has an elevation field of view: their elevations are
+    // noise, and the frames are read in the horizontal plane.
+    let fov = aimotive::read_fields_of_view(&calib_path)?;
+    assert_eq!(fov.get("F_LRR_C"), Some(&(120.0, 0.0)));
+    assert_eq!(fov.get("B_LRR_C"), Some(&(120.0, 0.0)));
+    let flat = aimotive::Elevation::Ignored;
     let mut frames: Vec<_> = std::fs::read_dir(dir.join("sensor/radar/F_LRR_C"))?
         .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
         .filter(|n| n.ends_with(".json"))
@@ -98,10 +105,15 @@ fn aimotive_front_and_back_radars_agree_in_the_body_frame() -> Result<()> {
     let mut diffs = Vec::new();
     for (k, name) in frames.iter().enumerate() {
         let id = name.trim_start_matches("F_LRR_C_");
-        let front = aimotive::read_radar_frame(&dir.join("sensor/radar/F_LRR_C").join(name), 0.0)?;
-        let back = aimotive::read_radar_frame(
+        let front = aimotive::read_radar_frame_with(
+            &dir.join("sensor/radar/F_LRR_C").join(name),
+            0.0,
+            flat,
+        )?;
+        let back = aimotive::read_radar_frame_with(
             &dir.join(format!("sensor/radar/B_LRR_C/B_LRR_C_{id}")),
             0.0,
+            flat,
         )?;
         let f = est.estimate(&front, &mut scan_rng(k as u64, 0))?;
         let b = est.estimate(&back, &mut scan_rng(k as u64, 1))?;
@@ -144,9 +156,14 @@ fn aimotive_front_and_back_radars_agree_in_the_body_frame() -> Result<()> {
         "aiMotive, 50 frames: front vs back body-frame horizontal velocity differ by median {:.3}, max {:.3} m/s; {within} of 50 within 0.3; mean offset ({:.3}, {:.3}); max about that offset {worst_centred:.3}",
         sorted[25], sorted[49], mean[0], mean[1]
     );
-    assert!(sorted[25] < 0.15, "median {}", sorted[25]);
-    assert!(within >= 45, "only {within} of 50 frames within 0.3 m/s");
-    assert!(sorted[49] < 0.5, "max {}", sorted[49]);
-    assert!(worst_centred < 0.35, "per-frame spread {worst_centred}");
+    // Measured with elevations ignored: median 0.147, max 0.338, 48 of 50
+    // within 0.3, mean offset (0.010, -0.092), 0.275 about it; with the
+    // noisy elevations used, 0.122, 0.374, 45 of 50, (0.004, -0.108), 0.297.
+    // The frame-to-frame differences are uncorrelated (lag-1 correlation
+    // -0.07 in vy): noise, not a varying yaw rate.
+    assert!(sorted[25] < 0.16, "median {}", sorted[25]);
+    assert!(within >= 48, "only {within} of 50 frames within 0.3 m/s");
+    assert!(sorted[49] < 0.4, "max {}", sorted[49]);
+    assert!(worst_centred < 0.3, "per-frame spread {worst_centred}");
     Ok(())
 }
