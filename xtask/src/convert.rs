@@ -215,17 +215,8 @@ fn report_ros(got: &RadarScans, topics: &[(String, String, u64)]) {
 }
 
 /// Scans and (for formats that carry them) poses.
-fn read_input(
-    args: &Args,
-    info: &SequenceInfo,
-) -> Result<(Vec<RadarScan>, Option<Vec<Pose>>, SensorInfo)> {
+fn read_input(args: &Args, info: &SequenceInfo) -> Result<Input> {
     let input = &args.input;
-    let unknown_sensor = |name: String| SensorInfo {
-        name,
-        azimuth_fov_deg: 120.0,
-        elevation_fov_deg: 30.0,
-        max_range_m: 100.0,
-    };
     Ok(match args.from {
         From::Vod => {
             let seq = vod::read_sequence(input, info.clone(), args.rate_hz)
@@ -267,14 +258,7 @@ fn read_input(
             })?;
             pb.finish_and_clear();
             report_ros(&got, &topics);
-            let name = got
-                .scans
-                .first()
-                .and_then(|s| s.sensor())
-                .unwrap_or(&topic.topic)
-                .to_string();
-            let poses = topic_poses(args, &got)?;
-            (got.scans, poses, unknown_sensor(name))
+            ros_input(args, got, &topic.topic)?
         }
         From::Mcap => {
             let summary =
@@ -313,14 +297,7 @@ fn read_input(
             )?;
             pb.finish_and_clear();
             report_ros(&got, &topics);
-            let name = got
-                .scans
-                .first()
-                .and_then(|s| s.sensor())
-                .unwrap_or(&topic.topic)
-                .to_string();
-            let poses = topic_poses(args, &got)?;
-            (got.scans, poses, unknown_sensor(name))
+            ros_input(args, got, &topic.topic)?
         }
         From::PcdDir | From::Nuscenes => {
             let scans = pcd::read_dir(input, &field_map(args), args.rate_hz)?;
@@ -362,18 +339,38 @@ fn read_input(
     })
 }
 
-/// A `--pose-topic`'s poses, as a trajectory to interpolate (`Err` when
-/// the topic had none).
-fn topic_poses(args: &Args, got: &RadarScans) -> Result<Option<Vec<Pose>>> {
-    let Some(t) = &args.pose_topic else {
-        return Ok(None);
+/// A bag's scans, the `--pose-topic` trajectory (an error when the topic
+/// had no pose) and a sensor named after the scans' frame or the topic.
+fn ros_input(args: &Args, got: RadarScans, topic: &str) -> Result<Input> {
+    let name = got
+        .scans
+        .first()
+        .and_then(|s| s.sensor())
+        .unwrap_or(topic)
+        .to_string();
+    let poses = match &args.pose_topic {
+        None => None,
+        Some(t) if got.poses.is_empty() => bail!("{}: no poses on {t}", args.input.display()),
+        Some(t) => {
+            println!("  {} poses on {t}", got.poses.len());
+            Some(got.poses)
+        }
     };
-    if got.poses.is_empty() {
-        bail!("{}: no poses on {t}", args.input.display());
-    }
-    println!("  {} poses on {t}", got.poses.len());
-    Ok(Some(got.poses.clone()))
+    Ok((got.scans, poses, unknown_sensor(name)))
 }
+
+/// A sensor description where the format gives none.
+fn unknown_sensor(name: String) -> SensorInfo {
+    SensorInfo {
+        name,
+        azimuth_fov_deg: 120.0,
+        elevation_fov_deg: 30.0,
+        max_range_m: 100.0,
+    }
+}
+
+/// Scans, the input's own poses (if any) and the sensor.
+type Input = (Vec<RadarScan>, Option<Vec<Pose>>, SensorInfo);
 
 /// Poses for each scan: the input's own (one per scan for VoD; a pose
 /// topic's trajectory, interpolated), `--poses` interpolated (scans outside

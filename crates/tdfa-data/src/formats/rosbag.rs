@@ -101,6 +101,19 @@ pub struct Message<'a> {
     pub chunk_offset: u64,
 }
 
+impl Message<'_> {
+    /// An owned copy, as [`encode_bag`] takes it (for re-packing a bag).
+    pub fn to_owned(&self) -> BagMessage {
+        BagMessage {
+            conn: self.connection.id,
+            topic: self.connection.topic.clone(),
+            msg_type: self.connection.msg_type.clone(),
+            time: self.time,
+            data: self.data.to_vec(),
+        }
+    }
+}
+
 /// Bounds on what a bag may make the reader allocate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct BagLimits {

@@ -26,13 +26,7 @@ fn ti_topic() -> RadarTopic {
 fn messages<R: std::io::Read + std::io::Seek>(bag: &mut Bag<R>) -> Vec<BagMessage> {
     let mut out = Vec::new();
     bag.for_each_message(None, |m| {
-        out.push(BagMessage {
-            conn: m.connection.id,
-            topic: m.connection.topic.clone(),
-            msg_type: m.connection.msg_type.clone(),
-            time: m.time,
-            data: m.data.to_vec(),
-        });
+        out.push(m.to_owned());
         Ok(())
     })
     .unwrap();
@@ -170,13 +164,7 @@ fn malformed_bags_are_typed_errors() {
         let mut out = Vec::new();
         bag.for_each_message(None, |m| {
             ros::decode_header(Path::new("x.bag"), 0, m.data, Encoding::Ros1)?;
-            out.push(BagMessage {
-                conn: m.connection.id,
-                topic: m.connection.topic.clone(),
-                msg_type: m.connection.msg_type.clone(),
-                time: m.time,
-                data: m.data.to_vec(),
-            });
+            out.push(m.to_owned());
             Ok(())
         })?;
         Ok(out)
