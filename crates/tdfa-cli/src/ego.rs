@@ -14,7 +14,8 @@ pub(crate) struct EgoArgs {
     /// Radar files of `--format`.
     pub(crate) files: Vec<PathBuf>,
     /// The files' format: vod (View-of-Delft `.bin`) or aimotive
-    /// (a radar frame's JSON).
+    /// (a radar frame's JSON; its elevations are ignored where the
+    /// sequence's calibration gives the radar no elevation field of view).
     #[arg(long, default_value = "vod")]
     pub(crate) format: String,
     /// A dataset folder instead of files.
@@ -80,7 +81,11 @@ fn estimate(
 fn read(format: &str, path: &Path) -> Result<RadarScan> {
     Ok(match format {
         "vod" => vod::read_radar_bin(path, f64::NAN)?.scan,
-        "aimotive" => aimotive::read_radar_frame(path, f64::NAN)?,
+        // Elevations are ignored for a radar whose calibration (found from
+        // the frame's place in its sequence folder) gives it none.
+        "aimotive" => {
+            aimotive::read_radar_frame_with(path, f64::NAN, aimotive::elevation_for_frame(path)?)?
+        }
         other => bail!("unknown format `{other}` (vod, aimotive)"),
     })
 }

@@ -468,6 +468,21 @@ fn ego_velocity_prints_a_json_line_per_scan_and_bad_files_are_one_line_errors() 
             vod.display()
         );
     }
+    // An aiMotive frame in its sequence folder: the calibration gives the
+    // radar no elevation field of view, so the fit is planar at about
+    // 30 m/s forward with vz exactly 0.
+    let aim = real.join("aimotive-highway-night/sensor/radar/F_LRR_C/F_LRR_C_0033643.json");
+    if aim.exists() {
+        let out = Command::new(exe)
+            .args(["ego-velocity", "--format", "aimotive", "--json"])
+            .arg(&aim)
+            .output()
+            .expect("run tdfa");
+        let line: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+        assert_eq!(line["status"], "planar", "{line}");
+        assert!((line["vx"].as_f64().expect("vx") - 30.0).abs() < 1.0, "{line}");
+        assert_eq!(line["vz"].as_f64(), Some(0.0), "{line}");
+    }
 
     // A missing file, a file of the wrong format, an unknown format.
     let short = dir.path().join("short.bin");

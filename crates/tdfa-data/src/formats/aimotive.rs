@@ -157,6 +157,37 @@ pub fn read_fields_of_view(path: &Path) -> Result<BTreeMap<String, (f64, f64)>> 
     Ok(out)
 }
 
+/// [`Elevation::Ignored`] when the calibration file exists and gives
+/// `radar` an elevation field of view of 0, else [`Elevation::Measured`].
+fn elevation_of(calib: &Path, radar: &str) -> Result<Elevation> {
+    let flat = calib.exists()
+        && read_fields_of_view(calib)?
+            .get(radar)
+            .is_some_and(|&(_, el)| el == 0.0);
+    Ok(if flat {
+        Elevation::Ignored
+    } else {
+        Elevation::Measured
+    })
+}
+
+/// What a frame file's elevations are, from the calibration of the
+/// sequence it lies in (`sensor/radar/<RADAR>/<file>` beside
+/// `sensor/calibration/calibration.json`; the radar is the folder's name):
+/// as [`read_radar_sequence`] decides, and [`Elevation::Measured`] for a
+/// file outside that layout.
+pub fn elevation_for_frame(frame: &Path) -> Result<Elevation> {
+    let radar_dir = frame.parent();
+    let radar = radar_dir.and_then(Path::file_name).and_then(|n| n.to_str());
+    let sensor = radar_dir.and_then(Path::parent).and_then(Path::parent);
+    match (radar, sensor) {
+        (Some(radar), Some(sensor)) => {
+            elevation_of(&sensor.join("calibration/calibration.json"), radar)
+        }
+        _ => Ok(Elevation::Measured),
+    }
+}
+
 /// A frame's time from `dynamic/box/3d_body/frame_<id>.json`'s `Timestamp`
 /// (nanoseconds, a string or a number), in seconds.
 pub fn read_frame_timestamp(path: &Path) -> Result<f64> {
@@ -193,16 +224,7 @@ pub struct RadarSequence {
 /// `sensor/calibration/calibration.json` gives the radar no elevation
 /// field of view (see [`Elevation::Ignored`]).
 pub fn read_radar_sequence(dir: &Path, radar: &str, rate_hz: f64) -> Result<RadarSequence> {
-    let calib = dir.join("sensor/calibration/calibration.json");
-    let elevation = if calib.exists()
-        && read_fields_of_view(&calib)?
-            .get(radar)
-            .is_some_and(|&(_, el)| el == 0.0)
-    {
-        Elevation::Ignored
-    } else {
-        Elevation::Measured
-    };
+    let elevation = elevation_of(&dir.join("sensor/calibration/calibration.json"), radar)?;
     let folder = dir.join("sensor/radar").join(radar);
     let prefix = format!("{radar}_");
     let mut ids: Vec<String> = std::fs::read_dir(&folder)

@@ -66,6 +66,17 @@ fn aimotive_frames_and_calibration() {
     assert_eq!(seq.elevation, aimotive::Elevation::Ignored);
     assert_eq!((seq.scans.len(), seq.timed_by_boxes), (50, 50));
     let first = dir.join("sensor/radar/F_LRR_C/F_LRR_C_0033643.json");
+    assert_eq!(
+        aimotive::elevation_for_frame(&first).unwrap(),
+        aimotive::Elevation::Ignored
+    );
+    let elsewhere = tempfile::tempdir().unwrap();
+    let copy = elsewhere.path().join("frame.json");
+    std::fs::copy(&first, &copy).unwrap();
+    assert_eq!(
+        aimotive::elevation_for_frame(&copy).unwrap(),
+        aimotive::Elevation::Measured
+    );
     let measured = aimotive::read_radar_frame(&first, 0.0).unwrap();
     let flat = &seq.scans[0];
     assert!(flat.z().iter().all(|&z| z == 0.0));
