@@ -480,7 +480,10 @@ fn ego_velocity_prints_a_json_line_per_scan_and_bad_files_are_one_line_errors() 
             .expect("run tdfa");
         let line: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
         assert_eq!(line["status"], "planar", "{line}");
-        assert!((line["vx"].as_f64().expect("vx") - 30.0).abs() < 1.0, "{line}");
+        assert!(
+            (line["vx"].as_f64().expect("vx") - 30.0).abs() < 1.0,
+            "{line}"
+        );
         assert_eq!(line["vz"].as_f64(), Some(0.0), "{line}");
     }
 
