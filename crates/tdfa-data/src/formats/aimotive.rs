@@ -68,13 +68,18 @@ pub fn read_radar_frame_with(
     Ok(scan)
 }
 
+/// The calibration file's top-level object: one entry a sensor.
+fn sensors(path: &Path) -> Result<serde_json::Map<String, serde_json::Value>> {
+    let t = text(path)?;
+    match json(path, &t)? {
+        serde_json::Value::Object(obj) => Ok(obj),
+        _ => Err(Error::corrupt(path, 0, "not a JSON object")),
+    }
+}
+
 /// Each sensor's `RT_body_from_sensor` (row-major 4 x 4).
 pub fn read_calibration(path: &Path) -> Result<BTreeMap<String, [[f64; 4]; 4]>> {
-    let t = text(path)?;
-    let doc = json(path, &t)?;
-    let obj = doc
-        .as_object()
-        .ok_or_else(|| Error::corrupt(path, 0, "not a JSON object"))?;
+    let obj = sensors(path)?;
     let mut out = BTreeMap::new();
     for (sensor, v) in obj {
         let Some(rows) = v
@@ -112,11 +117,7 @@ pub fn read_calibration(path: &Path) -> Result<BTreeMap<String, [[f64; 4]; 4]>> 
 /// `custom_vars.field_of_view_deg` (a string such as `"[120, 0]"`) where
 /// the calibration gives one.
 pub fn read_fields_of_view(path: &Path) -> Result<BTreeMap<String, (f64, f64)>> {
-    let t = text(path)?;
-    let doc = json(path, &t)?;
-    let obj = doc
-        .as_object()
-        .ok_or_else(|| Error::corrupt(path, 0, "not a JSON object"))?;
+    let obj = sensors(path)?;
     let mut out = BTreeMap::new();
     for (sensor, v) in obj {
         let Some(fov) = v
@@ -227,18 +228,7 @@ pub fn read_radar_sequence(dir: &Path, radar: &str, rate_hz: f64) -> Result<Rada
     let elevation = elevation_of(&dir.join("sensor/calibration/calibration.json"), radar)?;
     let folder = dir.join("sensor/radar").join(radar);
     let prefix = format!("{radar}_");
-    let mut ids: Vec<String> = std::fs::read_dir(&folder)
-        .map_err(|e| Error::io(&folder, e))?
-        .filter_map(|e| e.ok())
-        .filter_map(|e| {
-            e.file_name()
-                .to_str()
-                .and_then(|n| n.strip_prefix(&prefix))
-                .and_then(|n| n.strip_suffix(".json"))
-                .map(str::to_string)
-        })
-        .collect();
-    ids.sort();
+    let ids = super::names_in(&folder, &prefix, ".json")?;
     let (mut by_box, mut by_number) = (0, 0);
     let mut scans = Vec::with_capacity(ids.len());
     for id in &ids {

@@ -105,6 +105,15 @@ struct Rec<'a> {
 }
 
 impl<'a> Rec<'a> {
+    fn new(path: &'a Path, offset: u64, b: &'a [u8]) -> Self {
+        Self {
+            path,
+            offset,
+            b,
+            at: 0,
+        }
+    }
+
     fn take(&mut self, n: usize) -> Result<&'a [u8]> {
         let s = self
             .b
@@ -263,12 +272,7 @@ impl State<'_, '_> {
     /// checked against the chunk's CRC (when it has one).
     fn chunk(&self, offset: u64, data: &[u8]) -> Result<Vec<u8>> {
         let path = self.path;
-        let mut r = Rec {
-            path,
-            offset,
-            b: data,
-            at: 0,
-        };
+        let mut r = Rec::new(path, offset, data);
         let _start = r.u64()?;
         let _end = r.u64()?;
         let size = r.u64()?;
@@ -339,12 +343,7 @@ impl State<'_, '_> {
         f: &mut impl FnMut(McapMessage<'_>) -> Result<()>,
     ) -> Result<()> {
         let path = self.path;
-        let mut r = Rec {
-            path,
-            offset,
-            b: data,
-            at: 0,
-        };
+        let mut r = Rec::new(path, offset, data);
         match opcode {
             OP_SCHEMA => {
                 let id = r.u16()?;

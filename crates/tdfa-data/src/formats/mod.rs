@@ -14,6 +14,8 @@ pub mod vod;
 
 use std::path::Path;
 
+use tdfa_radar::{RadarPoint, RadarScan};
+
 use crate::error::{Error, Result};
 
 /// Which fields of a point cloud (PCD fields, ROS PointCloud2 fields or
@@ -59,6 +61,101 @@ pub(crate) fn bounded_decode(r: impl std::io::Read, want: u64) -> std::io::Resul
     let mut out = Vec::with_capacity(want.min(1 << 20) as usize);
     r.take(want + 1).read_to_end(&mut out)?;
     Ok(out)
+}
+
+pub(crate) fn find_field(names: &[&str], wanted: &[String]) -> Option<usize> {
+    // The first candidate present wins, matched without regard to case
+    // (NTU4DRadLM's channels are `Doppler`, `Power`).
+    wanted
+        .iter()
+        .find_map(|w| names.iter().position(|n| n.eq_ignore_ascii_case(w)))
+}
+
+impl FieldMap {
+    /// The scan of `n` points whose fields are `names`, read through
+    /// `get(point, field)`: x and y required, z 0 when absent, the range rate
+    /// and the RCS by this map (names compared without regard to case, the
+    /// first candidate present winning; a missing RCS reads as 0). The one
+    /// place a map is applied, for PCD files and ROS messages alike; `base`
+    /// is the offset that errors name.
+    pub(crate) fn build_scan(
+        &self,
+        path: &Path,
+        base: u64,
+        names: &[&str],
+        n: usize,
+        stamp: f64,
+        get: impl Fn(usize, usize) -> f64,
+    ) -> Result<RadarScan> {
+        let map = self;
+        let need = |name: &str| {
+            names.iter().position(|f| *f == name).ok_or_else(|| {
+                Error::corrupt(path, base, format!("no field `{name}` in {names:?}"))
+            })
+        };
+        let (ix, iy) = (need("x")?, need("y")?);
+        let iz = names.iter().position(|f| *f == "z");
+        let (doppler, rcs) = match map {
+            FieldMap::Named { doppler, rcs } => {
+                let d = find_field(names, doppler).ok_or_else(|| {
+                    Error::corrupt(
+                        path,
+                        base,
+                        format!("no Doppler field among {doppler:?} in {names:?}"),
+                    )
+                })?;
+                (Some(d), find_field(names, rcs))
+            }
+            FieldMap::NuScenes { .. } => (None, find_field(names, &["rcs".to_string()])),
+        };
+        let velocity = match map {
+            FieldMap::NuScenes { vx, vy } => Some((need(vx)?, need(vy)?)),
+            FieldMap::Named { .. } => None,
+        };
+        let mut scan = RadarScan::with_capacity(n, stamp);
+        for p in 0..n {
+            let (x, y) = (get(p, ix), get(p, iy));
+            let z = iz.map_or(0.0, |k| get(p, k));
+            let v_r = match (doppler, velocity) {
+                (Some(k), _) => get(p, k),
+                (None, Some((kx, ky))) => {
+                    let r = (x * x + y * y).sqrt();
+                    if r > 0.0 {
+                        (x * get(p, kx) + y * get(p, ky)) / r
+                    } else {
+                        f64::NAN
+                    }
+                }
+                (None, None) => f64::NAN,
+            };
+            scan.push(RadarPoint {
+                x: x as f32,
+                y: y as f32,
+                z: z as f32,
+                v_r: v_r as f32,
+                rcs: rcs.map_or(0.0, |k| get(p, k)) as f32,
+            });
+        }
+        Ok(scan)
+    }
+}
+
+/// The names in `dir` that start with `prefix` and end with `suffix`,
+/// with both cut off, sorted (the frame lists of the folder formats).
+pub(crate) fn names_in(dir: &Path, prefix: &str, suffix: &str) -> Result<Vec<String>> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            e.file_name()
+                .to_str()
+                .and_then(|n| n.strip_prefix(prefix))
+                .and_then(|n| n.strip_suffix(suffix))
+                .map(str::to_string)
+        })
+        .collect();
+    names.sort();
+    Ok(names)
 }
 
 /// A file's text, or a typed error (UTF-8 is required).

@@ -8,7 +8,7 @@
 
 use std::path::Path;
 
-use tdfa_radar::{RadarPoint, RadarScan};
+use tdfa_radar::RadarScan;
 
 use crate::error::{Error, Result};
 
@@ -147,10 +147,6 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Header> {
     }
 }
 
-fn names(v: &[String]) -> Vec<&str> {
-    v.iter().map(String::as_str).collect()
-}
-
 fn value(f: &Field, b: &[u8]) -> f64 {
     let a = |n: usize| {
         let mut x = [0u8; 8];
@@ -234,15 +230,6 @@ pub fn parse_pcd(
     let h = parse_header(path, bytes)?;
     let body = &bytes[h.data_offset..];
     let at = h.data_offset as u64;
-    let find = |names: &[&str]| {
-        h.fields
-            .iter()
-            .position(|f| names.contains(&f.name.as_str()))
-    };
-    let need = |name: &str| {
-        find(&[name]).ok_or_else(|| Error::corrupt(path, 0, format!("no field `{name}`")))
-    };
-    let (ix, iy, iz) = (need("x")?, need("y")?, find(&["z"]));
     // Point-major values of the fields we use, whatever the encoding.
     let total = h
         .points
@@ -375,44 +362,8 @@ pub fn parse_pcd(
             ));
         }
     };
-    if let FieldMap::Named { doppler, .. } = map
-        && find(&names(doppler)).is_none()
-    {
-        return Err(Error::corrupt(
-            path,
-            0,
-            format!("no Doppler field among {doppler:?}"),
-        ));
-    }
-    let mut scan = RadarScan::with_capacity(h.points, timestamp_secs);
-    for p in 0..h.points {
-        let (x, y) = (get(p, ix), get(p, iy));
-        let z = iz.map_or(0.0, |k| get(p, k));
-        let (v_r, rcs) = match map {
-            FieldMap::Named { doppler, rcs } => (
-                find(&names(doppler)).map_or(f64::NAN, |k| get(p, k)),
-                find(&names(rcs)).map_or(0.0, |k| get(p, k)),
-            ),
-            FieldMap::NuScenes { vx, vy } => {
-                let (kx, ky) = (need(vx)?, need(vy)?);
-                let r = (x * x + y * y).sqrt();
-                let v_r = if r > 0.0 {
-                    (x * get(p, kx) + y * get(p, ky)) / r
-                } else {
-                    f64::NAN
-                };
-                (v_r, find(&["rcs"]).map_or(0.0, |k| get(p, k)))
-            }
-        };
-        scan.push(RadarPoint {
-            x: x as f32,
-            y: y as f32,
-            z: z as f32,
-            v_r: v_r as f32,
-            rcs: rcs as f32,
-        });
-    }
-    Ok(scan)
+    let names: Vec<&str> = h.fields.iter().map(|f| f.name.as_str()).collect();
+    map.build_scan(path, 0, &names, h.points, timestamp_secs, get)
 }
 
 /// How [`encode_pcd`] stores the points.
@@ -562,18 +513,10 @@ pub fn time_from_name(stem: &str, rate_hz: f64) -> Option<f64> {
 /// Every `*.pcd` of a folder, in name order, timed by [`time_from_name`]
 /// (a name without digits is an error: its time would be a guess).
 pub fn read_dir(dir: &Path, map: &FieldMap, rate_hz: f64) -> Result<Vec<RadarScan>> {
-    let mut names: Vec<String> = std::fs::read_dir(dir)
-        .map_err(|e| Error::io(dir, e))?
-        .filter_map(|e| e.ok())
-        .filter_map(|e| e.file_name().to_str().map(str::to_string))
-        .filter(|n| n.ends_with(".pcd"))
-        .collect();
-    names.sort();
-    names
+    super::names_in(dir, "", ".pcd")?
         .iter()
-        .map(|n| {
-            let path = dir.join(n);
-            let stem = n.trim_end_matches(".pcd");
+        .map(|stem| {
+            let path = dir.join(format!("{stem}.pcd"));
             let t = time_from_name(stem, rate_hz).ok_or_else(|| {
                 Error::invalid(format!(
                     "{}: no number in the name to time the scan by",

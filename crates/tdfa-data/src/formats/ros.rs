@@ -12,7 +12,7 @@
 
 use std::path::Path;
 
-use tdfa_radar::{RadarPoint, RadarScan};
+use tdfa_radar::RadarScan;
 
 use super::FieldMap;
 use super::rosbag::RosTime;
@@ -216,77 +216,6 @@ pub struct Cloud {
     pub scan: RadarScan,
 }
 
-fn find(names: &[&str], wanted: &[String]) -> Option<usize> {
-    // The first candidate present wins, matched without regard to case
-    // (NTU4DRadLM's channels are `Doppler`, `Power`).
-    wanted
-        .iter()
-        .find_map(|w| names.iter().position(|n| n.eq_ignore_ascii_case(w)))
-}
-
-/// Per-point values of the x, y, z, range-rate and RCS columns by a
-/// [`FieldMap`], from a column getter.
-fn build_scan(
-    path: &Path,
-    base: u64,
-    names: &[&str],
-    n: usize,
-    stamp: f64,
-    map: &FieldMap,
-    get: impl Fn(usize, usize) -> f64,
-) -> Result<RadarScan> {
-    let need = |name: &str| {
-        names
-            .iter()
-            .position(|f| *f == name)
-            .ok_or_else(|| Error::corrupt(path, base, format!("no field `{name}` in {names:?}")))
-    };
-    let (ix, iy) = (need("x")?, need("y")?);
-    let iz = names.iter().position(|f| *f == "z");
-    let (doppler, rcs) = match map {
-        FieldMap::Named { doppler, rcs } => {
-            let d = find(names, doppler).ok_or_else(|| {
-                Error::corrupt(
-                    path,
-                    base,
-                    format!("no Doppler field among {doppler:?} in {names:?}"),
-                )
-            })?;
-            (Some(d), find(names, rcs))
-        }
-        FieldMap::NuScenes { .. } => (None, find(names, &["rcs".to_string()])),
-    };
-    let velocity = match map {
-        FieldMap::NuScenes { vx, vy } => Some((need(vx)?, need(vy)?)),
-        FieldMap::Named { .. } => None,
-    };
-    let mut scan = RadarScan::with_capacity(n, stamp);
-    for p in 0..n {
-        let (x, y) = (get(p, ix), get(p, iy));
-        let z = iz.map_or(0.0, |k| get(p, k));
-        let v_r = match (doppler, velocity) {
-            (Some(k), _) => get(p, k),
-            (None, Some((kx, ky))) => {
-                let r = (x * x + y * y).sqrt();
-                if r > 0.0 {
-                    (x * get(p, kx) + y * get(p, ky)) / r
-                } else {
-                    f64::NAN
-                }
-            }
-            (None, None) => f64::NAN,
-        };
-        scan.push(RadarPoint {
-            x: x as f32,
-            y: y as f32,
-            z: z as f32,
-            v_r: v_r as f32,
-            rcs: rcs.map_or(0.0, |k| get(p, k)) as f32,
-        });
-    }
-    Ok(scan)
-}
-
 /// Decodes a `sensor_msgs/PointCloud2` into a scan at its header's stamp.
 pub fn decode_point_cloud2(
     path: &Path,
@@ -375,7 +304,7 @@ pub fn decode_point_cloud2(
         }
         value(f.datatype, b)
     };
-    let scan = build_scan(path, base, &names, points, header.stamp.secs(), map, get)?;
+    let scan = map.build_scan(path, base, &names, points, header.stamp.secs(), get)?;
     let fields = fields.into_iter().map(|f| f.name).collect();
     Ok(Cloud {
         header,
@@ -432,7 +361,7 @@ pub fn decode_point_cloud(
     }
     let refs: Vec<&str> = names.iter().map(String::as_str).collect();
     let get = |p: usize, k: usize| f64::from(if k < 3 { xyz[p][k] } else { channels[k - 3][p] });
-    let scan = build_scan(path, base, &refs, n, header.stamp.secs(), map, get)?;
+    let scan = map.build_scan(path, base, &refs, n, header.stamp.secs(), get)?;
     Ok(Cloud {
         header,
         fields: names,

@@ -733,17 +733,13 @@ impl<R: Read + Seek> Bag<R> {
                     found.push((at, conn, time, body.clone()));
                 }
                 OP_CONNECTION => {
-                    // Declared again at the end of the bag; checked there.
-                    let c = connection_from(
-                        &self.path,
-                        &fields,
-                        &data[body.clone()],
-                        base + body.start as u64,
-                    )?;
-                    if !self.connections.contains_key(&c.id) {
+                    // Declared again at the end of the bag, parsed there;
+                    // here only its id must be one the bag declares.
+                    let id = fields.u32(&self.path, "conn")?;
+                    if !self.connections.contains_key(&id) {
                         return Err(bad(
                             at,
-                            format!("connection {} is missing from the bag's index", c.id),
+                            format!("connection {id} is missing from the bag's index"),
                         ));
                     }
                 }

@@ -247,17 +247,7 @@ pub fn read_sequence(
     rate_hz: f64,
 ) -> Result<crate::Sequence> {
     let velodyne = dir.join("velodyne");
-    let mut frames: Vec<String> = std::fs::read_dir(&velodyne)
-        .map_err(|e| Error::io(&velodyne, e))?
-        .filter_map(|e| e.ok())
-        .filter_map(|e| {
-            e.file_name()
-                .to_str()
-                .and_then(|n| n.strip_suffix(".bin"))
-                .map(str::to_string)
-        })
-        .collect();
-    frames.sort();
+    let frames = super::names_in(&velodyne, "", ".bin")?;
     let mut scans = Vec::with_capacity(frames.len());
     let mut poses = Vec::with_capacity(frames.len());
     for frame in &frames {

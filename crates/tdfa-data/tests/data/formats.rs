@@ -358,6 +358,19 @@ mod pcd_fixtures {
             Err(Error::Corrupt { what, .. }) => assert!(what.contains("bytes"), "{what}"),
             other => panic!("{other:?}"),
         }
+        // Field names are compared without regard to case, as for ROS fields.
+        let upper = String::from_utf8(ascii())
+            .unwrap()
+            .replace("velocity rcs", "Velocity RCS");
+        let scan = parse_pcd(
+            std::path::Path::new("u.pcd"),
+            upper.as_bytes(),
+            &FieldMap::default(),
+            0.0,
+        )
+        .unwrap();
+        assert_eq!(scan.v_r()[0], PTS[0][3]);
+        assert_eq!(scan.rcs()[0], PTS[0][4]);
         let no_doppler = text.replace("vx vy", "ax ay");
         assert!(
             parse_pcd(
