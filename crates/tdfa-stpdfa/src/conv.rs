@@ -1,17 +1,38 @@
-//! A 2-D convolution as im2col and one matrix product, with im2col and
-//! its adjoint col2im as a pair of custom ops (each the other's backward),
-//! so that the gradients are matmul's.
+//! A 2-D convolution as a few matrix products over a channels-last,
+//! row-phase-split copy of its input: no im2col.
+//!
+//! For stride `s` the zero-padded input is stored channels last and split
+//! by rows into `s` phases: phase `py` holds the padded rows `s yq + py`
+//! (`[N, H_q, W_r, C]`, `W_r` the padded width rounded up to a multiple
+//! of `s`). Output pixel `(yo, xo)`'s tap `(ky, kx)` reads phase
+//! `ky % s` at row `yo + ky / s`, pixel `s xo + kx`. The output is
+//! computed on a grid `W_q = W_r / s` wide (the last `W_q - W_o` columns
+//! of each row, and the rows between images, are computed and not used),
+//! so that output column `j = (n H_q + yo) W_q + xo` reads its tap at
+//! `j s C + kx C + ci` past the start of its kernel row's phase rows: the
+//! `k` taps of a kernel row stack along the inner dimension, and one
+//! product whose right factor is a strided view of the phases (no copy)
+//! covers them. A `k x k` convolution is `k` products with an inner
+//! dimension of `k C` at any stride, instead of one over a column matrix
+//! `k^2` times the input's size (im2col). The output grid is channels
+//! last too (`gemm` then reads the phases without packing them). The
+//! weight gradient is the same products transposed, the input gradient
+//! one product a tap, added into the phases.
 //!
 //! Two reasons beside candle's `conv2d`: speed (candle's runs at about a
-//! quarter of its matmul's rate here, CANDLE-NOTES.md) and a backward
-//! that is right for every size: candle 0.11.1 derives the input
-//! gradient's output padding from the height alone, so a stride-2 conv on
-//! a map whose height and width differ in parity (6 x 5, say) fails its
-//! backward with a shape error. Off the CPU the module uses candle's.
+//! quarter of its matmul's rate here, CANDLE-NOTES.md; this module's
+//! first version, im2col and one product, at about half:
+//! docs/benchmarks.md) and a backward that is right for every size:
+//! candle 0.11.1 derives the input gradient's output padding from the
+//! height alone, so a stride-2 conv on a map whose height and width differ
+//! in parity (6 x 5, say) fails its backward with a shape error. Off the
+//! CPU the module uses candle's.
+//!
+//! [`basic_block_eval`] chains a residual block's three convolutions in
+//! these layouts in evaluation (BatchNorm folded): one transposition in,
+//! one out.
 
-use std::sync::Arc;
-
-use candle::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor, WithDType};
+use candle::{CpuStorage, CustomOp2, DType, Layout, Shape, Storage, Tensor, WithDType};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
@@ -24,24 +45,30 @@ struct Geometry {
     c: usize,
     h: usize,
     w: usize,
+    cout: usize,
     k: usize,
     stride: usize,
     padding: usize,
     ho: usize,
     wo: usize,
+    /// Rows a phase holds of each image.
+    hq: usize,
+    /// The output grid's width, in pixels.
+    wq: usize,
 }
 
 impl Geometry {
     fn new(
         dims: (usize, usize, usize, usize),
+        cout: usize,
         k: usize,
         stride: usize,
         padding: usize,
     ) -> Result<Self> {
         let (n, c, h, w) = dims;
-        if h + 2 * padding < k || w + 2 * padding < k || stride == 0 {
+        if h + 2 * padding < k || w + 2 * padding < k || stride == 0 || k == 0 || c == 0 {
             return Err(Error::Mismatch(format!(
-                "a {k}x{k} kernel with stride {stride}, padding {padding} on {h} x {w}"
+                "a {k}x{k} kernel with stride {stride}, padding {padding} on {c} x {h} x {w}"
             )));
         }
         Ok(Self {
@@ -49,144 +76,733 @@ impl Geometry {
             c,
             h,
             w,
+            cout,
             k,
             stride,
             padding,
             ho: (h + 2 * padding - k) / stride + 1,
             wo: (w + 2 * padding - k) / stride + 1,
+            hq: (h + 2 * padding).div_ceil(stride),
+            wq: (w + 2 * padding).div_ceil(stride),
         })
     }
 
-    /// Output rows `oi` whose tap `ki` lands on an input row, and that row
-    /// for the first of them: `oi * stride + ki - padding` in `[0, h)`.
-    #[inline]
-    fn valid(&self, tap: usize, len_in: usize, len_out: usize) -> (usize, usize) {
-        // o * s + tap >= padding  and  o * s + tap < len_in + padding
-        let lo = if tap >= self.padding {
-            0
-        } else {
-            (self.padding - tap).div_ceil(self.stride)
-        };
-        let hi = if len_in + self.padding > tap {
-            (len_in + self.padding - tap)
-                .div_ceil(self.stride)
-                .min(len_out)
-        } else {
-            0
-        };
-        (lo, hi.max(lo))
+    /// The same with a larger phase and grid: `hq` rows a phase and image,
+    /// `wq` grid pixels a row (at least the smallest that fit).
+    fn with_grid(mut self, hq: usize, wq: usize) -> Result<Self> {
+        if hq < self.hq || wq < self.wq {
+            return Err(Error::Mismatch(format!(
+                "a {hq} x {wq} grid for {} x {}",
+                self.hq, self.wq
+            )));
+        }
+        (self.hq, self.wq) = (hq, wq);
+        Ok(self)
+    }
+
+    /// Row phases that some tap reads.
+    fn sp(&self) -> usize {
+        self.stride.min(self.k)
+    }
+
+    fn hq(&self) -> usize {
+        self.hq
+    }
+
+    fn wq(&self) -> usize {
+        self.wq
+    }
+
+    /// A phase row's length, in pixels (`W_q s`, at least the padded width).
+    fn wr(&self) -> usize {
+        self.wq() * self.stride
+    }
+
+    /// One phase of every image.
+    fn phase_len(&self) -> usize {
+        self.n * self.hq() * self.wr() * self.c
+    }
+
+    /// Where phase `py` starts in the phase buffer.
+    fn phase_at(&self, py: usize) -> usize {
+        py * self.phase_len()
+    }
+
+    /// Where kernel row `ky`'s taps of output column 0 start.
+    fn row_input(&self, ky: usize) -> usize {
+        self.phase_at(ky % self.stride) + ky / self.stride * self.wr() * self.c
+    }
+
+    /// The output grid's pixels: every image's `H_q x W_q`.
+    fn grid_len(&self) -> usize {
+        self.n * self.hq() * self.wq()
+    }
+
+    /// The grid columns the products compute (up to the last output pixel).
+    fn cols(&self) -> usize {
+        ((self.n - 1) * self.hq() + self.ho - 1) * self.wq() + self.wo
+    }
+
+    /// The phases' view for kernel row `ky`: `k C` rows (tap, channel),
+    /// one column an output grid pixel.
+    fn taps_view(&self, ky: usize) -> View {
+        View::new(self.row_input(ky), 1, self.stride * self.c)
+    }
+
+    fn x_dims(&self) -> [usize; 4] {
+        [self.n, self.c, self.h, self.w]
+    }
+
+    fn w_dims(&self) -> [usize; 4] {
+        [self.cout, self.c, self.k, self.k]
+    }
+
+    fn y_dims(&self) -> [usize; 4] {
+        [self.n, self.cout, self.ho, self.wo]
     }
 }
 
-fn im2col<T: WithDType>(g: &Geometry, x: &[T]) -> Vec<T> {
-    let (kk, plane_out) = (g.k * g.k, g.ho * g.wo);
-    let mut cols = vec![T::zero(); g.n * g.c * kk * plane_out];
-    cols.par_chunks_mut(kk * plane_out)
+/// Channels a transposition moves together (a 64-byte line of f32).
+const BLOCK: usize = 16;
+
+/// Writes channels-last rows from planes `x` `[N, C, H, W]`: `dst` is a
+/// sequence of rows of `row_len` elements, pixel pitch `C`; `source(r)`
+/// names row `r`'s image and plane row, or `None` for a row of zeros, and
+/// the plane row's pixels land from pixel `x0` on. Nothing else is written.
+fn rows_from_planes<T: WithDType>(
+    x: &[T],
+    (c, h, w): (usize, usize, usize),
+    dst: &mut [T],
+    row_len: usize,
+    x0: usize,
+    source: impl Fn(usize) -> Option<(usize, usize)> + Sync,
+) {
+    dst.par_chunks_mut(row_len)
         .enumerate()
-        .for_each(|(nc, dst)| {
-            let src = &x[nc * g.h * g.w..(nc + 1) * g.h * g.w];
-            for ki in 0..g.k {
-                let (r_lo, r_hi) = g.valid(ki, g.h, g.ho);
-                for kj in 0..g.k {
-                    let (c_lo, c_hi) = g.valid(kj, g.w, g.wo);
-                    let row =
-                        &mut dst[(ki * g.k + kj) * plane_out..(ki * g.k + kj + 1) * plane_out];
-                    for oi in r_lo..r_hi {
-                        let ii = oi * g.stride + ki - g.padding;
-                        let out = &mut row[oi * g.wo..(oi + 1) * g.wo];
-                        let inp = &src[ii * g.w..(ii + 1) * g.w];
-                        if g.stride == 1 {
-                            let j0 = c_lo + kj - g.padding;
-                            out[c_lo..c_hi].copy_from_slice(&inp[j0..j0 + (c_hi - c_lo)]);
-                        } else {
-                            for oj in c_lo..c_hi {
-                                out[oj] = inp[oj * g.stride + kj - g.padding];
+        .for_each(|(r, row)| {
+            let Some((img, y)) = source(r) else {
+                return;
+            };
+            for c0 in (0..c).step_by(BLOCK) {
+                let cb = BLOCK.min(c - c0);
+                // `BLOCK` source rows read side by side, a cache line of
+                // the destination written per pixel.
+                let src: [&[T]; BLOCK] = std::array::from_fn(|i| {
+                    let ci = c0 + i.min(cb - 1);
+                    &x[((img * c + ci) * h + y) * w..][..w]
+                });
+                for xi in 0..w {
+                    for (d, s) in row[(x0 + xi) * c + c0..][..cb].iter_mut().zip(&src) {
+                        *d = s[xi];
+                    }
+                }
+            }
+        });
+}
+
+/// The planes `[N, C, H, W]` of channels-last rows: `row(img, y)` is
+/// plane row `y`'s `W` pixels (pitch `C`), or `None` for zeros; `f` maps
+/// each value with its channel.
+fn planes_from_rows<'a, T: WithDType>(
+    (n, c, h, w): (usize, usize, usize, usize),
+    row: impl Fn(usize, usize) -> Option<&'a [T]> + Sync,
+    f: impl Fn(T, usize) -> T + Sync,
+) -> Vec<T> {
+    let plane = h * w;
+    let mut out = vec![T::zero(); n * c * plane];
+    if plane == 0 {
+        return out;
+    }
+    out.par_chunks_mut(c * plane)
+        .enumerate()
+        .for_each(|(img, dst_img)| {
+            // A block of channels of one image is contiguous in the output.
+            dst_img
+                .par_chunks_mut(BLOCK * plane)
+                .enumerate()
+                .for_each(|(b, dst)| {
+                    let (c0, cb) = (b * BLOCK, dst.len() / plane);
+                    for y in 0..h {
+                        let Some(src) = row(img, y) else { continue };
+                        for xi in 0..w {
+                            for (i, v) in src[xi * c + c0..][..cb].iter().enumerate() {
+                                dst[i * plane + y * w + xi] = f(*v, c0 + i);
                             }
                         }
                     }
-                }
-            }
+                });
         });
-    cols
+    out
 }
 
-fn col2im<T: WithDType>(g: &Geometry, cols: &[T]) -> Vec<T> {
-    let (kk, plane_out) = (g.k * g.k, g.ho * g.wo);
-    let mut x = vec![T::zero(); g.n * g.c * g.h * g.w];
-    x.par_chunks_mut(g.h * g.w)
+/// `x` `[N, C, H, W]` zero-padded, channels last, split into row phases:
+/// `[sp, N, H_q, W_r, C]`.
+fn to_phases<T: WithDType>(g: &Geometry, x: &[T]) -> Vec<T> {
+    let (s, p, hq, n) = (g.stride, g.padding, g.hq(), g.n);
+    let mut out = vec![T::zero(); g.sp() * g.phase_len()];
+    rows_from_planes(x, (g.c, g.h, g.w), &mut out, g.wr() * g.c, p, |r| {
+        let (py, img, yq) = (r / (n * hq), r / hq % n, r % hq);
+        let yp = s * yq + py;
+        (yp >= p && yp - p < g.h).then(|| (img, yp - p))
+    });
+    out
+}
+
+/// [`to_phases`] of `x` stored channels last (`[N, H, W, C]`): row copies.
+fn to_phases_from_channels_last<T: WithDType>(g: &Geometry, x: &[T]) -> Vec<T> {
+    let (s, p, hq, n, c) = (g.stride, g.padding, g.hq(), g.n, g.c);
+    let mut out = vec![T::zero(); g.sp() * g.phase_len()];
+    out.par_chunks_mut(g.wr() * c)
         .enumerate()
-        .for_each(|(nc, dst)| {
-            let src = &cols[nc * kk * plane_out..(nc + 1) * kk * plane_out];
-            for ki in 0..g.k {
-                let (r_lo, r_hi) = g.valid(ki, g.h, g.ho);
-                for kj in 0..g.k {
-                    let (c_lo, c_hi) = g.valid(kj, g.w, g.wo);
-                    let row = &src[(ki * g.k + kj) * plane_out..(ki * g.k + kj + 1) * plane_out];
-                    for oi in r_lo..r_hi {
-                        let ii = oi * g.stride + ki - g.padding;
-                        let inp = &row[oi * g.wo..(oi + 1) * g.wo];
-                        let out = &mut dst[ii * g.w..(ii + 1) * g.w];
-                        for oj in c_lo..c_hi {
-                            out[oj * g.stride + kj - g.padding] += inp[oj];
-                        }
+        .for_each(|(r, row)| {
+            let (py, img, yq) = (r / (n * hq), r / hq % n, r % hq);
+            let yp = s * yq + py;
+            if yp >= p && yp - p < g.h {
+                let y = yp - p;
+                row[p * c..][..g.w * c].copy_from_slice(&x[(img * g.h + y) * g.w * c..][..g.w * c]);
+            }
+        });
+    out
+}
+
+/// The adjoint of [`to_phases`]: `[N, C, H, W]` from the phases (padding
+/// dropped; rows in no used phase get zero).
+fn from_phases<T: WithDType>(g: &Geometry, ph: &[T]) -> Vec<T> {
+    let (s, p, hq, wr, c) = (g.stride, g.padding, g.hq(), g.wr(), g.c);
+    planes_from_rows(
+        (g.n, c, g.h, g.w),
+        |img, y| {
+            let (py, yq) = ((y + p) % s, (y + p) / s);
+            (py < g.sp()).then(|| &ph[g.phase_at(py) + ((img * hq + yq) * wr + p) * c..][..g.w * c])
+        },
+        |v, _| v,
+    )
+}
+
+/// `[N, C_out, H_o, W_o]` onto the output grid, channels last:
+/// `[N H_q W_q, C_out]`, zero where no output pixel is.
+fn to_grid<T: WithDType>(g: &Geometry, y: &[T]) -> Vec<T> {
+    let hq = g.hq();
+    let mut out = vec![T::zero(); g.grid_len() * g.cout];
+    rows_from_planes(y, (g.cout, g.ho, g.wo), &mut out, g.wq() * g.cout, 0, |r| {
+        (r % hq < g.ho).then(|| (r / hq, r % hq))
+    });
+    out
+}
+
+/// The output pixels of grid row `(img, yo)`.
+fn grid_row<'a, T>(g: &Geometry, grid: &'a [T], img: usize, yo: usize) -> &'a [T] {
+    &grid[(img * g.hq() + yo) * g.wq() * g.cout..][..g.wo * g.cout]
+}
+
+/// A strided matrix view into a slice: element `(i, j)` at
+/// `off + i rs + j cs`.
+#[derive(Debug, Clone, Copy)]
+struct View {
+    off: usize,
+    rs: usize,
+    cs: usize,
+}
+
+impl View {
+    fn new(off: usize, rs: usize, cs: usize) -> Self {
+        Self { off, rs, cs }
+    }
+
+    /// Whether a `rows x cols` view lies inside a slice of `len`.
+    fn fits(&self, rows: usize, cols: usize, len: usize) -> bool {
+        (rows - 1)
+            .checked_mul(self.rs)
+            .zip((cols - 1).checked_mul(self.cs))
+            .and_then(|(a, b)| a.checked_add(b)?.checked_add(self.off))
+            .is_some_and(|last| last < len)
+    }
+}
+
+/// `dst (+)= lhs rhs` (`m x k` times `k x n`) for strided views, through
+/// `gemm` (its AVX-512 kernels where the processor has them). Every view
+/// is checked to lie inside its slice and `dst`'s elements to be
+/// distinct, so a wrong geometry is an error, never a wild access.
+// `gemm` takes raw pointers and strides; a strided view that overlaps
+// itself (the taps of neighbouring output pixels share inputs) has no safe
+// form in candle or faer's `MatRef` at `gemm`'s speed (faer's safe
+// overlapping view ran at 174 against 248 GFLOP/s here). Soundness is
+// argued at the call.
+#[allow(unsafe_code)]
+// Three operands, each a slice and its view, and the sizes.
+#[allow(clippy::too_many_arguments)]
+fn matmul_into<T: WithDType>(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [T],
+    d: View,
+    accumulate: bool,
+    lhs: &[T],
+    l: View,
+    rhs: &[T],
+    r: View,
+) -> candle::Result<()> {
+    if m == 0 || n == 0 || k == 0 {
+        return Err(candle::Error::Msg(format!(
+            "conv product of {m} x {k} x {n}"
+        )));
+    }
+    let distinct = (d.cs == 1 && d.rs >= n) || (d.rs == 1 && d.cs >= m);
+    if !(distinct && d.fits(m, n, dst.len()) && l.fits(m, k, lhs.len()) && r.fits(k, n, rhs.len()))
+    {
+        return Err(candle::Error::Msg(format!(
+            "conv product views out of bounds: {m} x {k} x {n}, {d:?} of {}, {l:?} of {}, {r:?} of {}",
+            dst.len(),
+            lhs.len(),
+            rhs.len()
+        )));
+    }
+    let threads = rayon::current_num_threads();
+    let parallelism = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    let one = T::from_f64(1.0);
+    // SAFETY: every element that each view addresses lies inside its
+    // slice (checked above, without overflow), the elements of `dst` are
+    // distinct (its rows or its columns are contiguous and do not
+    // overlap), and `dst` is borrowed mutably, so it aliases neither
+    // operand. `T` is f32 or f64 (the callers dispatch on the dtype),
+    // which `gemm` supports.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr().add(d.off),
+            d.cs as isize,
+            d.rs as isize,
+            accumulate,
+            lhs.as_ptr().add(l.off),
+            l.cs as isize,
+            l.rs as isize,
+            rhs.as_ptr().add(r.off),
+            r.cs as isize,
+            r.rs as isize,
+            one,
+            one,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+    }
+    Ok(())
+}
+
+/// The weights by kernel row: row `ky` is a `[C_out, k C]` block whose
+/// column `kx C + ci` is `w[co, ci, ky, kx]`.
+fn row_weights<T: WithDType>(g: &Geometry, w: &[T]) -> Vec<T> {
+    let (c, k) = (g.c, g.k);
+    let mut out = Vec::with_capacity(g.cout * c * k * k);
+    for ky in 0..k {
+        for co in 0..g.cout {
+            for kx in 0..k {
+                out.extend((0..c).map(|ci| w[((co * c + ci) * k + ky) * k + kx]));
+            }
+        }
+    }
+    out
+}
+
+/// The convolution onto its output grid (channels last) from the
+/// phases, in `grid` from pixel `at` on, added to what is there or not.
+fn grid_from_phases<T: WithDType>(
+    g: &Geometry,
+    ph: &[T],
+    w: &[T],
+    grid: &mut [T],
+    at: usize,
+    accumulate: bool,
+) -> candle::Result<()> {
+    let (wk, kc) = (row_weights(g, w), g.k * g.c);
+    for ky in 0..g.k {
+        matmul_into(
+            (g.cout, g.cols(), kc),
+            grid,
+            View::new(at * g.cout, 1, g.cout),
+            accumulate || ky > 0,
+            &wk,
+            View::new(ky * g.cout * kc, kc, 1),
+            ph,
+            g.taps_view(ky),
+        )?;
+    }
+    Ok(())
+}
+
+fn forward<T: WithDType>(g: &Geometry, x: &[T], w: &[T]) -> candle::Result<Vec<T>> {
+    if g.n == 0 {
+        return Ok(Vec::new());
+    }
+    let mut grid = vec![T::zero(); g.grid_len() * g.cout];
+    grid_from_phases(g, &to_phases(g, x), w, &mut grid, 0, false)?;
+    Ok(planes_from_rows(
+        (g.n, g.cout, g.ho, g.wo),
+        |img, yo| Some(grid_row(g, &grid, img, yo)),
+        |v, _| v,
+    ))
+}
+
+/// `dL/dw` `[C_out, C, k, k]` from the input and `dL/dy`.
+fn weight_grad<T: WithDType>(g: &Geometry, x: &[T], dy: &[T]) -> candle::Result<Vec<T>> {
+    let (c, k) = (g.c, g.k);
+    let mut dw = vec![T::zero(); g.cout * c * k * k];
+    if g.n == 0 {
+        return Ok(dw);
+    }
+    let (ph, grid) = (to_phases(g, x), to_grid(g, dy));
+    let mut block = vec![T::zero(); g.cout * k * c];
+    for ky in 0..k {
+        matmul_into(
+            (g.cout, k * c, g.cols()),
+            &mut block,
+            View::new(0, k * c, 1),
+            false,
+            &grid,
+            View::new(0, 1, g.cout),
+            &ph,
+            View::new(g.row_input(ky), g.stride * c, 1),
+        )?;
+        for co in 0..g.cout {
+            for kx in 0..k {
+                for ci in 0..c {
+                    dw[((co * c + ci) * k + ky) * k + kx] = block[(co * k + kx) * c + ci];
+                }
+            }
+        }
+    }
+    Ok(dw)
+}
+
+/// `dL/dx` `[N, C, H, W]` from `dL/dy` and the weights: one product a
+/// tap, added into the phases at the tap's offset.
+fn input_grad<T: WithDType>(g: &Geometry, dy: &[T], w: &[T]) -> candle::Result<Vec<T>> {
+    if g.n == 0 {
+        return Ok(Vec::new());
+    }
+    let (c, k) = (g.c, g.k);
+    let grid = to_grid(g, dy);
+    let mut ph = vec![T::zero(); g.sp() * g.phase_len()];
+    let mut tap = vec![T::zero(); g.cout * c];
+    for ky in 0..k {
+        for kx in 0..k {
+            for co in 0..g.cout {
+                for ci in 0..c {
+                    tap[co * c + ci] = w[((co * c + ci) * k + ky) * k + kx];
+                }
+            }
+            matmul_into(
+                (g.cols(), c, g.cout),
+                &mut ph,
+                View::new(g.row_input(ky) + kx * c, g.stride * c, 1),
+                true,
+                &grid,
+                View::new(0, g.cout, 1),
+                &tap,
+                View::new(0, c, 1),
+            )?;
+        }
+    }
+    Ok(from_phases(g, &ph))
+}
+
+/// Runs `f` on two contiguous inputs of the same float dtype.
+fn run2(
+    name: &'static str,
+    (s1, l1): (&CpuStorage, &Layout),
+    (s2, l2): (&CpuStorage, &Layout),
+    f32: impl Fn(&[f32], &[f32]) -> candle::Result<Vec<f32>>,
+    f64: impl Fn(&[f64], &[f64]) -> candle::Result<Vec<f64>>,
+) -> candle::Result<CpuStorage> {
+    match (s1, s2) {
+        (CpuStorage::F32(_), CpuStorage::F32(_)) => Ok(CpuStorage::F32(f32(
+            contiguous(s1, l1, name)?,
+            contiguous(s2, l2, name)?,
+        )?)),
+        (CpuStorage::F64(_), CpuStorage::F64(_)) => Ok(CpuStorage::F64(f64(
+            contiguous(s1, l1, name)?,
+            contiguous(s2, l2, name)?,
+        )?)),
+        _ => Err(candle::Error::Msg(format!(
+            "{name} takes two f32 or two f64 tensors"
+        ))),
+    }
+}
+
+/// Checks an argument's shape against the geometry's.
+fn expect_dims(name: &str, l: &Layout, dims: &[usize]) -> candle::Result<()> {
+    if l.dims() == dims {
+        Ok(())
+    } else {
+        Err(candle::Error::Msg(format!(
+            "{name}: expected {dims:?}, got {:?}",
+            l.dims()
+        )))
+    }
+}
+
+/// `(x [N, C, H, W], w [C_out, C, k, k])` to `[N, C_out, H_o, W_o]`.
+struct ConvOp(Geometry);
+/// `(dL/dy, w)` to `dL/dx`.
+struct ConvInputGrad(Geometry);
+/// `(x, dL/dy)` to `dL/dw`.
+struct ConvWeightGrad(Geometry);
+
+impl CustomOp2 for ConvOp {
+    fn name(&self) -> &'static str {
+        "conv2d-phases"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        let g = &self.0;
+        expect_dims(self.name(), l1, &g.x_dims())?;
+        expect_dims(self.name(), l2, &g.w_dims())?;
+        let out = run2(
+            self.name(),
+            (s1, l1),
+            (s2, l2),
+            |x, w| forward(g, x, w),
+            |x, w| forward(g, x, w),
+        )?;
+        Ok((out, Shape::from(g.y_dims().to_vec())))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle::Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let dx = grad.apply_op2_no_bwd(&w.contiguous()?, &ConvInputGrad(self.0))?;
+        let dw = x
+            .contiguous()?
+            .apply_op2_no_bwd(&grad, &ConvWeightGrad(self.0))?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+impl CustomOp2 for ConvInputGrad {
+    fn name(&self) -> &'static str {
+        "conv2d-phases-input-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        let g = &self.0;
+        expect_dims(self.name(), l1, &g.y_dims())?;
+        expect_dims(self.name(), l2, &g.w_dims())?;
+        let out = run2(
+            self.name(),
+            (s1, l1),
+            (s2, l2),
+            |dy, w| input_grad(g, dy, w),
+            |dy, w| input_grad(g, dy, w),
+        )?;
+        Ok((out, Shape::from(g.x_dims().to_vec())))
+    }
+}
+
+impl CustomOp2 for ConvWeightGrad {
+    fn name(&self) -> &'static str {
+        "conv2d-phases-weight-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        let g = &self.0;
+        expect_dims(self.name(), l1, &g.x_dims())?;
+        expect_dims(self.name(), l2, &g.y_dims())?;
+        let out = run2(
+            self.name(),
+            (s1, l1),
+            (s2, l2),
+            |x, dy| weight_grad(g, x, dy),
+            |x, dy| weight_grad(g, x, dy),
+        )?;
+        Ok((out, Shape::from(g.w_dims().to_vec())))
+    }
+}
+
+/// A residual block in evaluation, its BatchNorms folded into weights and
+/// biases: `relu(conv2(relu(conv1(x) + b1)) + b2 + shortcut(x) + bs)`,
+/// `conv1` 3 x 3 stride 2, `conv2` 3 x 3 stride 1, `shortcut` 1 x 1
+/// stride 2 (`[C_out, C_in, 1, 1]`). Tensors on the CPU, of `x`'s dtype
+/// (f32 or f64), the weights contiguous.
+///
+/// The result is `[N, C_out, H_o, W_o]` stored channels last (a permuted
+/// view of `[N, H_o, W_o, C_out]`): the DFA layers' tokens are that layout
+/// (`to_tokens` then copies nothing), and so is the next block's input,
+/// which this function reads by rows when it comes so stored.
+pub(crate) fn basic_block_eval(
+    x: &Tensor,
+    conv1: (&Tensor, &Tensor),
+    conv2: (&Tensor, &Tensor),
+    shortcut: (&Tensor, &Tensor),
+) -> Result<Tensor> {
+    let cout = conv1.0.dim(0)?;
+    let g1 = Geometry::new(x.dims4()?, cout, 3, 2, 1)?;
+    let g2 = Geometry::new((g1.n, cout, g1.ho, g1.wo), cout, 3, 1, 1)?;
+    // `x` as stored: channels last (a block's output) or contiguous.
+    let channels_last = x.permute((0, 2, 3, 1))?;
+    let (x, cl) = if channels_last.is_contiguous() {
+        (channels_last, true)
+    } else {
+        (x.contiguous()?, false)
+    };
+    let tensors = [
+        &x, conv1.0, conv1.1, conv2.0, conv2.1, shortcut.0, shortcut.1,
+    ];
+    let x_dims = if cl {
+        [g1.n, g1.h, g1.w, g1.c]
+    } else {
+        g1.x_dims()
+    };
+    let expected: [&[usize]; 7] = [
+        &x_dims,
+        &g1.w_dims(),
+        &[cout],
+        &g2.w_dims(),
+        &[cout],
+        &[cout, g1.c, 1, 1],
+        &[cout],
+    ];
+    for (t, dims) in tensors.iter().zip(expected) {
+        if t.dims() != dims || t.dtype() != x.dtype() {
+            return Err(Error::Mismatch(format!(
+                "residual block: {:?} {:?} where {dims:?} {:?} was expected",
+                t.dims(),
+                t.dtype(),
+                x.dtype()
+            )));
+        }
+    }
+    let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
+    macro_rules! run {
+        ($t:ty) => {{
+            let mut s: Vec<&[$t]> = Vec::with_capacity(guards.len());
+            for (storage, layout) in &guards {
+                let Storage::Cpu(cpu) = &**storage else {
+                    return Err(Error::Mismatch("residual block off the CPU".into()));
+                };
+                s.push(contiguous(cpu, layout, "residual block")?);
+            }
+            let out = block_eval(&g1, &g2, &s, cl)?;
+            Tensor::from_vec(out, (g2.n, g2.ho, g2.wo, g2.cout), x.device())?
+                .permute((0, 3, 1, 2))?
+        }};
+    }
+    Ok(match x.dtype() {
+        DType::F32 => run!(f32),
+        DType::F64 => run!(f64),
+        other => {
+            return Err(Error::Mismatch(format!(
+                "residual block takes f32 or f64, not {other:?}"
+            )));
+        }
+    })
+}
+
+/// [`basic_block_eval`] on slices: `s` is `[x, w1, b1, w2, b2, ws, bs]`,
+/// `x` channels last if `cl`; the result channels last.
+///
+/// `conv1`'s grid is laid out as `conv2`'s phases shifted by one row and
+/// one pixel (both `H_o + 2` rows of `W_o + 2` pixels an image), so that
+/// `conv1` writes `conv2`'s input in place: one pass adds `b1`, applies
+/// the ReLU and zeroes what is padding there (`conv1`'s unused grid
+/// pixels land exactly on it). The shortcut reads `conv1`'s phases (its
+/// samples, the input's even rows and columns, are the padded input's
+/// odd ones: phase 1 from pixel 1) and writes the grid that `conv2` then
+/// adds to (the two grids are alike).
+fn block_eval<T: WithDType>(
+    g1: &Geometry,
+    g2: &Geometry,
+    s: &[&[T]],
+    cl: bool,
+) -> candle::Result<Vec<T>> {
+    let &[x, w1, b1, w2, b2, ws, bs] = s else {
+        return Err(candle::Error::Msg("residual block: seven slices".into()));
+    };
+    let (cout, c) = (g1.cout, g1.c);
+    if g1.n == 0 {
+        return Ok(Vec::new());
+    }
+    let (hq, wq) = (g2.hq(), g2.wq());
+    let g1 = g1
+        .with_grid(hq, wq)
+        .map_err(|e| candle::Error::Msg(e.to_string()))?;
+    let ph1 = if cl {
+        to_phases_from_channels_last(&g1, x)
+    } else {
+        to_phases(&g1, x)
+    };
+    let mut ph2 = vec![T::zero(); g2.phase_len()];
+    grid_from_phases(&g1, &ph1, w1, &mut ph2, wq + 1, false)?;
+    ph2.par_chunks_mut(wq * cout)
+        .enumerate()
+        .for_each(|(r, row)| {
+            let yq = r % hq;
+            for (xq, px) in row.chunks_mut(cout).enumerate() {
+                if (1..=g2.h).contains(&yq) && (1..=g2.w).contains(&xq) {
+                    for (v, b) in px.iter_mut().zip(b1) {
+                        let y = *v + *b;
+                        *v = if y > T::zero() { y } else { T::zero() };
                     }
+                } else {
+                    px.fill(T::zero());
                 }
             }
         });
-    x
+    let mut grid = vec![T::zero(); g2.grid_len() * cout];
+    matmul_into(
+        (cout, g1.cols(), c),
+        &mut grid,
+        View::new(0, 1, cout),
+        false,
+        ws,
+        View::new(0, c, 1),
+        &ph1,
+        View::new(g1.phase_at(1) + c, 1, 2 * c),
+    )?;
+    drop(ph1);
+    grid_from_phases(g2, &ph2, w2, &mut grid, 0, true)?;
+    drop(ph2);
+    let row = g2.wo * cout;
+    let mut out = vec![T::zero(); g2.n * g2.ho * row];
+    out.par_chunks_mut(row).enumerate().for_each(|(r, dst)| {
+        let src = grid_row(g2, &grid, r / g2.ho, r % g2.ho);
+        for (px, sp) in dst.chunks_mut(cout).zip(src.chunks(cout)) {
+            for (((d, v), a), b) in px.iter_mut().zip(sp).zip(b2).zip(bs) {
+                let y = *v + *a + *b;
+                *d = if y > T::zero() { y } else { T::zero() };
+            }
+        }
+    });
+    Ok(out)
 }
-
-fn run(
-    name: &'static str,
-    s: &CpuStorage,
-    l: &Layout,
-    f32: impl Fn(&[f32]) -> Vec<f32>,
-    f64: impl Fn(&[f64]) -> Vec<f64>,
-) -> candle::Result<CpuStorage> {
-    match s {
-        CpuStorage::F32(_) => Ok(CpuStorage::F32(f32(contiguous(s, l, name)?))),
-        CpuStorage::F64(_) => Ok(CpuStorage::F64(f64(contiguous(s, l, name)?))),
-        _ => Err(candle::Error::Msg(format!("{name} takes f32 or f64"))),
-    }
-}
-
-/// `[N, C, H, W]` to `[N, C k k, Ho Wo]`.
-struct Im2Col(Arc<Geometry>);
-/// `[N, C k k, Ho Wo]` to `[N, C, H, W]`, summing overlaps.
-struct Col2Im(Arc<Geometry>);
-
-impl CustomOp1 for Im2Col {
-    fn name(&self) -> &'static str {
-        "im2col"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle::Result<(CpuStorage, Shape)> {
-        let g = &*self.0;
-        let out = run(self.name(), s, l, |v| im2col(g, v), |v| im2col(g, v))?;
-        Ok((out, Shape::from((g.n, g.c * g.k * g.k, g.ho * g.wo))))
-    }
-
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle::Result<Option<Tensor>> {
-        Ok(Some(grad.contiguous()?.apply_op1(Col2Im(self.0.clone()))?))
-    }
-}
-
-impl CustomOp1 for Col2Im {
-    fn name(&self) -> &'static str {
-        "col2im"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle::Result<(CpuStorage, Shape)> {
-        let g = &*self.0;
-        let out = run(self.name(), s, l, |v| col2im(g, v), |v| col2im(g, v))?;
-        Ok((out, Shape::from((g.n, g.c, g.h, g.w))))
-    }
-
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle::Result<Option<Tensor>> {
-        Ok(Some(grad.contiguous()?.apply_op1(Im2Col(self.0.clone()))?))
-    }
-}
-
 /// A square convolution without bias, `weight` `[C_out, C_in, k, k]`
 /// (candle's layout and name, Kaiming-normal initialised).
 #[derive(Debug, Clone)]
@@ -229,12 +845,10 @@ impl Conv {
     /// `shift` (`[C_out]` each), folded into the weights and one addition:
     /// a BatchNorm in evaluation mode costs one pass instead of four.
     pub fn forward_affine(&self, x: &Tensor, affine: Option<(&Tensor, &Tensor)>) -> Result<Tensor> {
-        let g = Geometry::new(x.dims4()?, self.k, self.stride, self.padding)?;
         let cout = self.weight.dim(0)?;
+        let g = Geometry::new(x.dims4()?, cout, self.k, self.stride, self.padding)?;
         let weight = match affine {
-            Some((scale, _)) => self
-                .weight
-                .broadcast_mul(&scale.reshape((cout, 1, 1, 1))?)?,
+            Some((scale, _)) => self.scaled_weight(scale)?,
             None => self.weight.clone(),
         };
         let cpu = x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64);
@@ -245,15 +859,23 @@ impl Conv {
                 None => y,
             });
         }
-        let cols = x.contiguous()?.apply_op1(Im2Col(Arc::new(g)))?;
-        let y = weight
-            .reshape((cout, g.c * g.k * g.k))?
-            .broadcast_matmul(&cols)?;
-        let y = match affine {
-            Some((_, shift)) => y.broadcast_add(&shift.reshape((1, cout, 1))?)?,
+        let y = x
+            .contiguous()?
+            .apply_op2(&weight.contiguous()?, ConvOp(g))?;
+        Ok(match affine {
+            Some((_, shift)) => y.broadcast_add(&shift.reshape((1, cout, 1, 1))?)?,
             None => y,
-        };
-        Ok(y.reshape((g.n, cout, g.ho, g.wo))?)
+        })
+    }
+
+    /// The weights times a per-output-channel `scale` (`[C_out]`),
+    /// contiguous.
+    pub(crate) fn scaled_weight(&self, scale: &Tensor) -> Result<Tensor> {
+        let cout = self.weight.dim(0)?;
+        Ok(self
+            .weight
+            .broadcast_mul(&scale.reshape((cout, 1, 1, 1))?)?
+            .contiguous()?)
     }
 
     /// The same convolution through candle's `conv2d` (the reference).

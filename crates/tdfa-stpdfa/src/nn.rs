@@ -123,7 +123,12 @@ pub fn upsample_bilinear(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
 
 /// `[B, C, H, W]` to tokens `[B, H * W, C]`.
 pub fn to_tokens(x: &Tensor) -> Result<Tensor> {
-    Ok(x.flatten_from(2)?.transpose(1, 2)?.contiguous()?)
+    let (b, c, h, w) = x.dims4()?;
+    // One copy from `[B, C, H, W]`; none from a map stored channels last
+    // (the pyramid's levels in evaluation).
+    Ok(x.permute((0, 2, 3, 1))?
+        .contiguous()?
+        .reshape((b, h * w, c))?)
 }
 
 /// Tokens `[B, H * W, C]` to `[B, C, H, W]`.

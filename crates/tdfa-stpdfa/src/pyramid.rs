@@ -1,10 +1,10 @@
 //! The spatio-temporal pyramid: three residual stages with stride 2.
 
-use candle::Tensor;
+use candle::{DType, Tensor};
 use candle_nn::{BatchNorm, BatchNormConfig, ModuleT, VarBuilder};
 
 use crate::config::{LEVELS, StpdfaConfig};
-use crate::conv::Conv;
+use crate::conv::{self, Conv};
 use crate::error::Result;
 
 /// ResNet's BasicBlock with a stride-2 first convolution and a projection
@@ -38,7 +38,33 @@ impl BasicBlock {
     }
 
     /// The block on `[N, inp, H, W]`: `[N, out, ceil(H / 2), ceil(W / 2)]`.
+    /// In evaluation on the CPU the three convolutions run chained in
+    /// channels-last layouts with the BatchNorms folded
+    /// (`conv::basic_block_eval`); otherwise one by one.
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        if !train && x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
+            let folded = [
+                (&self.conv1, &self.bn1),
+                (&self.conv2, &self.bn2),
+                (&self.shortcut, &self.bn_shortcut),
+            ]
+            .into_iter()
+            .map(|(conv, bn)| {
+                Ok(match bn_affine(bn)? {
+                    Some((scale, shift)) => Some((conv.scaled_weight(&scale)?, shift)),
+                    None => None,
+                })
+            })
+            .collect::<Result<Option<Vec<_>>>>()?;
+            if let Some([(w1, b1), (w2, b2), (ws, bs)]) = folded.as_deref() {
+                return conv::basic_block_eval(x, (w1, b1), (w2, b2), (ws, bs));
+            }
+        }
+        self.forward_unfused(x, train)
+    }
+
+    /// The block one convolution at a time.
+    fn forward_unfused(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let y = conv_bn(&self.conv1, &self.bn1, x, train)?.relu()?;
         let y = conv_bn(&self.conv2, &self.bn2, &y, train)?;
         let s = conv_bn(&self.shortcut, &self.bn_shortcut, x, train)?;
@@ -50,12 +76,22 @@ impl BasicBlock {
 /// convolution (`gamma / sqrt(var + eps)` scales the weights, `beta - mean
 /// gamma / sqrt(var + eps)` is added once).
 fn conv_bn(conv: &Conv, bn: &BatchNorm, x: &Tensor, train: bool) -> Result<Tensor> {
-    let Some((gamma, beta)) = bn.weight_and_bias().filter(|_| !train) else {
-        return Ok(bn.forward_t(&conv.forward(x)?, train)?);
+    let affine = if train { None } else { bn_affine(bn)? };
+    match affine {
+        Some((scale, shift)) => conv.forward_affine(x, Some((&scale, &shift))),
+        None => Ok(bn.forward_t(&conv.forward(x)?, train)?),
+    }
+}
+
+/// A BatchNorm in evaluation as a per-channel scale and shift, `None`
+/// without its affine parameters.
+fn bn_affine(bn: &BatchNorm) -> Result<Option<(Tensor, Tensor)>> {
+    let Some((gamma, beta)) = bn.weight_and_bias() else {
+        return Ok(None);
     };
     let scale = gamma.div(&(bn.running_var() + bn.eps())?.sqrt()?)?;
     let shift = beta.sub(&bn.running_mean().mul(&scale)?)?;
-    conv.forward_affine(x, Some((&scale, &shift)))
+    Ok(Some((scale, shift.contiguous()?)))
 }
 
 /// The pyramid: level 0 is the input, level `l` the output of stage `l`,
@@ -89,5 +125,82 @@ impl Pyramid {
             levels.push(next);
         }
         Ok(levels)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use candle::{DType, Device, Tensor};
+    use candle_nn::{ModuleT, VarBuilder, VarMap};
+
+    use super::BasicBlock;
+    use crate::config::StpdfaConfig;
+
+    /// candle's own ops: its `conv2d` and BatchNorm in evaluation.
+    fn reference(b: &BasicBlock, x: &Tensor) -> Tensor {
+        let y = b.bn1.forward_t(&b.conv1.forward_candle(x).unwrap(), false);
+        let y = y.unwrap().relu().unwrap();
+        let y = b.bn2.forward_t(&b.conv2.forward_candle(&y).unwrap(), false);
+        let s = b
+            .bn_shortcut
+            .forward_t(&b.shortcut.forward_candle(x).unwrap(), false);
+        (y.unwrap() + s.unwrap()).unwrap().relu().unwrap()
+    }
+
+    #[test]
+    fn the_chained_block_equals_candles_ops_and_the_unchained_path() {
+        let cfg = StpdfaConfig::preset("tiny").unwrap();
+        for dtype in [DType::F64, DType::F32] {
+            let vars = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vars, dtype, &Device::Cpu);
+            let block = BasicBlock::new(5, 7, &cfg, vb.pp("a")).unwrap();
+            // A second block reads the first's output as it is stored
+            // (channels last).
+            let next = BasicBlock::new(7, 9, &cfg, vb.pp("b")).unwrap();
+            // BatchNorm statistics and affine parameters away from their
+            // initial values, so that a wrong fold shows.
+            for (name, var) in vars.data().lock().unwrap().iter() {
+                if name.contains("bn") {
+                    let (lo, hi) = if name.ends_with("var") {
+                        (0.5, 2.0)
+                    } else {
+                        (-0.5, 1.5)
+                    };
+                    let v = Tensor::rand(lo, hi, var.shape(), &Device::Cpu).unwrap();
+                    var.set(&v.to_dtype(dtype).unwrap()).unwrap();
+                }
+            }
+            for (n, h, w) in [(2, 12, 10), (3, 7, 9), (1, 1, 1), (1, 6, 5)] {
+                let x = Tensor::rand(-1f64, 1.0, (n, 5, h, w), &Device::Cpu)
+                    .unwrap()
+                    .to_dtype(dtype)
+                    .unwrap();
+                let fused = block.forward(&x, false).unwrap();
+                assert!(fused.permute((0, 2, 3, 1)).unwrap().is_contiguous());
+                let fused = next.forward(&fused, false).unwrap();
+                let unfused = block.forward_unfused(&x, false).unwrap();
+                let unfused = next.forward_unfused(&unfused, false).unwrap();
+                let theirs = reference(&next, &reference(&block, &x));
+                assert_eq!(fused.dims(), theirs.dims());
+                let tol = if dtype == DType::F64 { 1e-12 } else { 1e-5 };
+                for other in [&unfused, &theirs] {
+                    let d = (&fused - other)
+                        .unwrap()
+                        .abs()
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .max(0)
+                        .unwrap()
+                        .to_dtype(DType::F64)
+                        .unwrap()
+                        .to_scalar::<f64>()
+                        .unwrap();
+                    assert!(d < tol, "{dtype:?} {n}x{h}x{w}: {d}");
+                }
+            }
+        }
     }
 }

@@ -224,71 +224,97 @@ fn a_few_hundred_adam_steps_overfit_a_handful_of_windows() {
 }
 
 #[test]
-fn the_im2col_conv_equals_candles_and_has_a_backward_for_every_size() {
+fn the_phase_conv_equals_candles_and_has_a_backward_for_every_size() {
     use tdfa_stpdfa::Conv;
     let vars = VarMap::new();
     let vb = VarBuilder::from_varmap(&vars, DType::F64, &Device::Cpu);
-    for (k, stride, padding, h, w) in [
-        (3, 2, 1, 12, 10),
-        (3, 1, 1, 7, 5),
-        (1, 2, 0, 9, 8),
-        (3, 2, 1, 6, 6),
-    ] {
-        let conv = Conv::new(
-            3,
-            4,
-            k,
-            stride,
-            padding,
-            vb.pp(format!("c{k}{stride}{h}{w}")),
-        )
-        .unwrap();
-        let x = Var::from_tensor(&uniform(&[2, 3, h, w], -1.0, 1.0, 4, DType::F64)).unwrap();
+    let mut compared_with_candle = 0;
+    // (k, stride, padding, n, c_in, c_out, h, w): the pyramid's three
+    // kinds, odd sizes, differing parities (where candle's own backward
+    // fails), no padding, stride 3, a 5 x 5 kernel.
+    for (i, &(k, stride, padding, n, cin, cout, h, w)) in [
+        (3, 2, 1, 2, 3, 4, 12, 10),
+        (3, 1, 1, 2, 3, 4, 7, 5),
+        (1, 2, 0, 2, 3, 4, 9, 8),
+        (3, 2, 1, 1, 3, 4, 6, 5),
+        (3, 2, 1, 3, 2, 5, 7, 9),
+        (3, 1, 0, 2, 2, 3, 5, 6),
+        (3, 3, 1, 1, 2, 2, 10, 11),
+        (5, 2, 2, 1, 2, 3, 9, 8),
+        (3, 1, 1, 1, 4, 4, 1, 1),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let what = format!("{k}x{k} s{stride} p{padding} on {n}x{cin}x{h}x{w} to {cout}");
+        let conv = Conv::new(cin, cout, k, stride, padding, vb.pp(format!("c{i}"))).unwrap();
+        let weight = vars.data().lock().unwrap()[&format!("c{i}.weight")].clone();
+        let x = Var::from_tensor(&uniform(&[n, cin, h, w], -1.0, 1.0, 4, DType::F64)).unwrap();
         let ours = conv.forward(x.as_tensor()).unwrap();
         let theirs = conv.forward_candle(x.as_tensor()).unwrap();
-        assert_eq!(ours.dims(), theirs.dims());
-        assert!(max_diff(&values(&ours), &values(&theirs)) < 1e-12);
+        assert_eq!(ours.dims(), theirs.dims(), "{what}");
+        assert!(max_diff(&values(&ours), &values(&theirs)) < 1e-12, "{what}");
         let probe = uniform(ours.dims(), -1.0, 1.0, 5, DType::F64);
-        let g_ours = (&ours * &probe)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        // candle's own backward, where it works (equal parities).
-        if h % 2 == w % 2 {
-            let g_theirs = (&theirs * &probe)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            let a = values(g_ours.get(x.as_tensor()).unwrap());
-            let b = values(g_theirs.get(x.as_tensor()).unwrap());
+        let loss = |y: &Tensor| (y * &probe).unwrap().sum_all().unwrap();
+        let g_ours = loss(&ours).backward().unwrap();
+        let dx = values(g_ours.get(x.as_tensor()).unwrap());
+        let dw = values(g_ours.get(weight.as_tensor()).unwrap());
+        // candle's own backward, where it works.
+        if let Ok(g_theirs) = loss(&theirs).backward() {
+            let a = values(g_theirs.get(x.as_tensor()).unwrap());
+            let b = values(g_theirs.get(weight.as_tensor()).unwrap());
+            assert!(max_diff(&dx, &a) < 1e-12, "input gradient, {what}");
+            assert!(max_diff(&dw, &b) < 1e-12, "weight gradient, {what}");
+            compared_with_candle += 1;
+        }
+        // Finite differences of both gradients at a few entries.
+        let fd = |base: &Tensor, e: usize, f: &dyn Fn(&Tensor) -> Tensor| {
+            let at = |d: f64| {
+                let mut v = values(base);
+                v[e] += d;
+                let t = Tensor::from_vec(v, base.dims(), &Device::Cpu).unwrap();
+                loss(&f(&t)).to_scalar::<f64>().unwrap()
+            };
+            (at(1e-6) - at(-1e-6)) / 2e-6
+        };
+        for e in (0..dx.len()).step_by(7) {
+            let numeric = fd(x.as_tensor(), e, &|t| conv.forward(t).unwrap());
             assert!(
-                max_diff(&a, &b) < 1e-12,
-                "input gradient, {k} {stride} {h}x{w}"
+                (numeric - dx[e]).abs() < 1e-7,
+                "dx[{e}] {what}: {numeric} vs {}",
+                dx[e]
             );
         }
-        // Finite differences of the input gradient at a few entries.
-        let analytic = values(g_ours.get(x.as_tensor()).unwrap());
-        let base = values(x.as_tensor());
-        for e in (0..base.len()).step_by(17) {
-            let at = |d: f64| {
-                let mut v = base.clone();
-                v[e] += d;
-                let t = Tensor::from_vec(v, (2, 3, h, w), &Device::Cpu).unwrap();
-                let y = conv.forward(&t).unwrap();
-                (&y * &probe)
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .to_scalar::<f64>()
-                    .unwrap()
-            };
-            let fd = (at(1e-6) - at(-1e-6)) / 2e-6;
-            assert!((fd - analytic[e]).abs() < 1e-7, "{fd} vs {}", analytic[e]);
+        for e in (0..dw.len()).step_by(5) {
+            let numeric = fd(weight.as_tensor(), e, &|t| {
+                x.as_tensor().conv2d(t, padding, stride, 1, 1).unwrap()
+            });
+            assert!(
+                (numeric - dw[e]).abs() < 1e-7,
+                "dw[{e}] {what}: {numeric} vs {}",
+                dw[e]
+            );
         }
+    }
+    assert!(compared_with_candle >= 5, "{compared_with_candle} compared");
+}
+
+#[test]
+fn the_phase_conv_in_f32_matches_candles_at_a_pyramid_shape() {
+    use tdfa_stpdfa::Conv;
+    let vars = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+    let x = uniform(&[3, 16, 27, 31], -1.0, 1.0, 6, DType::F32);
+    for (i, (k, stride, padding, cin, cout)) in
+        [(3, 2, 1, 16, 32), (3, 1, 1, 16, 16), (1, 2, 0, 16, 32)]
+            .into_iter()
+            .enumerate()
+    {
+        let conv = Conv::new(cin, cout, k, stride, padding, vb.pp(format!("f{i}"))).unwrap();
+        let ours = values(&conv.forward(&x).unwrap());
+        let theirs = values(&conv.forward_candle(&x).unwrap());
+        let scale = theirs.iter().fold(0.0, |m: f64, v| m.max(v.abs()));
+        assert!(max_diff(&ours, &theirs) < 1e-5 * scale, "{k} {stride}");
     }
 }
 
