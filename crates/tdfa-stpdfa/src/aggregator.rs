@@ -8,7 +8,7 @@ use crate::config::{LEVELS, StpdfaConfig};
 use crate::dfa::DfaLayer;
 use crate::error::{Error, Result};
 use crate::head::GemHead;
-use crate::nn::{from_tokens, to_tokens, upsample_bilinear};
+use crate::nn::to_tokens;
 use crate::op::OpPath;
 use crate::pyramid::Pyramid;
 
@@ -140,17 +140,10 @@ impl Stpdfa {
             let older: Vec<Tensor> = (0..k - 1)
                 .map(|f| tokens.narrow(0, f * b, b))
                 .collect::<candle::Result<_>>()?;
-            let coarser = match &above {
-                Some((a, (ah, aw))) => {
-                    let up = upsample_bilinear(&from_tokens(a, *ah, *aw)?, h, w)?;
-                    Some(to_tokens(&up)?)
-                }
-                None => None,
-            };
             let a = layer.forward(
                 &current,
                 &older,
-                coarser.as_ref(),
+                above.as_ref().map(|(a, hw)| (a, *hw)),
                 (h, w),
                 rng.as_deref_mut(),
             )?;

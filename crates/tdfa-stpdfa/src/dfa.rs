@@ -7,7 +7,9 @@ use rand_chacha::rand_core::Rng;
 
 use crate::config::StpdfaConfig;
 use crate::error::Result;
-use crate::nn::{LayerNorm, apply_linear, linear_xavier};
+use crate::nn::{
+    LayerNorm, apply_linear, from_tokens, linear_part, linear_xavier, to_tokens, upsample_bilinear,
+};
 use crate::op::{OpPath, deformable_sample};
 
 /// Deformable attention, single scale (Deformable DETR): from a query
@@ -107,7 +109,13 @@ impl DeformableAttention {
             .reshape((b, n, self.heads, self.points, 2))?
             .broadcast_add(refs)?;
         let attn = apply_linear(&self.weights, query)?.reshape((b, n, self.heads, self.points))?;
-        let attn = candle_nn::ops::softmax(&attn, D::Minus1)?;
+        // candle's fused softmax has no backward (CANDLE-NOTES.md): it
+        // serves only where no gradient is tracked (inference).
+        let attn = if attn.track_op() {
+            candle_nn::ops::softmax(&attn, D::Minus1)?
+        } else {
+            candle_nn::ops::softmax_last_dim(&attn)?
+        };
         let out = deformable_sample(&value, &loc, &attn, self.path)?.reshape((b, n, c))?;
         apply_linear(&self.output_proj, &out)
     }
@@ -177,30 +185,34 @@ impl DfaLayer {
     }
 
     /// Eq. 6-9 and the post-LN block: `current` is `F_{t,l}` and `older`
-    /// the `F^a_{t-k,l}`, tokens `[B, n, c]`; `coarser` the previous
-    /// layer's output already resampled to this grid. Training is `rng`:
-    /// dropout draws its masks from it; `None` is evaluation.
+    /// the `F^a_{t-k,l}`, tokens `[B, n, c]` on the `hw` grid; `coarser`
+    /// the previous layer's output, tokens on its own (coarser) grid.
+    /// Training is `rng`: dropout draws its masks from it; `None` is
+    /// evaluation.
+    ///
+    /// The concatenations of eq. 7 and 8 are never built: a linear of a
+    /// concatenation is the sum of its column blocks' products, so
+    /// `Q_l = W_F F_{t,l} + Upsample(W_A A_{l+1}) + b` (the projection,
+    /// per cell, commutes with the bilinear upsampling, whose weights sum
+    /// to one: it runs on the coarser grid, and half the channels are
+    /// upsampled), and `Q_l`'s part of `D_{t-k,l}` is computed once for
+    /// all older frames.
     pub fn forward(
         &self,
         current: &Tensor,
         older: &[Tensor],
-        coarser: Option<&Tensor>,
+        coarser: Option<(&Tensor, (usize, usize))>,
         hw: (usize, usize),
         mut rng: Option<&mut ChaCha8Rng>,
     ) -> Result<Tensor> {
-        let query = match (&self.query_proj, coarser) {
-            (Some(proj), Some(a)) => apply_linear(proj, &Tensor::cat(&[current, a], 2)?)?,
-            _ => current.clone(),
-        };
+        let query = self.query(current, coarser, hw)?;
         let refs = reference_points(hw.0, hw.1, &query)?;
+        let advanced = self.advanced(&query, older)?;
         let mut sum: Option<Tensor> = None;
-        for frame in older {
-            let m = match &self.attention {
-                Some((advanced_proj, attention)) => {
-                    let d = apply_linear(advanced_proj, &Tensor::cat(&[&query, frame], 2)?)?;
-                    attention.forward(&d, frame, hw, &refs)?
-                }
-                None => frame.clone(),
+        for (i, frame) in older.iter().enumerate() {
+            let m = match (&self.attention, advanced.get(i)) {
+                (Some((_, attention)), Some(d)) => attention.forward(d, frame, hw, &refs)?,
+                _ => frame.clone(),
             };
             sum = Some(match sum {
                 None => m,
@@ -219,6 +231,39 @@ impl DfaLayer {
         )?;
         let ffn = dropout(&ffn, self.dropout, rng)?;
         Ok(self.norm2.forward(&(x + ffn)?)?)
+    }
+}
+
+impl DfaLayer {
+    /// `Q_l` (eq. 7): `W_F F_{t,l} + Upsample(W_A A_{l+1}) + b`.
+    fn query(
+        &self,
+        current: &Tensor,
+        coarser: Option<(&Tensor, (usize, usize))>,
+        (h, w): (usize, usize),
+    ) -> Result<Tensor> {
+        Ok(match (&self.query_proj, coarser) {
+            (Some(proj), Some((a, (ah, aw)))) => {
+                let a = linear_part(proj, a, current.dim(D::Minus1)?, false)?;
+                let up = upsample_bilinear(&from_tokens(&a, ah, aw)?, h, w)?;
+                (linear_part(proj, current, 0, true)? + to_tokens(&up)?)?
+            }
+            _ => current.clone(),
+        })
+    }
+
+    /// `D_{t-k,l}` (eq. 8) for every older frame, `Q_l`'s part once; none
+    /// without deformable attention.
+    fn advanced(&self, query: &Tensor, older: &[Tensor]) -> Result<Vec<Tensor>> {
+        let Some((proj, _)) = self.attention.as_ref().filter(|_| !older.is_empty()) else {
+            return Ok(Vec::new());
+        };
+        let from_query = linear_part(proj, query, 0, true)?;
+        let c = query.dim(D::Minus1)?;
+        older
+            .iter()
+            .map(|frame| Ok((&from_query + linear_part(proj, frame, c, false)?)?))
+            .collect()
     }
 }
 
@@ -247,4 +292,65 @@ pub fn dropout(x: &Tensor, p: f32, rng: Option<&mut ChaCha8Rng>) -> Result<Tenso
         .collect();
     let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
     Ok(x.mul(&mask)?)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use candle::{DType, Device, Tensor};
+    use candle_nn::{VarBuilder, VarMap};
+
+    use super::DfaLayer;
+    use crate::config::StpdfaConfig;
+    use crate::nn::{apply_linear, from_tokens, to_tokens, upsample_bilinear};
+
+    /// Eq. 7 and 8 as written: the concatenations built, the coarser
+    /// output upsampled before the projection.
+    fn queries_concatenated(
+        layer: &DfaLayer,
+        current: &Tensor,
+        frame: &Tensor,
+        (a, (ah, aw)): (&Tensor, (usize, usize)),
+        (h, w): (usize, usize),
+    ) -> (Tensor, Tensor) {
+        let up = to_tokens(&upsample_bilinear(&from_tokens(a, ah, aw).unwrap(), h, w).unwrap());
+        let cat = Tensor::cat(&[current, &up.unwrap()], 2).unwrap();
+        let q = apply_linear(layer.query_proj.as_ref().unwrap(), &cat).unwrap();
+        let (advanced, _) = layer.attention.as_ref().unwrap();
+        let d = apply_linear(advanced, &Tensor::cat(&[&q, frame], 2).unwrap()).unwrap();
+        (q, d)
+    }
+
+    #[test]
+    fn the_split_projections_equal_the_concatenated_ones() {
+        let cfg = StpdfaConfig::preset("tiny").unwrap();
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, DType::F64, &Device::Cpu);
+        let (c, cc, (h, w), (ah, aw)) = (8, 16, (7, 9), (4, 5));
+        let layer = DfaLayer::new(c, Some(cc), &cfg, vb).unwrap();
+        let rand =
+            |n: usize, ch: usize| Tensor::rand(-1f64, 1.0, (2, n, ch), &Device::Cpu).unwrap();
+        let (current, frame, a) = (rand(h * w, c), rand(h * w, c), rand(ah * aw, cc));
+        let (q_want, d_want) =
+            queries_concatenated(&layer, &current, &frame, (&a, (ah, aw)), (h, w));
+        let q = layer.query(&current, Some((&a, (ah, aw))), (h, w)).unwrap();
+        let d = layer
+            .advanced(&q, std::slice::from_ref(&frame))
+            .unwrap()
+            .remove(0);
+        for (got, want) in [(&q, &q_want), (&d, &d_want)] {
+            let diff = (got - want)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap();
+            assert!(diff < 1e-12, "{diff}");
+        }
+    }
 }

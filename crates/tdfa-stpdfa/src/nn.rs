@@ -92,6 +92,16 @@ pub(crate) fn apply_linear(lin: &Linear, x: &Tensor) -> Result<Tensor> {
     Ok(y.reshape(out)?)
 }
 
+/// `x` through the columns `start..start + x's width` of `lin`'s weight,
+/// with the bias if `bias`: one part of `lin` applied to a concatenation,
+/// without building it (`lin([a, b]) = part(a, 0, bias) + part(b, |a|)`).
+pub(crate) fn linear_part(lin: &Linear, x: &Tensor, start: usize, bias: bool) -> Result<Tensor> {
+    let width = x.dim(D::Minus1)?;
+    let weight = lin.weight().narrow(1, start, width)?;
+    let part = Linear::new(weight, lin.bias().filter(|_| bias).cloned());
+    apply_linear(&part, x)
+}
+
 /// The `[n_out, n_in]` matrix of 1-D bilinear resampling with PyTorch's
 /// `align_corners = False` (pixel centres at `i + 0.5`, edges clamped).
 fn resample_matrix(n_in: usize, n_out: usize) -> Vec<f64> {
