@@ -54,6 +54,17 @@ fn world() -> Result<Vec<Sequence>> {
         .collect())
 }
 
+/// A freshly initialised model as inference holds one (as a checkpoint
+/// loads: its tensors are not variables, so no gradient graph is built).
+fn frozen_net(model: ModelConfig) -> Result<TdfaNet> {
+    let vars = VarMap::new();
+    TdfaNet::new(
+        model.clone(),
+        seeded_var_builder(&vars, 0, DType::F32, &Device::Cpu),
+    )?;
+    Ok(TdfaNet::frozen(model, &vars)?)
+}
+
 /// Runs one case in this process and prints its JSON line.
 pub(crate) fn case(preset: &str, what: &str, runs: usize) -> Result<()> {
     let model = ModelConfig::preset(preset).with_context(|| format!("no preset `{preset}`"))?;
@@ -61,11 +72,7 @@ pub(crate) fn case(preset: &str, what: &str, runs: usize) -> Result<()> {
     let runs = runs.max(1);
     let (median_ms, unit) = match what {
         "inference" => {
-            let vars = VarMap::new();
-            let net = TdfaNet::new(
-                model,
-                seeded_var_builder(&vars, 0, DType::F32, &Device::Cpu),
-            )?;
+            let net = frozen_net(model)?;
             let fronts: Vec<FrontEnd> = tdfa::front_ends(&net, &seqs[0], 0, 0);
             let k = net.config().frames;
             let mut times = Vec::new();
@@ -83,11 +90,7 @@ pub(crate) fn case(preset: &str, what: &str, runs: usize) -> Result<()> {
             (median(times), "ms per descriptor")
         }
         "streaming" | "streaming-cached" => {
-            let vars = VarMap::new();
-            let net = TdfaNet::new(
-                model,
-                seeded_var_builder(&vars, 0, DType::F32, &Device::Cpu),
-            )?;
+            let net = frozen_net(model)?;
             let rc = RecognizerConfig {
                 cached_pyramid: what == "streaming-cached",
                 ..Default::default()

@@ -38,9 +38,9 @@ impl BasicBlock {
     }
 
     /// The block on `[N, inp, H, W]`: `[N, out, ceil(H / 2), ceil(W / 2)]`.
-    /// In evaluation on the CPU the three convolutions run chained in
-    /// channels-last layouts with the BatchNorms folded
-    /// (`conv::basic_block_eval`); otherwise one by one.
+    /// In evaluation on the CPU with nothing tracked (inference), the three
+    /// convolutions run chained in channels-last layouts with the
+    /// BatchNorms folded (`conv::basic_block_eval`); otherwise one by one.
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         if !train && x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
             let folded = [
@@ -56,8 +56,13 @@ impl BasicBlock {
                 })
             })
             .collect::<Result<Option<Vec<_>>>>()?;
+            // The chained block has no backward: where a gradient is
+            // tracked (variables in evaluation mode), the ops one by one.
             if let Some([(w1, b1), (w2, b2), (ws, bs)]) = folded.as_deref() {
-                return conv::basic_block_eval(x, (w1, b1), (w2, b2), (ws, bs));
+                let tracked = [x, w1, b1, w2, b2, ws, bs].iter().any(|t| t.track_op());
+                if !tracked {
+                    return conv::basic_block_eval(x, (w1, b1), (w2, b2), (ws, bs));
+                }
             }
         }
         self.forward_unfused(x, train)
@@ -89,8 +94,11 @@ fn bn_affine(bn: &BatchNorm) -> Result<Option<(Tensor, Tensor)>> {
     let Some((gamma, beta)) = bn.weight_and_bias() else {
         return Ok(None);
     };
-    let scale = gamma.div(&(bn.running_var() + bn.eps())?.sqrt()?)?;
-    let shift = beta.sub(&bn.running_mean().mul(&scale)?)?;
+    // The running statistics are buffers, never trained: constants here,
+    // so that they alone do not make the result tracked.
+    let (mean, var) = (bn.running_mean().detach(), bn.running_var().detach());
+    let scale = gamma.div(&(var + bn.eps())?.sqrt()?)?;
+    let shift = beta.sub(&mean.mul(&scale)?)?;
     Ok(Some((scale, shift.contiguous()?)))
 }
 

@@ -1,9 +1,10 @@
 //! [`TdfaNet`]: the whole model wired from the crates, and its config.
 
 use std::borrow::Borrow;
+use std::collections::HashMap;
 
-use candle::{Device, Tensor};
-use candle_nn::VarBuilder;
+use candle::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 use tdfa_align::{AlignConfig, Aligner, FrameOffset, Grid, MotionSample};
 use tdfa_bev::{BevConfig, PillarFeatureNet};
@@ -189,6 +190,41 @@ impl TdfaNet {
             device: vb.device().clone(),
             cfg,
         })
+    }
+
+    /// The model over detached views of `vars` (they share their storage,
+    /// so an optimiser step on `vars` shows here, and so do BatchNorm's
+    /// running statistics, kept as the same variables): nothing is tracked, so
+    /// inference keeps no gradient graph and takes the paths that only
+    /// inference may (the pyramid's chained blocks, the fused softmax).
+    /// For describing with the weights that a trainer holds.
+    pub fn frozen(cfg: ModelConfig, vars: &VarMap) -> Result<Self> {
+        let (tensors, device) = {
+            let data = vars
+                .data()
+                .lock()
+                .map_err(|_| Error::Model("the variable map's lock is poisoned".into()))?;
+            let device = data
+                .values()
+                .next()
+                .map_or(Device::Cpu, |v| v.device().clone());
+            // BatchNorm's running statistics stay the variables themselves:
+            // the layers hold them as variables (a tensor that is not one
+            // would be copied into a new one, and no longer follow).
+            let tensors: HashMap<String, Tensor> = data
+                .iter()
+                .map(|(k, v)| {
+                    let t = if tdfa_bev::is_buffer(k) {
+                        v.as_tensor().clone()
+                    } else {
+                        v.as_tensor().detach()
+                    };
+                    (k.clone(), t)
+                })
+                .collect();
+            (tensors, device)
+        };
+        Self::new(cfg, VarBuilder::from_tensors(tensors, DType::F32, &device))
     }
 
     /// The configuration.

@@ -135,6 +135,9 @@ pub struct Trainer {
     cfg: TrainConfig,
     vars: VarMap,
     net: TdfaNet,
+    /// `net` over detached views of `vars`, for describing (mining,
+    /// validation): no gradient graph.
+    frozen: TdfaNet,
     adam: Adam,
     /// Per sequence, per scan.
     fronts: Vec<Vec<FrontEnd>>,
@@ -162,6 +165,7 @@ impl Trainer {
         let vars = VarMap::new();
         let vb = seeded_var_builder(&vars, cfg.seed, DType::F32, &Device::Cpu);
         let net = TdfaNet::new(model_cfg.clone(), vb)?;
+        let frozen = TdfaNet::frozen(model_cfg.clone(), &vars)?;
         let named: Vec<(String, candle::Var)> = {
             let data = vars
                 .data()
@@ -195,6 +199,7 @@ impl Trainer {
             cfg,
             vars,
             net,
+            frozen,
             adam,
             fronts,
             sampler,
@@ -256,7 +261,7 @@ impl Trainer {
             return Ok(());
         }
         let frames = self.training_frames();
-        let descriptors = describe_frames(&self.net, &self.fronts, &frames, 8, &mut NoProgress)?;
+        let descriptors = describe_frames(&self.frozen, &self.fronts, &frames, 8, &mut NoProgress)?;
         let dim = self.model_cfg.stpdfa.descriptor_dim;
         self.mining = Some(MiningCache::new(epoch, dim, &frames, descriptors));
         Ok(())
@@ -380,7 +385,7 @@ impl Trainer {
         title: &str,
         progress: &mut dyn Progress,
     ) -> Result<Report> {
-        let all = describe_frames(&self.net, &self.fronts, &plan.frames, 8, progress)?;
+        let all = describe_frames(&self.frozen, &self.fronts, &plan.frames, 8, progress)?;
         descriptor_report(title, plan, &all, self.model_cfg.stpdfa.descriptor_dim)
     }
 

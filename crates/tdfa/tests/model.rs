@@ -240,3 +240,47 @@ fn the_cached_pyramid_path_equals_the_exact_one_where_it_should() {
     // A window of the wrong length is an error.
     assert!(full.describe_cached(&levels[..2], &motions[..2]).is_err());
 }
+
+#[test]
+fn a_frozen_net_describes_as_the_tracked_one_and_follows_its_variables() {
+    let (vars, tracked) = net(ModelConfig::tiny());
+    let frozen = TdfaNet::frozen(ModelConfig::tiny(), &vars).unwrap();
+    let fronts = front_ends(&tracked);
+    let windows: Vec<&[FrontEnd]> = [20, 60].iter().map(|&t| &fronts[t - 2..=t]).collect();
+    let diff = |a: &Tensor, b: &Tensor| {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let (a, b) = (
+        tracked.describe(&windows, None).unwrap(),
+        frozen.describe(&windows, None).unwrap(),
+    );
+    // The tracked net takes the unchained pyramid and the composed softmax.
+    assert!(
+        a.track_op() && !b.track_op(),
+        "{} {}",
+        a.track_op(),
+        b.track_op()
+    );
+    assert!(diff(&a, &b) < 1e-5, "{}", diff(&a, &b));
+    // A training forward (BatchNorm's running statistics move) and a step
+    // on the variables show in the frozen net (shared storage).
+    let mut rng = tdfa::radar::scan_rng(3, 0);
+    let trained = tracked.describe(&windows, Some(&mut rng)).unwrap();
+    let mut opt = AdamW::new(vars.all_vars(), ParamsAdamW::default()).unwrap();
+    opt.backward_step(&trained.sum_all().unwrap()).unwrap();
+    assert!(diff(&b, &frozen.describe(&windows, None).unwrap()) > 1e-4);
+    let (a, b) = (
+        tracked.describe(&windows, None).unwrap(),
+        frozen.describe(&windows, None).unwrap(),
+    );
+    assert!(diff(&a, &b) < 1e-5, "after a step: {}", diff(&a, &b));
+}
