@@ -5,7 +5,8 @@
 //! layers, head) for a window of K = 3 maps of `tiny` and `paper`, with
 //! frozen weights as inference runs, and two of its parts: the pyramid
 //! over the three frames and the head on the newest frame's level 0; and
-//! candle's matrix product at the head's shape (`matmul`).
+//! candle's matrix product at the head's shape (`matmul`); the pyramid's
+//! convolutions against candle's (`conv`).
 
 use std::collections::HashMap;
 
@@ -151,5 +152,45 @@ fn bench_matmul(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_op, bench_aggregator, bench_matmul);
+/// The pyramid's two 3 x 3 convolutions of `paper`'s first stage on a
+/// window of 3 frames (`[3, 64, 216, 248]` to 128 channels at stride 2;
+/// `[3, 128, 108, 124]` to 128 at stride 1), forward and forward +
+/// backward, through the crate's `Conv` (strided products over row phases)
+/// and candle's `conv2d`: 5.92 and 11.85 GFLOP forward (the backward twice
+/// that).
+fn bench_conv(c: &mut Criterion) {
+    let mut group = c.benchmark_group("conv");
+    group.sample_size(10);
+    let vars = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+    for (name, cin, h, w, stride) in [
+        ("paper_stage1_conv1", 64, 216, 248, 2),
+        ("paper_stage1_conv2", 128, 108, 124, 1),
+    ] {
+        let conv = tdfa_stpdfa::Conv::new(cin, 128, 3, stride, 1, vb.pp(name)).expect("conv");
+        let x = Tensor::rand(-1f32, 1.0, (3, cin, h, w), &Device::Cpu).expect("rand");
+        group.bench_function(BenchmarkId::new("forward_phases", name), |b| {
+            b.iter(|| black_box(conv.forward(&x).expect("conv")))
+        });
+        group.bench_function(BenchmarkId::new("forward_candle", name), |b| {
+            b.iter(|| black_box(conv.forward_candle(&x).expect("conv")))
+        });
+        let xv = Var::from_tensor(&x).expect("var");
+        group.bench_function(BenchmarkId::new("backward_phases", name), |b| {
+            b.iter(|| {
+                let y = conv.forward(xv.as_tensor()).expect("conv");
+                black_box(y.sum_all().expect("sum").backward().expect("backward"))
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(
+    benches,
+    bench_op,
+    bench_aggregator,
+    bench_matmul,
+    bench_conv
+);
 criterion_main!(benches);

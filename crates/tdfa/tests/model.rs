@@ -284,3 +284,37 @@ fn a_frozen_net_describes_as_the_tracked_one_and_follows_its_variables() {
     );
     assert!(diff(&a, &b) < 1e-5, "after a step: {}", diff(&a, &b));
 }
+
+#[test]
+fn a_net_loaded_from_a_checkpoint_tracks_nothing_and_describes_as_the_trained_one() {
+    let (vars, tracked) = net(ModelConfig::tiny());
+    let named: Vec<(String, Var)> = {
+        let data = vars.data().lock().unwrap();
+        data.iter()
+            .filter(|(k, _)| !tdfa::bev::is_buffer(k))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect()
+    };
+    let adam = tdfa::Adam::new(named, tdfa::AdamConfig::default()).unwrap();
+    let meta = tdfa::checkpoint::CheckpointMeta {
+        config_toml: ModelConfig::tiny().to_toml().unwrap(),
+        epoch: 0,
+        step: 0,
+        optimizer_steps: 0,
+        rng: tdfa::checkpoint::RngState::of(&tdfa::radar::scan_rng(0, 0)),
+        metrics: Default::default(),
+        mining_epoch: None,
+    };
+    let dir = tempfile::tempdir().unwrap();
+    tdfa::checkpoint::save(dir.path(), "latest", &vars, &adam, &meta).unwrap();
+    let loaded = tdfa::Describer::from_checkpoint(dir.path(), "latest").unwrap();
+    let fronts = front_ends(&tracked);
+    let windows: Vec<&[FrontEnd]> = [30].iter().map(|&t| &fronts[t - 2..=t]).collect();
+    let (a, b) = (
+        tracked.describe(&windows, None).unwrap(),
+        loaded.net().describe(&windows, None).unwrap(),
+    );
+    assert!(!b.track_op());
+    let d = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+    assert!(d.to_scalar::<f32>().unwrap() < 1e-5);
+}
