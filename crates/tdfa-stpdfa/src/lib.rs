@@ -32,6 +32,7 @@
 //! ```
 
 mod aggregator;
+mod batch_norm;
 mod config;
 mod conv;
 mod cpu;

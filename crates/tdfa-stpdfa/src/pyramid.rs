@@ -3,6 +3,7 @@
 use candle::{DType, Tensor};
 use candle_nn::{BatchNorm, BatchNormConfig, ModuleT, VarBuilder};
 
+use crate::batch_norm::batch_norm_train;
 use crate::config::{LEVELS, StpdfaConfig};
 use crate::conv::{self, Conv};
 use crate::error::Result;
@@ -17,6 +18,8 @@ pub struct BasicBlock {
     bn2: BatchNorm,
     shortcut: Conv,
     bn_shortcut: BatchNorm,
+    /// BatchNorm's momentum (the new batch's weight).
+    momentum: f64,
 }
 
 impl BasicBlock {
@@ -34,6 +37,7 @@ impl BasicBlock {
             bn2: candle_nn::batch_norm(out, bn, vb.pp("bn2"))?,
             shortcut: Conv::new(inp, out, 1, 2, 0, vb.pp("shortcut"))?,
             bn_shortcut: candle_nn::batch_norm(out, bn, vb.pp("bn_shortcut"))?,
+            momentum: cfg.bn_momentum,
         })
     }
 
@@ -70,9 +74,10 @@ impl BasicBlock {
 
     /// The block one convolution at a time.
     fn forward_unfused(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = conv_bn(&self.conv1, &self.bn1, x, train)?.relu()?;
-        let y = conv_bn(&self.conv2, &self.bn2, &y, train)?;
-        let s = conv_bn(&self.shortcut, &self.bn_shortcut, x, train)?;
+        let m = self.momentum;
+        let y = conv_bn(&self.conv1, &self.bn1, m, x, train)?.relu()?;
+        let y = conv_bn(&self.conv2, &self.bn2, m, &y, train)?;
+        let s = conv_bn(&self.shortcut, &self.bn_shortcut, m, x, train)?;
         Ok((y + s)?.relu()?)
     }
 }
@@ -80,11 +85,13 @@ impl BasicBlock {
 /// `bn(conv(x))`; in evaluation mode the BatchNorm is folded into the
 /// convolution (`gamma / sqrt(var + eps)` scales the weights, `beta - mean
 /// gamma / sqrt(var + eps)` is added once).
-fn conv_bn(conv: &Conv, bn: &BatchNorm, x: &Tensor, train: bool) -> Result<Tensor> {
-    let affine = if train { None } else { bn_affine(bn)? };
-    match affine {
+fn conv_bn(conv: &Conv, bn: &BatchNorm, momentum: f64, x: &Tensor, train: bool) -> Result<Tensor> {
+    if train {
+        return batch_norm_train(bn, momentum, &conv.forward(x)?);
+    }
+    match bn_affine(bn)? {
         Some((scale, shift)) => conv.forward_affine(x, Some((&scale, &shift))),
-        None => Ok(bn.forward_t(&conv.forward(x)?, train)?),
+        None => Ok(bn.forward_t(&conv.forward(x)?, false)?),
     }
 }
 
@@ -180,14 +187,30 @@ mod tests {
                     var.set(&v.to_dtype(dtype).unwrap()).unwrap();
                 }
             }
+            // The same blocks over plain tensors (as a checkpoint loads
+            // them): nothing tracked, so the chained path runs.
+            let tensors = vars
+                .data()
+                .lock()
+                .unwrap()
+                .iter()
+                .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+                .collect();
+            let plain = VarBuilder::from_tensors(tensors, dtype, &Device::Cpu);
+            let block_plain = BasicBlock::new(5, 7, &cfg, plain.pp("a")).unwrap();
+            let next_plain = BasicBlock::new(7, 9, &cfg, plain.pp("b")).unwrap();
             for (n, h, w) in [(2, 12, 10), (3, 7, 9), (1, 1, 1), (1, 6, 5)] {
                 let x = Tensor::rand(-1f64, 1.0, (n, 5, h, w), &Device::Cpu)
                     .unwrap()
                     .to_dtype(dtype)
                     .unwrap();
-                let fused = block.forward(&x, false).unwrap();
+                // With variables the blocks go one convolution at a time.
+                let tracked = block.forward(&x, false).unwrap();
+                assert!(tracked.track_op() && tracked.is_contiguous());
+                let fused = block_plain.forward(&x, false).unwrap();
+                assert!(!fused.track_op());
                 assert!(fused.permute((0, 2, 3, 1)).unwrap().is_contiguous());
-                let fused = next.forward(&fused, false).unwrap();
+                let fused = next_plain.forward(&fused, false).unwrap();
                 let unfused = block.forward_unfused(&x, false).unwrap();
                 let unfused = next.forward_unfused(&unfused, false).unwrap();
                 let theirs = reference(&next, &reference(&block, &x));
