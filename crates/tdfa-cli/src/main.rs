@@ -5,6 +5,7 @@
 //! tdfa render --dataset DIR --sequence 1-1 --out view.png [--scan K]
 //! ```
 
+mod alloc;
 mod bench;
 mod ego;
 mod experiment;
@@ -178,6 +179,7 @@ enum MapCommand {
 /// Runs the command; an error is printed as one line (its causes joined
 /// by ": ") with a non-zero exit code.
 fn main() -> std::process::ExitCode {
+    alloc::tune();
     match run(Cli::parse().command) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         // `tdfa ... --json | head`: the reader has what it wanted.
