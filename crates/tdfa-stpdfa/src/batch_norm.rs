@@ -14,7 +14,7 @@ use candle::{CpuStorage, CustomOp3, DType, Layout, Shape, Storage, Tensor, Var, 
 use candle_nn::BatchNorm;
 use rayon::prelude::*;
 
-use crate::cpu::contiguous;
+use crate::cpu::{contiguous, on_float};
 use crate::error::{Error, Result};
 
 const OP: &str = "batch-norm-train";
@@ -125,21 +125,12 @@ impl CustomOp3 for FusedBatchNorm {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle::Result<(CpuStorage, Shape)> {
-        let out = match s1 {
-            CpuStorage::F32(_) => CpuStorage::F32(forward(
-                self,
-                contiguous(s1, l1, OP)?,
-                contiguous(s2, l2, OP)?,
-                contiguous(s3, l3, OP)?,
-            )),
-            CpuStorage::F64(_) => CpuStorage::F64(forward(
-                self,
-                contiguous(s1, l1, OP)?,
-                contiguous(s2, l2, OP)?,
-                contiguous(s3, l3, OP)?,
-            )),
-            _ => return Err(candle::Error::Msg(format!("{OP} takes f32 or f64"))),
-        };
+        let out = on_float!(s1, OP, T => forward::<T>(
+            self,
+            contiguous(s1, l1, OP)?,
+            contiguous(s2, l2, OP)?,
+            contiguous(s3, l3, OP)?,
+        ));
         Ok((out, l1.shape().clone()))
     }
 
@@ -250,20 +241,7 @@ mod tests {
 
     use super::batch_norm_train;
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_dtype(DType::F64)
-            .unwrap()
-            .to_scalar::<f64>()
-            .unwrap()
-    }
+    use crate::cpu::max_abs_diff as max_diff;
 
     #[test]
     fn the_fused_training_batch_norm_equals_candles_in_values_statistics_and_gradients() {

@@ -36,7 +36,7 @@ use candle::{CpuStorage, CustomOp2, DType, Layout, Shape, Storage, Tensor, WithD
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use crate::cpu::contiguous;
+use crate::cpu::{contiguous, on_float};
 use crate::error::{Error, Result};
 
 #[derive(Debug, Clone, Copy)]
@@ -512,29 +512,6 @@ fn input_grad<T: WithDType>(g: &Geometry, dy: &[T], w: &[T]) -> candle::Result<V
     Ok(from_phases(g, &ph))
 }
 
-/// Runs `f` on two contiguous inputs of the same float dtype.
-fn run2(
-    name: &'static str,
-    (s1, l1): (&CpuStorage, &Layout),
-    (s2, l2): (&CpuStorage, &Layout),
-    f32: impl Fn(&[f32], &[f32]) -> candle::Result<Vec<f32>>,
-    f64: impl Fn(&[f64], &[f64]) -> candle::Result<Vec<f64>>,
-) -> candle::Result<CpuStorage> {
-    match (s1, s2) {
-        (CpuStorage::F32(_), CpuStorage::F32(_)) => Ok(CpuStorage::F32(f32(
-            contiguous(s1, l1, name)?,
-            contiguous(s2, l2, name)?,
-        )?)),
-        (CpuStorage::F64(_), CpuStorage::F64(_)) => Ok(CpuStorage::F64(f64(
-            contiguous(s1, l1, name)?,
-            contiguous(s2, l2, name)?,
-        )?)),
-        _ => Err(candle::Error::Msg(format!(
-            "{name} takes two f32 or two f64 tensors"
-        ))),
-    }
-}
-
 /// Checks an argument's shape against the geometry's.
 fn expect_dims(name: &str, l: &Layout, dims: &[usize]) -> candle::Result<()> {
     if l.dims() == dims {
@@ -569,13 +546,11 @@ impl CustomOp2 for ConvOp {
         let g = &self.0;
         expect_dims(self.name(), l1, &g.x_dims())?;
         expect_dims(self.name(), l2, &g.w_dims())?;
-        let out = run2(
-            self.name(),
-            (s1, l1),
-            (s2, l2),
-            |x, w| forward(g, x, w),
-            |x, w| forward(g, x, w),
-        )?;
+        let out = on_float!(s1, self.name(), T => forward::<T>(
+            g,
+            contiguous(s1, l1, self.name())?,
+            contiguous(s2, l2, self.name())?,
+        )?);
         Ok((out, Shape::from(g.y_dims().to_vec())))
     }
 
@@ -610,13 +585,11 @@ impl CustomOp2 for ConvInputGrad {
         let g = &self.0;
         expect_dims(self.name(), l1, &g.y_dims())?;
         expect_dims(self.name(), l2, &g.w_dims())?;
-        let out = run2(
-            self.name(),
-            (s1, l1),
-            (s2, l2),
-            |dy, w| input_grad(g, dy, w),
-            |dy, w| input_grad(g, dy, w),
-        )?;
+        let out = on_float!(s1, self.name(), T => input_grad::<T>(
+            g,
+            contiguous(s1, l1, self.name())?,
+            contiguous(s2, l2, self.name())?,
+        )?);
         Ok((out, Shape::from(g.x_dims().to_vec())))
     }
 }
@@ -636,13 +609,11 @@ impl CustomOp2 for ConvWeightGrad {
         let g = &self.0;
         expect_dims(self.name(), l1, &g.x_dims())?;
         expect_dims(self.name(), l2, &g.y_dims())?;
-        let out = run2(
-            self.name(),
-            (s1, l1),
-            (s2, l2),
-            |x, dy| weight_grad(g, x, dy),
-            |x, dy| weight_grad(g, x, dy),
-        )?;
+        let out = on_float!(s1, self.name(), T => weight_grad::<T>(
+            g,
+            contiguous(s1, l1, self.name())?,
+            contiguous(s2, l2, self.name())?,
+        )?);
         Ok((out, Shape::from(g.w_dims().to_vec())))
     }
 }

@@ -15,6 +15,28 @@ pub(crate) fn contiguous<'a, T: WithDType>(
     }
 }
 
+/// A custom op's forward for either float dtype: `$body` with `$t` the
+/// storage's element type (f32 or f64), its `Vec` wrapped back into a
+/// `CpuStorage`; any other dtype returns an error naming `$name`.
+macro_rules! on_float {
+    ($storage:expr, $name:expr, $t:ident => $body:expr) => {
+        match $storage {
+            candle::CpuStorage::F32(_) => {
+                type $t = f32;
+                candle::CpuStorage::F32($body)
+            }
+            candle::CpuStorage::F64(_) => {
+                type $t = f64;
+                candle::CpuStorage::F64($body)
+            }
+            _ => {
+                return Err(candle::Error::Msg(format!("{} takes f32 or f64", $name)));
+            }
+        }
+    };
+}
+pub(crate) use on_float;
+
 /// `ln x` for positive normal `x` in f32 without a branch or a call, so
 /// that loops of it vectorise (in code dispatched by `pulp`) (Cephes' `logf`: the exponent apart, a
 /// degree-9 polynomial on the mantissa in `[sqrt(1/2), sqrt(2))`; within
@@ -73,6 +95,16 @@ pub(crate) fn exp_f32(x: f32) -> f32 {
     // bits): no float-to-integer conversion, which would not vectorise.
     let two_n = (n + 12_582_912.0).to_bits().wrapping_sub(0x4b40_0000 - 127) << 23;
     y * f32::from_bits(two_n)
+}
+
+/// The largest absolute difference of two tensors of one shape, in f64
+/// (the unit tests' comparison).
+#[cfg(test)]
+pub(crate) fn max_abs_diff(a: &candle::Tensor, b: &candle::Tensor) -> f64 {
+    (a - b)
+        .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_dtype(candle::DType::F64))
+        .and_then(|d| d.to_scalar::<f64>())
+        .unwrap_or(f64::INFINITY)
 }
 
 #[cfg(test)]

@@ -340,16 +340,7 @@ mod tests {
             .unwrap()
             .remove(0);
         for (got, want) in [(&q, &q_want), (&d, &d_want)] {
-            let diff = (got - want)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f64>()
-                .unwrap();
+            let diff = crate::cpu::max_abs_diff(got, want);
             assert!(diff < 1e-12, "{diff}");
         }
     }

@@ -9,7 +9,7 @@
 use candle::{CpuStorage, CustomOp2, DType, Layout, Shape, Storage, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::{contiguous, exp_f32, ln_f32};
+use crate::cpu::{contiguous, exp_f32, ln_f32, on_float};
 use crate::error::{Error, Result};
 
 /// Rows of tokens a rayon task sums.
@@ -171,17 +171,10 @@ impl CustomOp2 for Gem {
         l2: &Layout,
     ) -> candle::Result<(CpuStorage, Shape)> {
         let (b, _, c) = self.dims;
-        let out = match s1 {
-            CpuStorage::F32(_) => {
-                let p = f64::from(contiguous::<f32>(s2, l2, "gem")?[0]);
-                CpuStorage::F32(forward(self, contiguous::<f32>(s1, l1, "gem")?, p))
-            }
-            CpuStorage::F64(_) => {
-                let p = contiguous::<f64>(s2, l2, "gem")?[0];
-                CpuStorage::F64(forward(self, contiguous::<f64>(s1, l1, "gem")?, p))
-            }
-            _ => return Err(candle::Error::Msg("gem takes f32 or f64".into())),
-        };
+        let out = on_float!(s1, "gem", T => {
+            let p = contiguous::<T>(s2, l2, "gem")?[0].to_f64();
+            forward(self, contiguous::<T>(s1, l1, "gem")?, p)
+        });
         Ok((out, Shape::from((b, c))))
     }
 

@@ -7,7 +7,7 @@
 use candle::{CpuStorage, CustomOp3, DType, Layout, Shape, Storage, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::contiguous;
+use crate::cpu::{contiguous, on_float};
 
 const OP: &str = "layer-norm";
 
@@ -104,21 +104,12 @@ impl CustomOp3 for FusedLayerNorm {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle::Result<(CpuStorage, Shape)> {
-        let out = match s1 {
-            CpuStorage::F32(_) => CpuStorage::F32(forward(
-                contiguous(s1, l1, OP)?,
-                contiguous(s2, l2, OP)?,
-                contiguous(s3, l3, OP)?,
-                self.eps,
-            )),
-            CpuStorage::F64(_) => CpuStorage::F64(forward(
-                contiguous(s1, l1, OP)?,
-                contiguous(s2, l2, OP)?,
-                contiguous(s3, l3, OP)?,
-                self.eps,
-            )),
-            _ => return Err(candle::Error::Msg(format!("{OP} takes f32 or f64"))),
-        };
+        let out = on_float!(s1, OP, T => forward::<T>(
+            contiguous(s1, l1, OP)?,
+            contiguous(s2, l2, OP)?,
+            contiguous(s3, l3, OP)?,
+            self.eps,
+        ));
         Ok((out, l1.shape().clone()))
     }
 

@@ -20,7 +20,7 @@
 use candle::{CpuStorage, CustomOp3, DType, Layout, Shape, Storage, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::contiguous;
+use crate::cpu::{contiguous, on_float};
 use crate::error::{Error, Result};
 
 /// Which implementation [`deformable_sample`] runs.
@@ -349,26 +349,12 @@ impl CustomOp3 for DeformableSample {
     ) -> candle::Result<(CpuStorage, Shape)> {
         let d = self.dims;
         let shape = Shape::from((d.b, d.q, d.heads, d.dh));
-        let out = match s1 {
-            CpuStorage::F32(_) => CpuStorage::F32(forward(
-                d,
-                contiguous(s1, l1, OP)?,
-                contiguous(s2, l2, OP)?,
-                contiguous(s3, l3, OP)?,
-            )),
-            CpuStorage::F64(_) => CpuStorage::F64(forward(
-                d,
-                contiguous(s1, l1, OP)?,
-                contiguous(s2, l2, OP)?,
-                contiguous(s3, l3, OP)?,
-            )),
-            _ => {
-                return Err(candle::Error::Msg(format!(
-                    "{} takes f32 or f64",
-                    self.name()
-                )));
-            }
-        };
+        let out = on_float!(s1, OP, T => forward::<T>(
+            d,
+            contiguous(s1, l1, OP)?,
+            contiguous(s2, l2, OP)?,
+            contiguous(s3, l3, OP)?,
+        ));
         Ok((out, shape))
     }
 

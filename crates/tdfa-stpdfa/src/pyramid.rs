@@ -217,18 +217,7 @@ mod tests {
                 assert_eq!(fused.dims(), theirs.dims());
                 let tol = if dtype == DType::F64 { 1e-12 } else { 1e-5 };
                 for other in [&unfused, &theirs] {
-                    let d = (&fused - other)
-                        .unwrap()
-                        .abs()
-                        .unwrap()
-                        .flatten_all()
-                        .unwrap()
-                        .max(0)
-                        .unwrap()
-                        .to_dtype(DType::F64)
-                        .unwrap()
-                        .to_scalar::<f64>()
-                        .unwrap();
+                    let d = crate::cpu::max_abs_diff(&fused, other);
                     assert!(d < tol, "{dtype:?} {n}x{h}x{w}: {d}");
                 }
             }
