@@ -104,7 +104,10 @@ impl Stpdfa {
 
     /// The pyramid's levels of maps `[N, C, H, W]` (finest first; the maps
     /// alone without the pyramid). In evaluation each item's levels depend
-    /// on it alone, so streaming can compute a scan's levels once.
+    /// on it alone, so streaming can compute a scan's levels once. Where
+    /// nothing is tracked, levels 1-3 are stored channels last (views of
+    /// `[N, H, W, C]`, the DFA tokens' layout); any op takes them, and
+    /// `.contiguous()` gives the usual layout.
     pub fn levels(&self, maps: &Tensor, train: bool) -> Result<Vec<Tensor>> {
         match &self.pyramid {
             Some(p) => p.forward(maps, train),
