@@ -101,10 +101,11 @@ impl DeformableAttention {
     ) -> Result<Tensor> {
         let (b, n, c) = query.dims3()?;
         let dh = c / self.heads;
+        // `[B, heads, H, W, Dh]` as a view of the projection's token-major
+        // layout: the CPU kernel reads it without a copy.
         let value = apply_linear(&self.value_proj, source)?
-            .reshape((b, n, self.heads, dh))?
-            .transpose(1, 2)?
-            .reshape((b, self.heads, h, w, dh))?;
+            .reshape((b, h, w, self.heads, dh))?
+            .permute((0, 3, 1, 2, 4))?;
         let loc = apply_linear(&self.offsets, query)?
             .reshape((b, n, self.heads, self.points, 2))?
             .broadcast_add(refs)?;

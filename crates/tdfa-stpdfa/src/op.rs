@@ -3,7 +3,8 @@
 //! head's value map at a fractional location (zero outside), weighted by
 //! an attention weight, summed over the points.
 //!
-//! - `value`: `[B, heads, H, W, Dh]`
+//! - `value`: `[B, heads, H, W, Dh]`, stored head-major or token-major (a
+//!   view of `[B, H, W, heads, Dh]`, which the kernel reads in place)
 //! - `locations`: `[B, Q, heads, points, 2]`, `(row, column)` in cells of
 //!   the value map (cell `(i, j)` itself is `[i, j]`)
 //! - `weights`: `[B, Q, heads, points]`
@@ -94,10 +95,18 @@ pub fn deformable_sample(
         && value.device().is_cpu()
         && matches!(value.dtype(), DType::F32 | DType::F64);
     if fast {
-        Ok(value.contiguous()?.apply_op3(
+        // A value stored token-major (a view of `[B, H, W, heads, Dh]`, as
+        // the value projection makes it) is read as it is, not copied.
+        let token_major = value.permute((0, 2, 3, 1, 4))?;
+        let (value, token_major) = if token_major.is_contiguous() {
+            (token_major, true)
+        } else {
+            (value.contiguous()?, false)
+        };
+        Ok(value.apply_op3(
             &locations.contiguous()?,
             &weights.contiguous()?,
-            DeformableSample { dims },
+            DeformableSample { dims, token_major },
         )?)
     } else {
         reference(value, locations, weights, dims)
@@ -203,6 +212,21 @@ const OP: &str = "deformable-sample";
 
 struct DeformableSample {
     dims: Dims,
+    /// The value argument is stored token-major: `[B, H, W, heads, Dh]`
+    /// (the layout of the projection that produces it), else head-major.
+    token_major: bool,
+}
+
+/// Where head `h` of item `b` starts in the value buffer and how far apart
+/// its cells lie.
+#[inline]
+fn value_at(d: &Dims, token_major: bool, b: usize, h: usize) -> (usize, usize) {
+    let plane = d.h * d.w * d.dh;
+    if token_major {
+        (b * d.heads * plane + h * d.dh, d.heads * d.dh)
+    } else {
+        ((b * d.heads + h) * plane, d.dh)
+    }
 }
 
 /// Sample `s`'s attention weight and its corners on the map.
@@ -226,8 +250,7 @@ fn axpy<T: WithDType>(y: &mut [T], k: T, x: &[T]) {
     }
 }
 
-fn forward<T: WithDType>(d: Dims, value: &[T], loc: &[T], attn: &[T]) -> Vec<T> {
-    let plane = d.h * d.w * d.dh;
+fn forward<T: WithDType>(d: Dims, token_major: bool, value: &[T], loc: &[T], attn: &[T]) -> Vec<T> {
     let mut out = vec![T::zero(); d.b * d.q * d.heads * d.dh];
     out.par_chunks_mut(d.heads * d.dh)
         .enumerate()
@@ -235,17 +258,14 @@ fn forward<T: WithDType>(d: Dims, value: &[T], loc: &[T], attn: &[T]) -> Vec<T> 
             let b = bq / d.q;
             let mut cs = [Corner::default(); 4];
             for h in 0..d.heads {
-                let v = &value[(b * d.heads + h) * plane..(b * d.heads + h + 1) * plane];
+                let (base, step) = value_at(&d, token_major, b, h);
                 let o = &mut o[h * d.dh..(h + 1) * d.dh];
                 for p in 0..d.points {
                     let s = (bq * d.heads + h) * d.points + p;
                     let (a, n) = sample(&d, loc, attn, s, &mut cs);
                     for c in &cs[..n] {
-                        axpy(
-                            o,
-                            T::from_f64(a * c.w),
-                            &v[c.idx * d.dh..(c.idx + 1) * d.dh],
-                        );
+                        let at = base + c.idx * step;
+                        axpy(o, T::from_f64(a * c.w), &value[at..at + d.dh]);
                     }
                 }
             }
@@ -265,12 +285,12 @@ fn dot<T: WithDType>(a: &[T], b: &[T]) -> f64 {
 /// Gradients for the locations and the weights, per query.
 fn backward_samples<T: WithDType>(
     d: Dims,
+    token_major: bool,
     value: &[T],
     loc: &[T],
     attn: &[T],
     grad: &[T],
 ) -> (Vec<T>, Vec<T>) {
-    let plane = d.h * d.w * d.dh;
     let per_q = d.heads * d.points;
     let mut g_loc = vec![T::zero(); d.b * d.q * per_q * 2];
     let mut g_attn = vec![T::zero(); d.b * d.q * per_q];
@@ -282,14 +302,15 @@ fn backward_samples<T: WithDType>(
             let b = bq / d.q;
             let mut cs = [Corner::default(); 4];
             for h in 0..d.heads {
-                let v = &value[(b * d.heads + h) * plane..(b * d.heads + h + 1) * plane];
+                let (base, step) = value_at(&d, token_major, b, h);
                 let g = &grad[(bq * d.heads + h) * d.dh..(bq * d.heads + h + 1) * d.dh];
                 for p in 0..d.points {
                     let s = (bq * d.heads + h) * d.points + p;
                     let (a, n) = sample(&d, loc, attn, s, &mut cs);
                     let (mut sa, mut sr, mut sc) = (0.0, 0.0, 0.0);
                     for c in &cs[..n] {
-                        let x = dot(&v[c.idx * d.dh..(c.idx + 1) * d.dh], g);
+                        let at = base + c.idx * step;
+                        let x = dot(&value[at..at + d.dh], g);
                         sa += c.w * x;
                         sr += c.dr * x;
                         sc += c.dc * x;
@@ -351,6 +372,7 @@ impl CustomOp3 for DeformableSample {
         let shape = Shape::from((d.b, d.q, d.heads, d.dh));
         let out = on_float!(s1, OP, T => forward::<T>(
             d,
+            self.token_major,
             contiguous(s1, l1, OP)?,
             contiguous(s2, l2, OP)?,
             contiguous(s3, l3, OP)?,
@@ -388,10 +410,21 @@ impl CustomOp3 for DeformableSample {
                     contiguous::<$t>(sa, la, OP)?,
                     contiguous::<$t>(sg, lg, OP)?,
                 );
-                let (gl, ga) = backward_samples(d, v, l, a, g);
-                let gv = backward_values(d, l, a, g);
+                let (gl, ga) = backward_samples(d, self.token_major, v, l, a, g);
+                // Computed head-major (one task a map), laid out as the
+                // argument is.
+                let gv = Tensor::from_vec(
+                    backward_values(d, l, a, g),
+                    (d.b, d.heads, d.h, d.w, d.dh),
+                    device,
+                )?;
+                let gv = if self.token_major {
+                    gv.permute((0, 2, 3, 1, 4))?.contiguous()?
+                } else {
+                    gv
+                };
                 (
-                    Tensor::from_vec(gv, value.shape(), device)?,
+                    gv,
                     Tensor::from_vec(gl, locations.shape(), device)?,
                     Tensor::from_vec(ga, weights.shape(), device)?,
                 )

@@ -168,3 +168,53 @@ fn bad_shapes_are_errors() {
         .is_err()
     );
 }
+
+#[test]
+fn a_token_major_value_view_gives_the_same_values_and_gradients() {
+    for (k, &shape) in SHAPES.iter().enumerate() {
+        let (b, _, nh, _, h, w, dh) = shape;
+        let x = inputs(shape, 40 + k as u64, DType::F64);
+        // The same values stored as `[B, H, W, heads, Dh]`, viewed as
+        // `[B, heads, H, W, Dh]`: the layout the DFA layer hands the op.
+        let stored = Var::from_tensor(
+            &x.value
+                .as_tensor()
+                .permute((0, 2, 3, 1, 4))
+                .unwrap()
+                .contiguous()
+                .unwrap(),
+        )
+        .unwrap();
+        let view = stored.as_tensor().permute((0, 3, 1, 2, 4)).unwrap();
+        assert_eq!(view.dims(), &[b, nh, h, w, dh]);
+        let want = run(&x, OpPath::Auto);
+        for path in [OpPath::Auto, OpPath::Reference] {
+            let out =
+                deformable_sample(&view, x.loc.as_tensor(), x.attn.as_tensor(), path).unwrap();
+            let grads = (&out * &x.probe)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            // The value gradient comes back in the stored layout.
+            let gv = grads
+                .get(stored.as_tensor())
+                .unwrap()
+                .permute((0, 3, 1, 2, 4))
+                .unwrap();
+            let got = [
+                values(&out),
+                values(&gv),
+                values(grads.get(x.loc.as_tensor()).unwrap()),
+                values(grads.get(x.attn.as_tensor()).unwrap()),
+            ];
+            for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                assert!(
+                    max_diff(a, b) < 1e-12,
+                    "{path:?} {shape:?} output/gradient {i}"
+                );
+            }
+        }
+    }
+}
