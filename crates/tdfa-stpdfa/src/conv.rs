@@ -563,24 +563,7 @@ impl CustomOp2 for ConvOp {
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>)> {
         let g = self.0;
         let grad = grad.contiguous()?;
-        let dx = if g.stride == 1 && g.padding < g.k {
-            // At stride 1 the input gradient is the convolution of the
-            // output gradient with the kernel transposed and flipped, padded
-            // by `k - 1 - p`: the forward's `k` products, not one a tap.
-            let rev: Vec<u32> = (0..g.k as u32).rev().collect();
-            let rev = Tensor::new(rev.as_slice(), w.device())?;
-            let flipped = w
-                .transpose(0, 1)?
-                .contiguous()?
-                .index_select(&rev, 2)?
-                .index_select(&rev, 3)?
-                .contiguous()?;
-            let gt = Geometry::new((g.n, g.cout, g.ho, g.wo), g.c, g.k, 1, g.k - 1 - g.padding)
-                .map_err(|e| candle::Error::Msg(e.to_string()))?;
-            grad.apply_op2_no_bwd(&flipped, &ConvOp(gt))?
-        } else {
-            grad.apply_op2_no_bwd(&w.contiguous()?, &ConvInputGrad(g))?
-        };
+        let dx = grad.apply_op2_no_bwd(&w.contiguous()?, &ConvInputGrad(g))?;
         let dw = x
             .contiguous()?
             .apply_op2_no_bwd(&grad, &ConvWeightGrad(g))?;
