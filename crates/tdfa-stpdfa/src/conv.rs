@@ -29,8 +29,9 @@
 //! CPU the module uses candle's.
 //!
 //! [`basic_block_eval`] chains a residual block's three convolutions in
-//! these layouts in evaluation (BatchNorm folded): one transposition in,
-//! one out.
+//! these layouts in evaluation (BatchNorm folded): one transposition in
+//! (row copies when the input is a block's output), and the output stays
+//! channels last.
 
 use candle::{CpuStorage, CustomOp2, DType, Layout, Shape, Storage, Tensor, WithDType};
 use candle_nn::VarBuilder;
