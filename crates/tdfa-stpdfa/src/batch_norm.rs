@@ -1,20 +1,22 @@
 //! BatchNorm over the channels of `[N, C, H, W]` in training as one CPU op
-//! with its own backward. candle-nn's composes it from seven full-size
-//! passes (a transposed copy, subtract, square, divide, scale, shift, and
-//! the transposition back), each kept by the autograd graph until the
-//! backward ends: at `paper`'s first stage, a batch of 15 maps, that is
-//! about 600 MB a BatchNorm. This one keeps its input (which the
+//! with its own backward. candle-nn 0.11.1's `forward_train` composes it
+//! from six full-size results (a transposed copy, subtract, square,
+//! divide, scale, shift), each kept by the autograd graph until the
+//! backward ends: at `paper`'s first stage (15 maps of 128 x 108 x 124,
+//! 103 MB a tensor) about 600 MB a BatchNorm by that count. Measured: a
+//! `paper` training step's peak went from 21.6 to 18.3 GB with this op
+//! (docs/benchmarks.md). This one keeps its input (which the
 //! convolution before it keeps anyway) and its output; the batch
 //! statistics are one pass before it, the running ones move as
 //! candle-nn's do (tested equal, with the gradients).
 
 use std::sync::Arc;
 
-use candle::{CpuStorage, CustomOp3, DType, Layout, Shape, Storage, Tensor, Var, WithDType};
+use candle::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor, Var, WithDType};
 use candle_nn::BatchNorm;
 use rayon::prelude::*;
 
-use crate::cpu::{contiguous, on_float};
+use crate::cpu::{contiguous, on_float, on_float_tensors};
 use crate::error::{Error, Result};
 
 const OP: &str = "batch-norm-train";
@@ -143,36 +145,14 @@ impl CustomOp3 for FusedBatchNorm {
         grad: &Tensor,
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let grad = grad.contiguous()?;
-        let (sx, lx) = x.storage_and_layout();
-        let (sg, lg) = g.storage_and_layout();
-        let (sd, ld) = grad.storage_and_layout();
-        let (Storage::Cpu(sx), Storage::Cpu(sg), Storage::Cpu(sd)) = (&*sx, &*sg, &*sd) else {
-            return Err(candle::Error::Msg(format!("{OP} backward on the CPU only")));
-        };
-        macro_rules! run {
-            ($t:ty) => {{
-                let (dx, dg, db) = backward::<$t>(
-                    self,
-                    contiguous(sx, lx, OP)?,
-                    contiguous(sg, lg, OP)?,
-                    contiguous(sd, ld, OP)?,
-                );
-                (
-                    Tensor::from_vec(dx, x.shape(), x.device())?,
-                    Tensor::from_vec(dg, g.shape(), x.device())?,
-                    Tensor::from_vec(db, g.shape(), x.device())?,
-                )
-            }};
-        }
-        let (dx, dg, db) = match x.dtype() {
-            DType::F32 => run!(f32),
-            DType::F64 => run!(f64),
-            other => {
-                return Err(candle::Error::Msg(format!(
-                    "{OP} takes f32 or f64, not {other:?}"
-                )));
-            }
-        };
+        let (dx, dg, db) = on_float_tensors!(OP, [x, g, &grad], T, s => {
+            let (dx, dg, db) = backward::<T>(self, s[0], s[1], s[2]);
+            (
+                Tensor::from_vec(dx, x.shape(), x.device())?,
+                Tensor::from_vec(dg, g.shape(), x.device())?,
+                Tensor::from_vec(db, g.shape(), x.device())?,
+            )
+        });
         Ok((Some(dx), Some(dg), Some(db)))
     }
 }
@@ -196,23 +176,15 @@ pub(crate) fn batch_norm_train(bn: &BatchNorm, momentum: f64, x: &Tensor) -> Res
     }
     let x = x.contiguous()?;
     let dims = (n, c, h * w);
-    let stats = {
-        let (s, l) = x.storage_and_layout();
-        let Storage::Cpu(s) = &*s else {
-            return Err(Error::Mismatch("batch norm off the CPU".into()));
-        };
-        match x.dtype() {
-            DType::F32 => channel_stats(contiguous::<f32>(s, l, OP)?, dims),
-            _ => channel_stats(contiguous::<f64>(s, l, OP)?, dims),
-        }
-    };
+    let stats = on_float_tensors!(OP, [&x], T, s => channel_stats::<T>(s[0], dims));
     let m = (n * h * w) as f64;
     let unbiased = if m > 1.0 { m / (m - 1.0) } else { 1.0 };
     let dev = x.device();
     let as_tensor = |v: Vec<f64>| -> Result<Tensor> {
         Ok(Tensor::from_vec(v, c, dev)?.to_dtype(bn.running_mean().dtype())?)
     };
-    let mean = as_tensor(stats.iter().map(|s| s.0).collect())?;
+    let means: Vec<f64> = stats.iter().map(|s| s.0).collect();
+    let mean = as_tensor(means.clone())?;
     let var = as_tensor(stats.iter().map(|s| s.1 * unbiased).collect())?;
     // The running statistics are variables inside `bn`: set in place.
     let running_mean = Var::from_tensor(bn.running_mean())?;
@@ -220,7 +192,7 @@ pub(crate) fn batch_norm_train(bn: &BatchNorm, momentum: f64, x: &Tensor) -> Res
     running_mean.set(&((running_mean.as_tensor() * (1.0 - momentum))? + (mean * momentum)?)?)?;
     running_var.set(&((running_var.as_tensor() * (1.0 - momentum))? + (var * momentum)?)?)?;
     let op = FusedBatchNorm {
-        mean: Arc::new(stats.iter().map(|s| s.0).collect()),
+        mean: Arc::new(means),
         rstd: Arc::new(
             stats
                 .iter()

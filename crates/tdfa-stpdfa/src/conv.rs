@@ -33,11 +33,11 @@
 //! (row copies when the input is a block's output), and the output stays
 //! channels last.
 
-use candle::{CpuStorage, CustomOp2, DType, Layout, Shape, Storage, Tensor, WithDType};
+use candle::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use crate::cpu::{contiguous, on_float};
+use crate::cpu::{contiguous, on_float, on_float_tensors};
 use crate::error::{Error, Result};
 
 #[derive(Debug, Clone, Copy)]
@@ -106,22 +106,22 @@ impl Geometry {
         self.stride.min(self.k)
     }
 
-    fn hq(&self) -> usize {
-        self.hq
-    }
-
-    fn wq(&self) -> usize {
-        self.wq
-    }
-
     /// A phase row's length, in pixels (`W_q s`, at least the padded width).
     fn wr(&self) -> usize {
-        self.wq() * self.stride
+        self.wq * self.stride
     }
 
     /// One phase of every image.
     fn phase_len(&self) -> usize {
-        self.n * self.hq() * self.wr() * self.c
+        self.n * self.hq * self.wr() * self.c
+    }
+
+    /// The image and input row of phase-buffer row `r` (phase, image,
+    /// phase row), or `None` where that row is padding.
+    fn phase_row_source(&self, r: usize) -> Option<(usize, usize)> {
+        let (py, img, yq) = (r / (self.n * self.hq), r / self.hq % self.n, r % self.hq);
+        let yp = self.stride * yq + py;
+        (yp >= self.padding && yp - self.padding < self.h).then(|| (img, yp - self.padding))
     }
 
     /// Where phase `py` starts in the phase buffer.
@@ -136,12 +136,12 @@ impl Geometry {
 
     /// The output grid's pixels: every image's `H_q x W_q`.
     fn grid_len(&self) -> usize {
-        self.n * self.hq() * self.wq()
+        self.n * self.hq * self.wq
     }
 
     /// The grid columns the products compute (up to the last output pixel).
     fn cols(&self) -> usize {
-        ((self.n - 1) * self.hq() + self.ho - 1) * self.wq() + self.wo
+        ((self.n - 1) * self.hq + self.ho - 1) * self.wq + self.wo
     }
 
     /// The phases' view for kernel row `ky`: `k C` rows (tap, channel),
@@ -239,28 +239,22 @@ fn planes_from_rows<'a, T: WithDType>(
 /// `x` `[N, C, H, W]` zero-padded, channels last, split into row phases:
 /// `[sp, N, H_q, W_r, C]`.
 fn to_phases<T: WithDType>(g: &Geometry, x: &[T]) -> Vec<T> {
-    let (s, p, hq, n) = (g.stride, g.padding, g.hq(), g.n);
     let mut out = vec![T::zero(); g.sp() * g.phase_len()];
-    rows_from_planes(x, (g.c, g.h, g.w), &mut out, g.wr() * g.c, p, |r| {
-        let (py, img, yq) = (r / (n * hq), r / hq % n, r % hq);
-        let yp = s * yq + py;
-        (yp >= p && yp - p < g.h).then(|| (img, yp - p))
+    rows_from_planes(x, (g.c, g.h, g.w), &mut out, g.wr() * g.c, g.padding, |r| {
+        g.phase_row_source(r)
     });
     out
 }
 
 /// [`to_phases`] of `x` stored channels last (`[N, H, W, C]`): row copies.
 fn to_phases_from_channels_last<T: WithDType>(g: &Geometry, x: &[T]) -> Vec<T> {
-    let (s, p, hq, n, c) = (g.stride, g.padding, g.hq(), g.n, g.c);
+    let (p, c, row) = (g.padding, g.c, g.w * g.c);
     let mut out = vec![T::zero(); g.sp() * g.phase_len()];
     out.par_chunks_mut(g.wr() * c)
         .enumerate()
-        .for_each(|(r, row)| {
-            let (py, img, yq) = (r / (n * hq), r / hq % n, r % hq);
-            let yp = s * yq + py;
-            if yp >= p && yp - p < g.h {
-                let y = yp - p;
-                row[p * c..][..g.w * c].copy_from_slice(&x[(img * g.h + y) * g.w * c..][..g.w * c]);
+        .for_each(|(r, dst)| {
+            if let Some((img, y)) = g.phase_row_source(r) {
+                dst[p * c..][..row].copy_from_slice(&x[(img * g.h + y) * row..][..row]);
             }
         });
     out
@@ -269,7 +263,7 @@ fn to_phases_from_channels_last<T: WithDType>(g: &Geometry, x: &[T]) -> Vec<T> {
 /// The adjoint of [`to_phases`]: `[N, C, H, W]` from the phases (padding
 /// dropped; rows in no used phase get zero).
 fn from_phases<T: WithDType>(g: &Geometry, ph: &[T]) -> Vec<T> {
-    let (s, p, hq, wr, c) = (g.stride, g.padding, g.hq(), g.wr(), g.c);
+    let (s, p, hq, wr, c) = (g.stride, g.padding, g.hq, g.wr(), g.c);
     planes_from_rows(
         (g.n, c, g.h, g.w),
         |img, y| {
@@ -283,9 +277,9 @@ fn from_phases<T: WithDType>(g: &Geometry, ph: &[T]) -> Vec<T> {
 /// `[N, C_out, H_o, W_o]` onto the output grid, channels last:
 /// `[N H_q W_q, C_out]`, zero where no output pixel is.
 fn to_grid<T: WithDType>(g: &Geometry, y: &[T]) -> Vec<T> {
-    let hq = g.hq();
+    let hq = g.hq;
     let mut out = vec![T::zero(); g.grid_len() * g.cout];
-    rows_from_planes(y, (g.cout, g.ho, g.wo), &mut out, g.wq() * g.cout, 0, |r| {
+    rows_from_planes(y, (g.cout, g.ho, g.wo), &mut out, g.wq * g.cout, 0, |r| {
         (r % hq < g.ho).then(|| (r / hq, r % hq))
     });
     out
@@ -293,7 +287,7 @@ fn to_grid<T: WithDType>(g: &Geometry, y: &[T]) -> Vec<T> {
 
 /// The output pixels of grid row `(img, yo)`.
 fn grid_row<'a, T>(g: &Geometry, grid: &'a [T], img: usize, yo: usize) -> &'a [T] {
-    &grid[(img * g.hq() + yo) * g.wq() * g.cout..][..g.wo * g.cout]
+    &grid[(img * g.hq + yo) * g.wq * g.cout..][..g.wo * g.cout]
 }
 
 /// A strided matrix view into a slice: element `(i, j)` at
@@ -525,16 +519,26 @@ fn expect_dims(name: &str, l: &Layout, dims: &[usize]) -> candle::Result<()> {
     }
 }
 
-/// `(x [N, C, H, W], w [C_out, C, k, k])` to `[N, C_out, H_o, W_o]`.
-struct ConvOp(Geometry);
-/// `(dL/dy, w)` to `dL/dx`.
-struct ConvInputGrad(Geometry);
-/// `(x, dL/dy)` to `dL/dw`.
-struct ConvWeightGrad(Geometry);
+/// The convolution's three kernels, each a custom op on two tensors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kernel {
+    /// `(x [N, C, H, W], w [C_out, C, k, k])` to `y [N, C_out, H_o, W_o]`.
+    Forward,
+    /// `(dL/dy, w)` to `dL/dx`.
+    InputGrad,
+    /// `(x, dL/dy)` to `dL/dw`.
+    WeightGrad,
+}
+
+struct ConvOp(Geometry, Kernel);
 
 impl CustomOp2 for ConvOp {
     fn name(&self) -> &'static str {
-        "conv2d-phases"
+        match self.1 {
+            Kernel::Forward => "conv2d-phases",
+            Kernel::InputGrad => "conv2d-phases-input-grad",
+            Kernel::WeightGrad => "conv2d-phases-weight-grad",
+        }
     }
 
     fn cpu_fwd(
@@ -544,15 +548,23 @@ impl CustomOp2 for ConvOp {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle::Result<(CpuStorage, Shape)> {
-        let g = &self.0;
-        expect_dims(self.name(), l1, &g.x_dims())?;
-        expect_dims(self.name(), l2, &g.w_dims())?;
-        let out = on_float!(s1, self.name(), T => forward::<T>(
-            g,
-            contiguous(s1, l1, self.name())?,
-            contiguous(s2, l2, self.name())?,
-        )?);
-        Ok((out, Shape::from(g.y_dims().to_vec())))
+        let (g, name) = (&self.0, self.name());
+        let (a, b, out) = match self.1 {
+            Kernel::Forward => (g.x_dims(), g.w_dims(), g.y_dims()),
+            Kernel::InputGrad => (g.y_dims(), g.w_dims(), g.x_dims()),
+            Kernel::WeightGrad => (g.x_dims(), g.y_dims(), g.w_dims()),
+        };
+        expect_dims(name, l1, &a)?;
+        expect_dims(name, l2, &b)?;
+        let storage = on_float!(s1, name, T => {
+            let (a, b): (&[T], &[T]) = (contiguous(s1, l1, name)?, contiguous(s2, l2, name)?);
+            match self.1 {
+                Kernel::Forward => forward(g, a, b)?,
+                Kernel::InputGrad => input_grad(g, a, b)?,
+                Kernel::WeightGrad => weight_grad(g, a, b)?,
+            }
+        });
+        Ok((storage, Shape::from(out.to_vec())))
     }
 
     fn bwd(
@@ -562,61 +574,16 @@ impl CustomOp2 for ConvOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>)> {
+        if self.1 != Kernel::Forward {
+            return Err(candle::Error::BackwardNotSupported { op: self.name() });
+        }
         let g = self.0;
         let grad = grad.contiguous()?;
-        let dx = grad.apply_op2_no_bwd(&w.contiguous()?, &ConvInputGrad(g))?;
+        let dx = grad.apply_op2_no_bwd(&w.contiguous()?, &ConvOp(g, Kernel::InputGrad))?;
         let dw = x
             .contiguous()?
-            .apply_op2_no_bwd(&grad, &ConvWeightGrad(g))?;
+            .apply_op2_no_bwd(&grad, &ConvOp(g, Kernel::WeightGrad))?;
         Ok((Some(dx), Some(dw)))
-    }
-}
-
-impl CustomOp2 for ConvInputGrad {
-    fn name(&self) -> &'static str {
-        "conv2d-phases-input-grad"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle::Result<(CpuStorage, Shape)> {
-        let g = &self.0;
-        expect_dims(self.name(), l1, &g.y_dims())?;
-        expect_dims(self.name(), l2, &g.w_dims())?;
-        let out = on_float!(s1, self.name(), T => input_grad::<T>(
-            g,
-            contiguous(s1, l1, self.name())?,
-            contiguous(s2, l2, self.name())?,
-        )?);
-        Ok((out, Shape::from(g.x_dims().to_vec())))
-    }
-}
-
-impl CustomOp2 for ConvWeightGrad {
-    fn name(&self) -> &'static str {
-        "conv2d-phases-weight-grad"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle::Result<(CpuStorage, Shape)> {
-        let g = &self.0;
-        expect_dims(self.name(), l1, &g.x_dims())?;
-        expect_dims(self.name(), l2, &g.y_dims())?;
-        let out = on_float!(s1, self.name(), T => weight_grad::<T>(
-            g,
-            contiguous(s1, l1, self.name())?,
-            contiguous(s2, l2, self.name())?,
-        )?);
-        Ok((out, Shape::from(g.w_dims().to_vec())))
     }
 }
 
@@ -673,30 +640,14 @@ pub(crate) fn basic_block_eval(
             )));
         }
     }
-    let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
-    macro_rules! run {
-        ($t:ty) => {{
-            let mut s: Vec<&[$t]> = Vec::with_capacity(guards.len());
-            for (storage, layout) in &guards {
-                let Storage::Cpu(cpu) = &**storage else {
-                    return Err(Error::Mismatch("residual block off the CPU".into()));
-                };
-                s.push(contiguous(cpu, layout, "residual block")?);
-            }
-            let out = block_eval(&g1, &g2, &s, cl)?;
-            Tensor::from_vec(out, (g2.n, g2.ho, g2.wo, g2.cout), x.device())?
-                .permute((0, 3, 1, 2))?
-        }};
-    }
-    Ok(match x.dtype() {
-        DType::F32 => run!(f32),
-        DType::F64 => run!(f64),
-        other => {
-            return Err(Error::Mismatch(format!(
-                "residual block takes f32 or f64, not {other:?}"
-            )));
-        }
-    })
+    let out = on_float_tensors!(
+        "residual block",
+        [&x, conv1.0, conv1.1, conv2.0, conv2.1, shortcut.0, shortcut.1],
+        T,
+        s => {
+        Tensor::from_vec(block_eval::<T>(&g1, &g2, &s, cl)?, (g2.n, g2.ho, g2.wo, g2.cout), x.device())?
+    });
+    Ok(out.permute((0, 3, 1, 2))?)
 }
 
 /// [`basic_block_eval`] on slices: `s` is `[x, w1, b1, w2, b2, ws, bs]`,
@@ -723,7 +674,7 @@ fn block_eval<T: WithDType>(
     if g1.n == 0 {
         return Ok(Vec::new());
     }
-    let (hq, wq) = (g2.hq(), g2.wq());
+    let (hq, wq) = (g2.hq, g2.wq);
     let g1 = g1
         .with_grid(hq, wq)
         .map_err(|e| candle::Error::Msg(e.to_string()))?;
@@ -834,7 +785,7 @@ impl Conv {
         }
         let y = x
             .contiguous()?
-            .apply_op2(&weight.contiguous()?, ConvOp(g))?;
+            .apply_op2(&weight.contiguous()?, ConvOp(g, Kernel::Forward))?;
         Ok(match affine {
             Some((_, shift)) => y.broadcast_add(&shift.reshape((1, cout, 1, 1))?)?,
             None => y,

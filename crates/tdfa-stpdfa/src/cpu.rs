@@ -37,6 +37,52 @@ macro_rules! on_float {
 }
 pub(crate) use on_float;
 
+/// The contiguous CPU slices of tensors of one element type `T`, in
+/// order, from their storage guards (`Tensor::storage_and_layout`).
+pub(crate) fn float_slices<'a, T: WithDType, G: std::ops::Deref<Target = candle::Storage>>(
+    guards: &'a [(G, &Layout)],
+    op: &'static str,
+) -> candle::Result<Vec<&'a [T]>> {
+    guards
+        .iter()
+        .map(|(storage, layout)| match &**storage {
+            candle::Storage::Cpu(cpu) => contiguous(cpu, layout, op),
+            _ => Err(candle::Error::Msg(format!("{op} runs on the CPU only"))),
+        })
+        .collect()
+}
+
+/// A custom op's backward (or any kernel on tensors) for either float
+/// dtype: `$body` runs with `$t` the first tensor's element type and `$s`
+/// the tensors' contiguous CPU slices in order (their storage read-locked
+/// meanwhile); another dtype, device or layout is an error naming `$op`.
+macro_rules! on_float_tensors {
+    ($op:expr, [$($x:expr),+ $(,)?], $t:ident, $s:ident => $body:expr) => {{
+        let tensors: &[&candle::Tensor] = &[$($x),+];
+        let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
+        match tensors[0].dtype() {
+            candle::DType::F32 => {
+                type $t = f32;
+                let $s = $crate::cpu::float_slices::<f32, _>(&guards, $op)?;
+                $body
+            }
+            candle::DType::F64 => {
+                type $t = f64;
+                let $s = $crate::cpu::float_slices::<f64, _>(&guards, $op)?;
+                $body
+            }
+            other => {
+                return Err(candle::Error::Msg(format!(
+                    "{} takes f32 or f64, not {other:?}",
+                    $op
+                ))
+                .into());
+            }
+        }
+    }};
+}
+pub(crate) use on_float_tensors;
+
 /// `ln x` for positive normal `x` in f32 without a branch or a call, so
 /// that loops of it vectorise (in code dispatched by `pulp`) (Cephes' `logf`: the exponent apart, a
 /// degree-9 polynomial on the mantissa in `[sqrt(1/2), sqrt(2))`; within

@@ -11,6 +11,7 @@ use crate::nn::{
     LayerNorm, apply_linear, from_tokens, linear_part, linear_xavier, to_tokens, upsample_bilinear,
 };
 use crate::op::{OpPath, deformable_sample};
+use crate::softmax::softmax_last_dim;
 
 /// Deformable attention, single scale (Deformable DETR): from a query
 /// `D`, per head and point an offset from the query's cell and a weight
@@ -110,13 +111,7 @@ impl DeformableAttention {
             .reshape((b, n, self.heads, self.points, 2))?
             .broadcast_add(refs)?;
         let attn = apply_linear(&self.weights, query)?.reshape((b, n, self.heads, self.points))?;
-        // candle's fused softmax has no backward (CANDLE-NOTES.md): it
-        // serves only where no gradient is tracked (inference).
-        let attn = if attn.track_op() {
-            candle_nn::ops::softmax(&attn, D::Minus1)?
-        } else {
-            candle_nn::ops::softmax_last_dim(&attn)?
-        };
+        let attn = softmax_last_dim(&attn)?;
         let out = deformable_sample(&value, &loc, &attn, self.path)?.reshape((b, n, c))?;
         apply_linear(&self.output_proj, &out)
     }

@@ -6,10 +6,10 @@
 //! exp, mean, log, scale, exp) makes eight passes over the `paper` head's
 //! `[1, 53568, 256]` tokens; the kernel makes one (two in the backward).
 
-use candle::{CpuStorage, CustomOp2, DType, Layout, Shape, Storage, Tensor, WithDType};
+use candle::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::{contiguous, exp_f32, ln_f32, on_float};
+use crate::cpu::{contiguous, exp_f32, ln_f32, on_float, on_float_tensors};
 use crate::error::{Error, Result};
 
 /// Rows of tokens a rayon task sums.
@@ -186,31 +186,13 @@ impl CustomOp2 for Gem {
         grad: &Tensor,
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>)> {
         let grad = grad.contiguous()?;
-        let (sx, lx) = x.storage_and_layout();
-        let (sp, lp) = p.storage_and_layout();
-        let (sg, lg) = grad.storage_and_layout();
-        let (Storage::Cpu(sx), Storage::Cpu(sp), Storage::Cpu(sg)) = (&*sx, &*sp, &*sg) else {
-            return Err(candle::Error::Msg("gem backward on the CPU only".into()));
-        };
-        macro_rules! run {
-            ($t:ty) => {{
-                let (xs, gs) = (
-                    contiguous::<$t>(sx, lx, "gem")?,
-                    contiguous::<$t>(sg, lg, "gem")?,
-                );
-                let p = contiguous::<$t>(sp, lp, "gem")?[0].to_f64();
-                let (gx, gp) = backward(self, xs, gs, p);
-                (
-                    Tensor::from_vec(gx, x.shape(), x.device())?,
-                    Tensor::from_vec(vec![<$t>::from_f64(gp)], 1, x.device())?,
-                )
-            }};
-        }
-        let (gx, gp) = match x.dtype() {
-            DType::F32 => run!(f32),
-            DType::F64 => run!(f64),
-            _ => return Err(candle::Error::Msg("gem takes f32 or f64".into())),
-        };
+        let (gx, gp) = on_float_tensors!("gem", [x, p, &grad], T, s => {
+            let (gx, gp) = backward::<T>(self, s[0], s[2], s[1][0].to_f64());
+            (
+                Tensor::from_vec(gx, x.shape(), x.device())?,
+                Tensor::from_vec(vec![T::from_f64(gp)], 1, x.device())?,
+            )
+        });
         Ok((Some(gx), Some(gp.reshape(p.shape())?)))
     }
 }

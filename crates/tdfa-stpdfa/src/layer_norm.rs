@@ -4,10 +4,10 @@
 //! backward) that any backend runs and that the tests compare it with.
 //! candle's fused `layer_norm` has no gradient (CANDLE-NOTES.md).
 
-use candle::{CpuStorage, CustomOp3, DType, Layout, Shape, Storage, Tensor, WithDType};
+use candle::{CpuStorage, CustomOp3, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::{contiguous, on_float};
+use crate::cpu::{contiguous, on_float, on_float_tensors};
 
 const OP: &str = "layer-norm";
 
@@ -122,36 +122,14 @@ impl CustomOp3 for FusedLayerNorm {
         grad: &Tensor,
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let grad = grad.contiguous()?;
-        let (sx, lx) = x.storage_and_layout();
-        let (sw, lw) = w.storage_and_layout();
-        let (sg, lg) = grad.storage_and_layout();
-        let (Storage::Cpu(sx), Storage::Cpu(sw), Storage::Cpu(sg)) = (&*sx, &*sw, &*sg) else {
-            return Err(candle::Error::Msg(format!("{OP} backward on the CPU only")));
-        };
-        macro_rules! run {
-            ($t:ty) => {{
-                let (dx, dw, db) = backward::<$t>(
-                    contiguous(sx, lx, OP)?,
-                    contiguous(sw, lw, OP)?,
-                    contiguous(sg, lg, OP)?,
-                    self.eps,
-                );
-                (
-                    Tensor::from_vec(dx, x.shape(), x.device())?,
-                    Tensor::from_vec(dw, w.shape(), x.device())?,
-                    Tensor::from_vec(db, w.shape(), x.device())?,
-                )
-            }};
-        }
-        let (dx, dw, db) = match x.dtype() {
-            DType::F32 => run!(f32),
-            DType::F64 => run!(f64),
-            other => {
-                return Err(candle::Error::Msg(format!(
-                    "{OP} takes f32 or f64, not {other:?}"
-                )));
-            }
-        };
+        let (dx, dw, db) = on_float_tensors!(OP, [x, w, &grad], T, s => {
+            let (dx, dw, db) = backward::<T>(s[0], s[1], s[2], self.eps);
+            (
+                Tensor::from_vec(dx, x.shape(), x.device())?,
+                Tensor::from_vec(dw, w.shape(), x.device())?,
+                Tensor::from_vec(db, w.shape(), x.device())?,
+            )
+        });
         Ok((Some(dx), Some(dw), Some(db)))
     }
 }

@@ -44,6 +44,7 @@ mod layer_norm;
 mod nn;
 mod op;
 mod pyramid;
+mod softmax;
 
 pub use aggregator::Stpdfa;
 pub use config::{LEVELS, StpdfaConfig};

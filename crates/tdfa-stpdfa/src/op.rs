@@ -18,10 +18,10 @@
 //! weight gradients) and over heads (value gradient, so that no two tasks
 //! write one value), with no allocation per sample.
 
-use candle::{CpuStorage, CustomOp3, DType, Layout, Shape, Storage, Tensor, WithDType};
+use candle::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::{contiguous, on_float};
+use crate::cpu::{contiguous, on_float, on_float_tensors};
 use crate::error::{Error, Result};
 
 /// Which implementation [`deformable_sample`] runs.
@@ -390,54 +390,22 @@ impl CustomOp3 for DeformableSample {
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let d = self.dims;
         let grad = grad.contiguous()?;
-        let (sv, lv) = value.storage_and_layout();
-        let (sl, ll) = locations.storage_and_layout();
-        let (sa, la) = weights.storage_and_layout();
-        let (sg, lg) = grad.storage_and_layout();
-        let (Storage::Cpu(sv), Storage::Cpu(sl), Storage::Cpu(sa), Storage::Cpu(sg)) =
-            (&*sv, &*sl, &*sa, &*sg)
-        else {
-            return Err(candle::Error::Msg(
-                "deformable-sample backward on the CPU only".into(),
-            ));
-        };
         let device = value.device();
-        macro_rules! run {
-            ($t:ty) => {{
-                let (v, l, a, g) = (
-                    contiguous::<$t>(sv, lv, OP)?,
-                    contiguous::<$t>(sl, ll, OP)?,
-                    contiguous::<$t>(sa, la, OP)?,
-                    contiguous::<$t>(sg, lg, OP)?,
-                );
-                let (gl, ga) = backward_samples(d, self.token_major, v, l, a, g);
-                // Computed head-major (one task a map), laid out as the
-                // argument is.
-                let gv = Tensor::from_vec(
-                    backward_values(d, l, a, g),
-                    (d.b, d.heads, d.h, d.w, d.dh),
-                    device,
-                )?;
-                let gv = if self.token_major {
-                    gv.permute((0, 2, 3, 1, 4))?.contiguous()?
-                } else {
-                    gv
-                };
-                (
-                    gv,
-                    Tensor::from_vec(gl, locations.shape(), device)?,
-                    Tensor::from_vec(ga, weights.shape(), device)?,
-                )
-            }};
-        }
-        let (gv, gl, ga) = match value.dtype() {
-            DType::F32 => run!(f32),
-            DType::F64 => run!(f64),
-            other => {
-                return Err(candle::Error::Msg(format!(
-                    "deformable-sample takes f32 or f64, not {other:?}"
-                )));
-            }
+        let (gl, ga, gv) = on_float_tensors!(OP, [value, locations, weights, &grad], T, s => {
+            let (v, l, a, g): (&[T], _, _, _) = (s[0], s[1], s[2], s[3]);
+            let (gl, ga) = backward_samples(d, self.token_major, v, l, a, g);
+            (
+                Tensor::from_vec(gl, locations.shape(), device)?,
+                Tensor::from_vec(ga, weights.shape(), device)?,
+                Tensor::from_vec(backward_values(d, l, a, g), (d.b, d.heads, d.h, d.w, d.dh), device)?,
+            )
+        });
+        // The value gradient is computed head-major (one task a map) and
+        // laid out as the argument is.
+        let gv = if self.token_major {
+            gv.permute((0, 2, 3, 1, 4))?.contiguous()?
+        } else {
+            gv
         };
         Ok((Some(gv), Some(gl), Some(ga)))
     }

@@ -46,7 +46,10 @@ impl BasicBlock {
     /// convolutions run chained in channels-last layouts with the
     /// BatchNorms folded (`conv::basic_block_eval`); otherwise one by one.
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        if !train && x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
+        let cpu = x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64);
+        // The chained block has no backward: where a gradient is tracked
+        // (variables in evaluation mode), the ops one by one.
+        if !train && cpu && !x.track_op() {
             let folded = [
                 (&self.conv1, &self.bn1),
                 (&self.conv2, &self.bn2),
@@ -60,10 +63,8 @@ impl BasicBlock {
                 })
             })
             .collect::<Result<Option<Vec<_>>>>()?;
-            // The chained block has no backward: where a gradient is
-            // tracked (variables in evaluation mode), the ops one by one.
             if let Some([(w1, b1), (w2, b2), (ws, bs)]) = folded.as_deref() {
-                let tracked = [x, w1, b1, w2, b2, ws, bs].iter().any(|t| t.track_op());
+                let tracked = [w1, b1, w2, b2, ws, bs].iter().any(|t| t.track_op());
                 if !tracked {
                     return conv::basic_block_eval(x, (w1, b1), (w2, b2), (ws, bs));
                 }

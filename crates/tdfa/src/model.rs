@@ -195,8 +195,8 @@ impl TdfaNet {
     /// The model over detached views of `vars` (they share their storage,
     /// so an optimiser step on `vars` shows here, and so do BatchNorm's
     /// running statistics, kept as the same variables): nothing is tracked, so
-    /// inference keeps no gradient graph and takes the paths that only
-    /// inference may (the pyramid's chained blocks, the fused softmax).
+    /// inference keeps no gradient graph and takes the path that only
+    /// inference may (the pyramid's chained blocks).
     /// For describing with the weights that a trainer holds.
     pub fn frozen(cfg: ModelConfig, vars: &VarMap) -> Result<Self> {
         let (tensors, device) = {

@@ -263,7 +263,7 @@ fn a_frozen_net_describes_as_the_tracked_one_and_follows_its_variables() {
         tracked.describe(&windows, None).unwrap(),
         frozen.describe(&windows, None).unwrap(),
     );
-    // The tracked net takes the unchained pyramid and the composed softmax.
+    // The tracked net takes the unchained pyramid.
     assert!(
         a.track_op() && !b.track_op(),
         "{} {}",
