@@ -37,7 +37,7 @@ use candle::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use crate::cpu::{contiguous, on_float, on_float_tensors};
+use crate::cpu::{View, contiguous, matmul_into, on_float, on_float_tensors};
 use crate::error::{Error, Result};
 
 #[derive(Debug, Clone, Copy)]
@@ -288,106 +288,6 @@ fn to_grid<T: WithDType>(g: &Geometry, y: &[T]) -> Vec<T> {
 /// The output pixels of grid row `(img, yo)`.
 fn grid_row<'a, T>(g: &Geometry, grid: &'a [T], img: usize, yo: usize) -> &'a [T] {
     &grid[(img * g.hq + yo) * g.wq * g.cout..][..g.wo * g.cout]
-}
-
-/// A strided matrix view into a slice: element `(i, j)` at
-/// `off + i rs + j cs`.
-#[derive(Debug, Clone, Copy)]
-struct View {
-    off: usize,
-    rs: usize,
-    cs: usize,
-}
-
-impl View {
-    fn new(off: usize, rs: usize, cs: usize) -> Self {
-        Self { off, rs, cs }
-    }
-
-    /// Whether a `rows x cols` view lies inside a slice of `len`.
-    fn fits(&self, rows: usize, cols: usize, len: usize) -> bool {
-        (rows - 1)
-            .checked_mul(self.rs)
-            .zip((cols - 1).checked_mul(self.cs))
-            .and_then(|(a, b)| a.checked_add(b)?.checked_add(self.off))
-            .is_some_and(|last| last < len)
-    }
-}
-
-/// `dst (+)= lhs rhs` (`m x k` times `k x n`) for strided views, through
-/// `gemm` (its AVX-512 kernels where the processor has them). Every view
-/// is checked to lie inside its slice and `dst`'s elements to be
-/// distinct, so a wrong geometry is an error, never a wild access.
-// `gemm` takes raw pointers and strides; a strided view that overlaps
-// itself (the taps of neighbouring output pixels share inputs) has no safe
-// form in candle or faer's `MatRef` at `gemm`'s speed (faer's safe
-// overlapping view ran at 174 against 248 GFLOP/s here). Soundness is
-// argued at the call.
-#[allow(unsafe_code)]
-// Three operands, each a slice and its view, and the sizes.
-#[allow(clippy::too_many_arguments)]
-fn matmul_into<T: WithDType>(
-    (m, n, k): (usize, usize, usize),
-    dst: &mut [T],
-    d: View,
-    accumulate: bool,
-    lhs: &[T],
-    l: View,
-    rhs: &[T],
-    r: View,
-) -> candle::Result<()> {
-    if m == 0 || n == 0 || k == 0 {
-        return Err(candle::Error::Msg(format!(
-            "conv product of {m} x {k} x {n}"
-        )));
-    }
-    let distinct = (d.cs == 1 && d.rs >= n) || (d.rs == 1 && d.cs >= m);
-    if !(distinct && d.fits(m, n, dst.len()) && l.fits(m, k, lhs.len()) && r.fits(k, n, rhs.len()))
-    {
-        return Err(candle::Error::Msg(format!(
-            "conv product views out of bounds: {m} x {k} x {n}, {d:?} of {}, {l:?} of {}, {r:?} of {}",
-            dst.len(),
-            lhs.len(),
-            rhs.len()
-        )));
-    }
-    let threads = rayon::current_num_threads();
-    let parallelism = if threads > 1 {
-        gemm::Parallelism::Rayon(threads)
-    } else {
-        gemm::Parallelism::None
-    };
-    let one = T::from_f64(1.0);
-    // SAFETY: every element that each view addresses lies inside its
-    // slice (checked above, without overflow), the elements of `dst` are
-    // distinct (its rows or its columns are contiguous and do not
-    // overlap), and `dst` is borrowed mutably, so it aliases neither
-    // operand. `T` is f32 or f64 (the callers dispatch on the dtype),
-    // which `gemm` supports.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr().add(d.off),
-            d.cs as isize,
-            d.rs as isize,
-            accumulate,
-            lhs.as_ptr().add(l.off),
-            l.cs as isize,
-            l.rs as isize,
-            rhs.as_ptr().add(r.off),
-            r.cs as isize,
-            r.rs as isize,
-            one,
-            one,
-            false,
-            false,
-            false,
-            parallelism,
-        );
-    }
-    Ok(())
 }
 
 /// The weights by kernel row: row `ky` is a `[C_out, k C]` block whose

@@ -3,14 +3,15 @@
 use candle::{D, Device, Tensor, Var};
 use candle_nn::{Init, Linear, Module, VarBuilder};
 use rand_chacha::ChaCha8Rng;
-use rand_chacha::rand_core::Rng;
 
 use crate::config::StpdfaConfig;
+use crate::dropout::dropout;
 use crate::error::Result;
 use crate::nn::{
-    LayerNorm, apply_linear, from_tokens, linear_part, linear_xavier, to_tokens, upsample_bilinear,
+    LayerNorm, apply_linear, from_tokens, linear_part, linear_relu_dropout, linear_xavier,
+    to_tokens, upsample_bilinear,
 };
-use crate::op::{OpPath, deformable_sample};
+use crate::op::{OpPath, deformable_sample_from_cells};
 use crate::softmax::softmax_last_dim;
 
 /// Deformable attention, single scale (Deformable DETR): from a query
@@ -92,13 +93,13 @@ impl DeformableAttention {
     }
 
     /// `query` `[B, n, c]` attends to `source` `[B, n, c]`, both on an
-    /// `h x w` grid (`n = h w`); `refs` is [`reference_points`].
+    /// `h x w` grid (`n = h w`); the sampling offsets are from each
+    /// query's cell ([`reference_points`]).
     pub fn forward(
         &self,
         query: &Tensor,
         source: &Tensor,
         (h, w): (usize, usize),
-        refs: &Tensor,
     ) -> Result<Tensor> {
         let (b, n, c) = query.dims3()?;
         let dh = c / self.heads;
@@ -107,12 +108,12 @@ impl DeformableAttention {
         let value = apply_linear(&self.value_proj, source)?
             .reshape((b, h, w, self.heads, dh))?
             .permute((0, 3, 1, 2, 4))?;
-        let loc = apply_linear(&self.offsets, query)?
-            .reshape((b, n, self.heads, self.points, 2))?
-            .broadcast_add(refs)?;
+        let offsets =
+            apply_linear(&self.offsets, query)?.reshape((b, n, self.heads, self.points, 2))?;
         let attn = apply_linear(&self.weights, query)?.reshape((b, n, self.heads, self.points))?;
         let attn = softmax_last_dim(&attn)?;
-        let out = deformable_sample(&value, &loc, &attn, self.path)?.reshape((b, n, c))?;
+        let out =
+            deformable_sample_from_cells(&value, &offsets, &attn, self.path)?.reshape((b, n, c))?;
         apply_linear(&self.output_proj, &out)
     }
 }
@@ -202,12 +203,11 @@ impl DfaLayer {
         mut rng: Option<&mut ChaCha8Rng>,
     ) -> Result<Tensor> {
         let query = self.query(current, coarser, hw)?;
-        let refs = reference_points(hw.0, hw.1, &query)?;
         let advanced = self.advanced(&query, older)?;
         let mut sum: Option<Tensor> = None;
         for (i, frame) in older.iter().enumerate() {
             let m = match (&self.attention, advanced.get(i)) {
-                (Some((_, attention)), Some(d)) => attention.forward(d, frame, hw, &refs)?,
+                (Some((_, attention)), Some(d)) => attention.forward(d, frame, hw)?,
                 _ => frame.clone(),
             };
             sum = Some(match sum {
@@ -220,11 +220,9 @@ impl DfaLayer {
             None => query,
         };
         let x = self.norm1.forward(&x)?;
-        let ffn = apply_linear(&self.ffn1, &x)?.relu()?;
-        let ffn = apply_linear(
-            &self.ffn2,
-            &dropout(&ffn, self.dropout, rng.as_deref_mut())?,
-        )?;
+        // The product, the ReLU and the dropout as one op.
+        let ffn = linear_relu_dropout(&self.ffn1, &x, self.dropout, rng.as_deref_mut())?;
+        let ffn = apply_linear(&self.ffn2, &ffn)?;
         let ffn = dropout(&ffn, self.dropout, rng)?;
         Ok(self.norm2.forward(&(x + ffn)?)?)
     }
@@ -261,33 +259,6 @@ impl DfaLayer {
             .map(|frame| Ok((&from_query + linear_part(proj, frame, c, false)?)?))
             .collect()
     }
-}
-
-/// Inverted dropout with a mask drawn from `rng` (candle's own dropout
-/// draws from an unseedable thread-local generator, which would make
-/// training irreproducible); the identity without an `rng` or with `p = 0`.
-pub fn dropout(x: &Tensor, p: f32, rng: Option<&mut ChaCha8Rng>) -> Result<Tensor> {
-    let Some(rng) = rng else {
-        return Ok(x.clone());
-    };
-    if p <= 0.0 {
-        return Ok(x.clone());
-    }
-    let keep = 1.0 - f64::from(p);
-    // Keep when a uniform u32 falls below keep * 2^32.
-    let threshold = (keep * 4_294_967_296.0) as u64;
-    let scale = (1.0 / keep) as f32;
-    let mask: Vec<f32> = (0..x.elem_count())
-        .map(|_| {
-            if u64::from(rng.next_u32()) < threshold {
-                scale
-            } else {
-                0.0
-            }
-        })
-        .collect();
-    let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
-    Ok(x.mul(&mask)?)
 }
 
 #[cfg(test)]

@@ -37,10 +37,12 @@ mod config;
 mod conv;
 mod cpu;
 mod dfa;
+mod dropout;
 mod error;
 mod gem;
 mod head;
 mod layer_norm;
+mod linear;
 mod nn;
 mod op;
 mod pyramid;
@@ -49,13 +51,16 @@ mod softmax;
 pub use aggregator::Stpdfa;
 pub use config::{LEVELS, StpdfaConfig};
 pub use conv::Conv;
-pub use dfa::{DeformableAttention, DfaLayer, dropout, reference_points};
+pub use dfa::{DeformableAttention, DfaLayer, reference_points};
+pub use dropout::dropout;
 
 pub use error::{Error, Result};
 pub use gem::gem;
 pub use head::GemHead;
 pub use nn::{LayerNorm, from_tokens, linear_xavier, to_tokens, upsample_bilinear};
-pub use op::{OpPath, deformable_sample, deformable_sample_reference};
+pub use op::{
+    OpPath, deformable_sample, deformable_sample_from_cells, deformable_sample_reference,
+};
 pub use pyramid::{BasicBlock, Pyramid};
 /// The generator that training takes (dropout masks).
 pub use rand_chacha::ChaCha8Rng;

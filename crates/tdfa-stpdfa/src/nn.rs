@@ -4,7 +4,9 @@
 
 use candle::{D, DType, Device, Tensor};
 use candle_nn::{Init, Linear, Module, VarBuilder};
+use rand_chacha::ChaCha8Rng;
 
+use crate::dropout::Mask;
 use crate::error::Result;
 
 /// LayerNorm over the last dimension: one fused op with its own backward
@@ -76,17 +78,70 @@ pub fn linear_xavier(inp: usize, out: usize, vb: VarBuilder<'_>) -> Result<Linea
 }
 
 /// `lin` on the last dimension of `x` `[.., n_in]` as one 2-D product:
-/// candle's `Linear` on a 3-D input broadcasts the weight to a batched
-/// product, 1.7x slower at the head's `[1, 13392, 256]` (benches/stpdfa.rs,
+/// on the CPU the fused op ([`crate::linear`]: the product onto the bias,
+/// one output kept by the graph), elsewhere candle's product and addition
+/// (candle's `Linear` on a 3-D input broadcasts the weight to a batched
+/// product, 1.7x slower at the head's `[1, 13392, 256]`: benches/stpdfa.rs,
 /// `head`).
 pub(crate) fn apply_linear(lin: &Linear, x: &Tensor) -> Result<Tensor> {
+    linear(x, lin.weight(), lin.bias(), None)
+}
+
+/// `dropout(relu(lin(x)))`, the FFN's first layer, as one op on the CPU:
+/// the graph keeps its output alone (the backward reads which elements
+/// passed from it). Dropout with probability `p` and a mask from `rng` in
+/// training; the ReLU alone without an `rng`.
+pub(crate) fn linear_relu_dropout(
+    lin: &Linear,
+    x: &Tensor,
+    p: f32,
+    rng: Option<&mut ChaCha8Rng>,
+) -> Result<Tensor> {
+    let (n_in, n_out) = (x.dim(D::Minus1)?, lin.weight().dim(0)?);
+    let mask = match rng {
+        Some(rng) if p > 0.0 && n_in > 0 => Some(Mask::draw(x.elem_count() / n_in * n_out, p, rng)),
+        _ => None,
+    };
+    linear(x, lin.weight(), lin.bias(), Some(mask))
+}
+
+/// `x weight^T + bias` on the last dimension of `x`, then a ReLU and
+/// dropout if `relu` says so; `weight` may be a view of columns of a
+/// wider matrix.
+fn linear(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    relu: Option<Option<Mask>>,
+) -> Result<Tensor> {
     let dims = x.dims();
-    if dims.len() <= 2 {
-        return Ok(lin.forward(x)?);
-    }
-    let y = lin.forward(&x.flatten_to(dims.len() - 2)?)?;
+    let flat = if dims.len() < 2 {
+        x.unsqueeze(0)?
+    } else {
+        x.flatten_to(dims.len() - 2)?
+    };
+    let (y, relu) = match relu {
+        // The op consumes the mask; the fallback below needs it back, so
+        // the op is tried only where it applies.
+        relu if crate::linear::applies(&flat, weight, bias) => {
+            (crate::linear::linear_2d(&flat, weight, bias, relu)?, None)
+        }
+        relu => {
+            let y = flat.matmul(&weight.t()?)?;
+            let y = match bias {
+                Some(b) => y.broadcast_add(b)?,
+                None => y,
+            };
+            (y, relu)
+        }
+    };
+    let y = match relu {
+        Some(Some(mask)) => mask.apply_composed(&y, true)?,
+        Some(None) => y.relu()?,
+        None => y,
+    };
     let mut out = dims.to_vec();
-    if let (Some(last), Some(&(_, n))) = (out.last_mut(), y.dims2().ok().as_ref()) {
+    if let (Some(last), Ok((_, n))) = (out.last_mut(), y.dims2()) {
         *last = n;
     }
     Ok(y.reshape(out)?)
@@ -98,8 +153,7 @@ pub(crate) fn apply_linear(lin: &Linear, x: &Tensor) -> Result<Tensor> {
 pub(crate) fn linear_part(lin: &Linear, x: &Tensor, start: usize, bias: bool) -> Result<Tensor> {
     let width = x.dim(D::Minus1)?;
     let weight = lin.weight().narrow(1, start, width)?;
-    let part = Linear::new(weight, lin.bias().filter(|_| bias).cloned());
-    apply_linear(&part, x)
+    linear(x, &weight, lin.bias().filter(|_| bias), None)
 }
 
 /// The `[n_out, n_in]` matrix of 1-D bilinear resampling with PyTorch's

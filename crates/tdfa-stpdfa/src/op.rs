@@ -90,7 +90,37 @@ pub fn deformable_sample(
     weights: &Tensor,
     path: OpPath,
 ) -> Result<Tensor> {
+    sample_op(value, locations, weights, path, false)
+}
+
+/// [`deformable_sample`] at `offsets` from each query's own cell: the
+/// queries are the value map's cells (`Q = H W`, query `q` at `(q / W, q %
+/// W)`), so the locations are `offsets + reference_points`. The CPU
+/// kernel adds the cell itself: no location tensor is built, and none is
+/// kept for the backward (the gradient of the offsets is the locations').
+pub fn deformable_sample_from_cells(
+    value: &Tensor,
+    offsets: &Tensor,
+    weights: &Tensor,
+    path: OpPath,
+) -> Result<Tensor> {
+    sample_op(value, offsets, weights, path, true)
+}
+
+fn sample_op(
+    value: &Tensor,
+    locations: &Tensor,
+    weights: &Tensor,
+    path: OpPath,
+    from_cells: bool,
+) -> Result<Tensor> {
     let dims = Dims::of(value, locations, weights)?;
+    if from_cells && dims.q != dims.h * dims.w {
+        return Err(Error::Mismatch(format!(
+            "offsets from the cells of {} queries on a {} x {} map",
+            dims.q, dims.h, dims.w
+        )));
+    }
     let fast = path == OpPath::Auto
         && value.device().is_cpu()
         && matches!(value.dtype(), DType::F32 | DType::F64);
@@ -106,8 +136,15 @@ pub fn deformable_sample(
         Ok(value.apply_op3(
             &locations.contiguous()?,
             &weights.contiguous()?,
-            DeformableSample { dims, token_major },
+            DeformableSample {
+                dims,
+                token_major,
+                from_cells,
+            },
         )?)
+    } else if from_cells {
+        let refs = crate::dfa::reference_points(dims.h, dims.w, locations)?;
+        reference(value, &locations.broadcast_add(&refs)?, weights, dims)
     } else {
         reference(value, locations, weights, dims)
     }
@@ -215,6 +252,9 @@ struct DeformableSample {
     /// The value argument is stored token-major: `[B, H, W, heads, Dh]`
     /// (the layout of the projection that produces it), else head-major.
     token_major: bool,
+    /// The locations are offsets from each query's own cell (`Q = H W`,
+    /// query `q` at `(q / W, q % W)`), added in the kernel.
+    from_cells: bool,
 }
 
 /// Where head `h` of item `b` starts in the value buffer and how far apart
@@ -229,16 +269,24 @@ fn value_at(d: &Dims, token_major: bool, b: usize, h: usize) -> (usize, usize) {
     }
 }
 
-/// Sample `s`'s attention weight and its corners on the map.
+/// Sample `s`'s attention weight and its corners on the map; with
+/// `from_cells`, its location is an offset from its query's cell.
 #[inline]
 fn sample<T: WithDType>(
     d: &Dims,
+    from_cells: bool,
     loc: &[T],
     attn: &[T],
     s: usize,
     cs: &mut [Corner; 4],
 ) -> (f64, usize) {
-    let n = corners(loc[2 * s].to_f64(), loc[2 * s + 1].to_f64(), d.h, d.w, cs);
+    let (mut r, mut c) = (loc[2 * s].to_f64(), loc[2 * s + 1].to_f64());
+    if from_cells {
+        let q = (s / (d.heads * d.points)) % d.q;
+        r += (q / d.w) as f64;
+        c += (q % d.w) as f64;
+    }
+    let n = corners(r, c, d.h, d.w, cs);
     (attn[s].to_f64(), n)
 }
 
@@ -250,7 +298,13 @@ fn axpy<T: WithDType>(y: &mut [T], k: T, x: &[T]) {
     }
 }
 
-fn forward<T: WithDType>(d: Dims, token_major: bool, value: &[T], loc: &[T], attn: &[T]) -> Vec<T> {
+fn forward<T: WithDType>(
+    d: Dims,
+    (token_major, from_cells): (bool, bool),
+    value: &[T],
+    loc: &[T],
+    attn: &[T],
+) -> Vec<T> {
     let mut out = vec![T::zero(); d.b * d.q * d.heads * d.dh];
     out.par_chunks_mut(d.heads * d.dh)
         .enumerate()
@@ -262,7 +316,7 @@ fn forward<T: WithDType>(d: Dims, token_major: bool, value: &[T], loc: &[T], att
                 let o = &mut o[h * d.dh..(h + 1) * d.dh];
                 for p in 0..d.points {
                     let s = (bq * d.heads + h) * d.points + p;
-                    let (a, n) = sample(&d, loc, attn, s, &mut cs);
+                    let (a, n) = sample(&d, from_cells, loc, attn, s, &mut cs);
                     for c in &cs[..n] {
                         let at = base + c.idx * step;
                         axpy(o, T::from_f64(a * c.w), &value[at..at + d.dh]);
@@ -285,7 +339,7 @@ fn dot<T: WithDType>(a: &[T], b: &[T]) -> f64 {
 /// Gradients for the locations and the weights, per query.
 fn backward_samples<T: WithDType>(
     d: Dims,
-    token_major: bool,
+    (token_major, from_cells): (bool, bool),
     value: &[T],
     loc: &[T],
     attn: &[T],
@@ -306,7 +360,7 @@ fn backward_samples<T: WithDType>(
                 let g = &grad[(bq * d.heads + h) * d.dh..(bq * d.heads + h + 1) * d.dh];
                 for p in 0..d.points {
                     let s = (bq * d.heads + h) * d.points + p;
-                    let (a, n) = sample(&d, loc, attn, s, &mut cs);
+                    let (a, n) = sample(&d, from_cells, loc, attn, s, &mut cs);
                     let (mut sa, mut sr, mut sc) = (0.0, 0.0, 0.0);
                     for c in &cs[..n] {
                         let at = base + c.idx * step;
@@ -326,7 +380,13 @@ fn backward_samples<T: WithDType>(
 }
 
 /// The gradient for the values, one (item, head) map per task.
-fn backward_values<T: WithDType>(d: Dims, loc: &[T], attn: &[T], grad: &[T]) -> Vec<T> {
+fn backward_values<T: WithDType>(
+    d: Dims,
+    from_cells: bool,
+    loc: &[T],
+    attn: &[T],
+    grad: &[T],
+) -> Vec<T> {
     let plane = d.h * d.w * d.dh;
     let mut g_value = vec![T::zero(); d.b * d.heads * plane];
     g_value
@@ -340,7 +400,7 @@ fn backward_values<T: WithDType>(d: Dims, loc: &[T], attn: &[T], grad: &[T]) -> 
                 let g = &grad[(bq * d.heads + h) * d.dh..(bq * d.heads + h + 1) * d.dh];
                 for p in 0..d.points {
                     let s = (bq * d.heads + h) * d.points + p;
-                    let (a, n) = sample(&d, loc, attn, s, &mut cs);
+                    let (a, n) = sample(&d, from_cells, loc, attn, s, &mut cs);
                     for c in &cs[..n] {
                         axpy(
                             &mut gv[c.idx * d.dh..(c.idx + 1) * d.dh],
@@ -372,7 +432,7 @@ impl CustomOp3 for DeformableSample {
         let shape = Shape::from((d.b, d.q, d.heads, d.dh));
         let out = on_float!(s1, OP, T => forward::<T>(
             d,
-            self.token_major,
+            (self.token_major, self.from_cells),
             contiguous(s1, l1, OP)?,
             contiguous(s2, l2, OP)?,
             contiguous(s3, l3, OP)?,
@@ -393,11 +453,11 @@ impl CustomOp3 for DeformableSample {
         let device = value.device();
         let (gl, ga, gv) = on_float_tensors!(OP, [value, locations, weights, &grad], T, s => {
             let (v, l, a, g): (&[T], _, _, _) = (s[0], s[1], s[2], s[3]);
-            let (gl, ga) = backward_samples(d, self.token_major, v, l, a, g);
+            let (gl, ga) = backward_samples(d, (self.token_major, self.from_cells), v, l, a, g);
             (
                 Tensor::from_vec(gl, locations.shape(), device)?,
                 Tensor::from_vec(ga, weights.shape(), device)?,
-                Tensor::from_vec(backward_values(d, l, a, g), (d.b, d.heads, d.h, d.w, d.dh), device)?,
+                Tensor::from_vec(backward_values(d, self.from_cells, l, a, g), (d.b, d.heads, d.h, d.w, d.dh), device)?,
             )
         });
         // The value gradient is computed head-major (one task a map) and
