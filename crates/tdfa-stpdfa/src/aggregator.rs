@@ -139,13 +139,14 @@ impl Stpdfa {
                 .ok_or_else(|| Error::Mismatch(format!("no level {l}")))?;
             let (_, _, h, w) = level.dims4()?;
             let tokens = to_tokens(level)?;
+            // Two views: the older frames are one batch (frame-major).
             let current = tokens.narrow(0, (k - 1) * b, b)?;
-            let older: Vec<Tensor> = (0..k - 1)
-                .map(|f| tokens.narrow(0, f * b, b))
-                .collect::<candle::Result<_>>()?;
+            let older = (k > 1)
+                .then(|| tokens.narrow(0, 0, (k - 1) * b))
+                .transpose()?;
             let a = layer.forward(
                 &current,
-                &older,
+                older.as_ref(),
                 above.as_ref().map(|(a, hw)| (a, *hw)),
                 (h, w),
                 rng.as_deref_mut(),

@@ -27,6 +27,8 @@ struct FusedBatchNorm {
     rstd: Arc<Vec<f64>>,
     /// `(N, C, H W)`.
     dims: (usize, usize, usize),
+    /// A ReLU after it (the graph then keeps one result, not two).
+    relu: bool,
 }
 
 /// Per channel of `x` `[N, C, P]`: the mean and the biased variance, in f64.
@@ -63,7 +65,8 @@ fn forward<T: WithDType>(op: &FusedBatchNorm, x: &[T], g: &[T], b: &[T]) -> Vec<
             let k = op.rstd[ch] * g[ch].to_f64();
             let shift = b[ch].to_f64() - op.mean[ch] * k;
             for (o, x) in o.iter_mut().zip(x) {
-                *o = T::from_f64(x.to_f64() * k + shift);
+                let y = x.to_f64() * k + shift;
+                *o = T::from_f64(if op.relu { y.max(0.0) } else { y });
             }
         });
     out
@@ -141,12 +144,19 @@ impl CustomOp3 for FusedBatchNorm {
         x: &Tensor,
         g: &Tensor,
         _b: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let grad = grad.contiguous()?;
-        let (dx, dg, db) = on_float_tensors!(OP, [x, g, &grad], T, s => {
-            let (dx, dg, db) = backward::<T>(self, s[0], s[1], s[2]);
+        let (grad, res) = (grad.contiguous()?, res.contiguous()?);
+        let (dx, dg, db) = on_float_tensors!(OP, [x, g, &grad, &res], T, s => {
+            // Through the ReLU: where the output is positive.
+            let masked: Option<Vec<T>> = self.relu.then(|| {
+                s[2].iter()
+                    .zip(s[3])
+                    .map(|(&d, &y)| if y.to_f64() > 0.0 { d } else { T::from_f64(0.0) })
+                    .collect()
+            });
+            let (dx, dg, db) = backward::<T>(self, s[0], s[1], masked.as_deref().unwrap_or(s[2]));
             (
                 Tensor::from_vec(dx, x.shape(), x.device())?,
                 Tensor::from_vec(dg, g.shape(), x.device())?,
@@ -160,12 +170,18 @@ impl CustomOp3 for FusedBatchNorm {
 /// `bn` in training on `x` `[N, C, H, W]`: normalised by the batch's
 /// statistics, the running ones moved by `momentum` (the new batch's
 /// weight; the running variance takes the unbiased one), as candle-nn's
-/// `BatchNorm::forward_train`. On the CPU (f32, f64) with affine
-/// parameters one fused op; candle-nn's otherwise.
-pub(crate) fn batch_norm_train(bn: &BatchNorm, momentum: f64, x: &Tensor) -> Result<Tensor> {
+/// `BatchNorm::forward_train`; then a ReLU if `relu`. On the CPU (f32,
+/// f64) with affine parameters one fused op; candle-nn's otherwise.
+pub(crate) fn batch_norm_train(
+    bn: &BatchNorm,
+    momentum: f64,
+    x: &Tensor,
+    relu: bool,
+) -> Result<Tensor> {
     let cpu = x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64);
     let Some((gamma, beta)) = bn.weight_and_bias().filter(|_| cpu) else {
-        return Ok(candle_nn::ModuleT::forward_t(bn, x, true)?);
+        let y = candle_nn::ModuleT::forward_t(bn, x, true)?;
+        return Ok(if relu { y.relu()? } else { y });
     };
     let (n, c, h, w) = x.dims4()?;
     if gamma.dims() != [c] || n * h * w == 0 {
@@ -200,6 +216,7 @@ pub(crate) fn batch_norm_train(bn: &BatchNorm, momentum: f64, x: &Tensor) -> Res
                 .collect(),
         ),
         dims,
+        relu,
     };
     Ok(x.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, op)?)
 }
@@ -225,7 +242,13 @@ mod tests {
             ..Default::default()
         };
         for (dtype, tol) in [(DType::F64, 1e-10), (DType::F32, 1e-4)] {
-            for (n, c, h, w) in [(3, 4, 5, 7), (1, 2, 1, 3), (2, 3, 6, 6)] {
+            // With the ReLU too (against candle-nn's and candle's ReLU).
+            for ((n, c, h, w), relu) in [
+                ((3, 4, 5, 7), false),
+                ((3, 4, 5, 7), true),
+                ((1, 2, 1, 3), false),
+                ((2, 3, 6, 6), true),
+            ] {
                 // Two BatchNorms with the same parameters: candle-nn's and ours.
                 let make = || {
                     let vars = VarMap::new();
@@ -258,8 +281,9 @@ mod tests {
                     Var::from_tensor(&x0).unwrap(),
                 );
                 let ya = theirs.forward_t(xa.as_tensor(), true).unwrap();
-                let yb = batch_norm_train(&ours, momentum, xb.as_tensor()).unwrap();
-                let what = format!("{dtype:?} {n}x{c}x{h}x{w}");
+                let ya = if relu { ya.relu().unwrap() } else { ya };
+                let yb = batch_norm_train(&ours, momentum, xb.as_tensor(), relu).unwrap();
+                let what = format!("{dtype:?} {n}x{c}x{h}x{w} relu {relu}");
                 assert!(max_diff(&ya, &yb) < tol, "values {what}");
                 for stat in ["running_mean", "running_var"] {
                     let a = vars_a.data().lock().unwrap()[stat].as_tensor().clone();

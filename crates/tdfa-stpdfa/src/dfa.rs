@@ -5,14 +5,13 @@ use candle_nn::{Init, Linear, Module, VarBuilder};
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::StpdfaConfig;
-use crate::dropout::dropout;
+use crate::dropout::dropout_add;
 use crate::error::Result;
-use crate::nn::{
-    LayerNorm, apply_linear, from_tokens, linear_part, linear_relu_dropout, linear_xavier,
-    to_tokens, upsample_bilinear,
-};
+use crate::ffn::ffn_residual;
+use crate::nn::{LayerNorm, apply_linear, linear_part, linear_part_onto, linear_xavier};
 use crate::op::{OpPath, deformable_sample_from_cells};
 use crate::softmax::softmax_last_dim;
+use crate::upsample::upsample_tokens;
 
 /// Deformable attention, single scale (Deformable DETR): from a query
 /// `D`, per head and point an offset from the query's cell and a weight
@@ -92,29 +91,38 @@ impl DeformableAttention {
         self
     }
 
-    /// `query` `[B, n, c]` attends to `source` `[B, n, c]`, both on an
-    /// `h x w` grid (`n = h w`); the sampling offsets are from each
-    /// query's cell ([`reference_points`]).
+    /// `query` `[G B, n, c]` attends to `source` `[G B, n, c]`, both on
+    /// an `h x w` grid (`n = h w`) and both `G` frames of `B` items
+    /// (frame-major); the sampling offsets are from each query's cell
+    /// ([`reference_points`]). Returns the sum over the frames, `[B, n,
+    /// c]`: the op sums the frames' samples, and the output projection,
+    /// linear, runs once on that sum with its bias once a frame.
     pub fn forward(
         &self,
         query: &Tensor,
         source: &Tensor,
         (h, w): (usize, usize),
+        frames: usize,
     ) -> Result<Tensor> {
-        let (b, n, c) = query.dims3()?;
+        let (gb, n, c) = query.dims3()?;
         let dh = c / self.heads;
-        // `[B, heads, H, W, Dh]` as a view of the projection's token-major
-        // layout: the CPU kernel reads it without a copy.
+        // `[G B, heads, H, W, Dh]` as a view of the projection's
+        // token-major layout: the CPU kernel reads it without a copy.
         let value = apply_linear(&self.value_proj, source)?
-            .reshape((b, h, w, self.heads, dh))?
+            .reshape((gb, h, w, self.heads, dh))?
             .permute((0, 3, 1, 2, 4))?;
         let offsets =
-            apply_linear(&self.offsets, query)?.reshape((b, n, self.heads, self.points, 2))?;
-        let attn = apply_linear(&self.weights, query)?.reshape((b, n, self.heads, self.points))?;
+            apply_linear(&self.offsets, query)?.reshape((gb, n, self.heads, self.points, 2))?;
+        let attn = apply_linear(&self.weights, query)?.reshape((gb, n, self.heads, self.points))?;
         let attn = softmax_last_dim(&attn)?;
-        let out =
-            deformable_sample_from_cells(&value, &offsets, &attn, self.path)?.reshape((b, n, c))?;
-        apply_linear(&self.output_proj, &out)
+        let out = deformable_sample_from_cells(&value, &offsets, &attn, frames, self.path)?
+            .reshape((gb / frames.max(1), n, c))?;
+        let bias = self
+            .output_proj
+            .bias()
+            .map(|b| b.affine(frames as f64, 0.0))
+            .transpose()?;
+        apply_linear(&Linear::new(self.output_proj.weight().clone(), bias), &out)
     }
 }
 
@@ -181,11 +189,12 @@ impl DfaLayer {
         }
     }
 
-    /// Eq. 6-9 and the post-LN block: `current` is `F_{t,l}` and `older`
-    /// the `F^a_{t-k,l}`, tokens `[B, n, c]` on the `hw` grid; `coarser`
-    /// the previous layer's output, tokens on its own (coarser) grid.
-    /// Training is `rng`: dropout draws its masks from it; `None` is
-    /// evaluation.
+    /// Eq. 6-9 and the post-LN block: `current` is `F_{t,l}`, tokens
+    /// `[B, n, c]` on the `hw` grid, and `older` the `F^a_{t-k,l}`, the
+    /// K - 1 older frames' tokens as one `[(K - 1) B, n, c]`, frame-major
+    /// (none for a window of one scan); `coarser` the previous layer's
+    /// output, tokens on its own (coarser) grid. Training is `rng`:
+    /// dropout draws its masks from it; `None` is evaluation.
     ///
     /// The concatenations of eq. 7 and 8 are never built: a linear of a
     /// concatenation is the sum of its column blocks' products, so
@@ -193,38 +202,47 @@ impl DfaLayer {
     /// per cell, commutes with the bilinear upsampling, whose weights sum
     /// to one: it runs on the coarser grid, and half the channels are
     /// upsampled), and `Q_l`'s part of `D_{t-k,l}` is computed once for
-    /// all older frames.
+    /// all older frames. The older frames go through the attention as one
+    /// batch, and the sum of eq. 9 is the sampling op's.
     pub fn forward(
         &self,
         current: &Tensor,
-        older: &[Tensor],
+        older: Option<&Tensor>,
         coarser: Option<(&Tensor, (usize, usize))>,
         hw: (usize, usize),
         mut rng: Option<&mut ChaCha8Rng>,
     ) -> Result<Tensor> {
         let query = self.query(current, coarser, hw)?;
-        let advanced = self.advanced(&query, older)?;
-        let mut sum: Option<Tensor> = None;
-        for (i, frame) in older.iter().enumerate() {
-            let m = match (&self.attention, advanced.get(i)) {
-                (Some((_, attention)), Some(d)) => attention.forward(d, frame, hw)?,
-                _ => frame.clone(),
-            };
-            sum = Some(match sum {
-                None => m,
-                Some(s) => (s + m)?,
-            });
-        }
+        let (b, n, c) = query.dims3()?;
+        let sum = match older {
+            None => None,
+            Some(older) => {
+                let frames = older.dim(0)? / b.max(1);
+                if frames == 0 || older.dims() != [frames * b, n, c] {
+                    return Err(crate::error::Error::Mismatch(format!(
+                        "older frames of {:?} for a current frame of {:?}",
+                        older.dims(),
+                        query.dims()
+                    )));
+                }
+                Some(match &self.attention {
+                    Some((_, attention)) => {
+                        let d = self.advanced(&query, older, frames)?;
+                        attention.forward(&d, older, hw, frames)?
+                    }
+                    None => older.reshape((frames, b, n, c))?.sum(0)?,
+                })
+            }
+        };
         let x = match sum {
-            Some(s) => (dropout(&s, self.dropout, rng.as_deref_mut())? + &query)?,
+            Some(s) => dropout_add(&s, &query, self.dropout, rng.as_deref_mut())?,
             None => query,
         };
         let x = self.norm1.forward(&x)?;
-        // The product, the ReLU and the dropout as one op.
-        let ffn = linear_relu_dropout(&self.ffn1, &x, self.dropout, rng.as_deref_mut())?;
-        let ffn = apply_linear(&self.ffn2, &ffn)?;
-        let ffn = dropout(&ffn, self.dropout, rng)?;
-        Ok(self.norm2.forward(&(x + ffn)?)?)
+        // The FFN and its residual as one op (its hidden layer recomputed
+        // in the backward rather than kept).
+        let x = ffn_residual(&x, &self.ffn1, &self.ffn2, self.dropout, rng)?;
+        Ok(self.norm2.forward(&x)?)
     }
 }
 
@@ -238,26 +256,29 @@ impl DfaLayer {
     ) -> Result<Tensor> {
         Ok(match (&self.query_proj, coarser) {
             (Some(proj), Some((a, (ah, aw)))) => {
-                let a = linear_part(proj, a, current.dim(D::Minus1)?, false)?;
-                let up = upsample_bilinear(&from_tokens(&a, ah, aw)?, h, w)?;
-                (linear_part(proj, current, 0, true)? + to_tokens(&up)?)?
+                // The bias on the coarser grid: the upsampling's weights
+                // sum to one, so it passes through unchanged.
+                let a = linear_part(proj, a, current.dim(D::Minus1)?, true)?;
+                let up = upsample_tokens(&a, (ah, aw), (h, w))?;
+                linear_part_onto(proj, current, 0, &up)?
             }
             _ => current.clone(),
         })
     }
 
-    /// `D_{t-k,l}` (eq. 8) for every older frame, `Q_l`'s part once; none
-    /// without deformable attention.
-    fn advanced(&self, query: &Tensor, older: &[Tensor]) -> Result<Vec<Tensor>> {
-        let Some((proj, _)) = self.attention.as_ref().filter(|_| !older.is_empty()) else {
-            return Ok(Vec::new());
+    /// `D_{t-k,l}` (eq. 8) of the `frames` older frames, `[(K - 1) B, n,
+    /// c]` like `older`, `Q_l`'s part once. Only with deformable attention.
+    fn advanced(&self, query: &Tensor, older: &Tensor, frames: usize) -> Result<Tensor> {
+        let Some((proj, _)) = self.attention.as_ref() else {
+            return Err(crate::error::Error::Mismatch(
+                "advanced queries without deformable attention".into(),
+            ));
         };
+        let (b, n, c) = query.dims3()?;
         let from_query = linear_part(proj, query, 0, true)?;
-        let c = query.dim(D::Minus1)?;
-        older
-            .iter()
-            .map(|frame| Ok((&from_query + linear_part(proj, frame, c, false)?)?))
-            .collect()
+        let d = linear_part_onto(proj, older, c, &from_query)?;
+        debug_assert_eq!(d.dims(), [frames * b, n, c]);
+        Ok(d)
     }
 }
 
@@ -302,13 +323,86 @@ mod tests {
         let (q_want, d_want) =
             queries_concatenated(&layer, &current, &frame, (&a, (ah, aw)), (h, w));
         let q = layer.query(&current, Some((&a, (ah, aw))), (h, w)).unwrap();
-        let d = layer
-            .advanced(&q, std::slice::from_ref(&frame))
-            .unwrap()
-            .remove(0);
+        let d = layer.advanced(&q, &frame, 1).unwrap();
         for (got, want) in [(&q, &q_want), (&d, &d_want)] {
             let diff = crate::cpu::max_abs_diff(got, want);
             assert!(diff < 1e-12, "{diff}");
         }
+    }
+
+    /// The attention over the older frames as one batch (the op's sum,
+    /// the output projection once with its bias once a frame) against
+    /// eq. 9 term by term: each frame through candle's linears, absolute
+    /// locations, the reference op and its own output projection, summed;
+    /// in values and in the gradients of every variable.
+    #[test]
+    fn the_batched_frames_equal_the_sum_of_each_frames_attention() {
+        use crate::op::{OpPath, deformable_sample};
+        use candle_nn::Module;
+
+        let cfg = StpdfaConfig::preset("tiny").unwrap();
+        let dev = &Device::Cpu;
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, DType::F64, dev);
+        let (c, (h, w), b, frames) = (16, (5, 6), 2, 2);
+        let layer = DfaLayer::new(c, None, &cfg, vb).unwrap();
+        // Offsets and weights away from their zero initialisation.
+        for (name, var) in vars.data().lock().unwrap().iter() {
+            let v = Tensor::rand(-0.3f64, 0.3, var.shape(), dev).unwrap();
+            if name.contains("offsets") || name.contains("weights") || name.contains("bias") {
+                var.set(&v).unwrap();
+            }
+        }
+        let (_, attention) = layer.attention.as_ref().unwrap();
+        let n = h * w;
+        let d = Tensor::rand(-1f64, 1.0, (frames * b, n, c), dev).unwrap();
+        let older = Tensor::rand(-1f64, 1.0, (frames * b, n, c), dev).unwrap();
+        let ours = attention.forward(&d, &older, (h, w), frames).unwrap();
+        let refs = super::reference_points(h, w, &d).unwrap();
+        let (heads, points) = (cfg.heads, cfg.points);
+        let mut theirs: Option<Tensor> = None;
+        for f in 0..frames {
+            let (df, of) = (
+                d.narrow(0, f * b, b).unwrap(),
+                older.narrow(0, f * b, b).unwrap(),
+            );
+            let value = attention.value_proj.forward(&of).unwrap();
+            let value = value.reshape((b, h, w, heads, c / heads)).unwrap();
+            let value = value.permute((0, 3, 1, 2, 4)).unwrap();
+            let loc = attention.offsets.forward(&df).unwrap();
+            let loc = loc.reshape((b, n, heads, points, 2)).unwrap();
+            let loc = loc.broadcast_add(&refs).unwrap();
+            let attn = attention.weights.forward(&df).unwrap();
+            let attn = attn.reshape((b, n, heads, points)).unwrap();
+            let attn = candle_nn::ops::softmax(&attn, candle::D::Minus1).unwrap();
+            let out = deformable_sample(&value, &loc, &attn, OpPath::Reference).unwrap();
+            let m = attention
+                .output_proj
+                .forward(&out.reshape((b, n, c)).unwrap())
+                .unwrap();
+            theirs = Some(match theirs {
+                None => m,
+                Some(s) => (s + m).unwrap(),
+            });
+        }
+        let theirs = theirs.unwrap();
+        assert_eq!(ours.dims(), &[b, n, c]);
+        let diff = crate::cpu::max_abs_diff(&ours, &theirs);
+        assert!(diff < 1e-12, "{diff}");
+        let probe = Tensor::rand(-1f64, 1.0, (b, n, c), dev).unwrap();
+        let grads = |y: &Tensor| (y * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let (ga, gb) = (grads(&ours), grads(&theirs));
+        let mut checked = 0;
+        for (name, var) in vars.data().lock().unwrap().iter() {
+            if !name.starts_with("attention.") {
+                continue;
+            }
+            checked += 1;
+            let (a, b) = (ga.get(var.as_tensor()), gb.get(var.as_tensor()));
+            let diff = crate::cpu::max_abs_diff(a.unwrap(), b.unwrap());
+            assert!(diff < 1e-12, "{name}: {diff}");
+        }
+        // The four projections' weights and biases.
+        assert_eq!(checked, 8);
     }
 }

@@ -1,6 +1,6 @@
 //! Inverted dropout as one CPU op whose mask is kept as bits, and the
-//! mask's ReLU-and-dropout kernels for the FFN's fused first layer
-//! (`linear.rs`).
+//! mask's ReLU-and-dropout kernels for the FFN's hidden layer
+//! (`ffn.rs`).
 //!
 //! The composed form (`x * mask`) keeps a mask tensor of `x`'s size in the
 //! graph, and candle's backward of the product computes the mask's
@@ -8,7 +8,7 @@
 //! with the FFN's dropouts at level 0 that was gigabytes a training step.
 //! Here the graph keeps the output and one bit an element.
 
-use candle::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor, WithDType};
+use candle::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
 use rand_chacha::ChaCha8Rng;
 use rand_chacha::rand_core::Rng;
 use rayon::prelude::*;
@@ -45,6 +45,15 @@ impl Mask {
         Self {
             keep: words,
             scale: 1.0 / keep,
+        }
+    }
+
+    /// Element `i`'s factor: the scale where kept, else 0.
+    pub(crate) fn factor<T: WithDType>(&self, i: usize) -> T {
+        if self.kept(i) {
+            T::from_f64(self.scale)
+        } else {
+            T::zero()
         }
     }
 
@@ -102,22 +111,39 @@ pub(crate) fn relu_dropout_grad<T: WithDType>(y: &[T], g: &[T], mask: Option<&Ma
 struct Dropout(Mask);
 
 impl Dropout {
-    /// `x` (the input, or the output's gradient) times the mask's factors:
-    /// `scale` where kept, else 0.
-    fn apply<T: WithDType>(&self, x: &[T]) -> Vec<T> {
+    /// `x` (the input, or the output's gradient) times the mask's factors
+    /// (`scale` where kept, else 0), onto `residual` if given.
+    fn apply<T: WithDType>(&self, x: &[T], residual: Option<&[T]>) -> Vec<T> {
         let scale = T::from_f64(self.0.scale);
-        let mut out = vec![T::zero(); x.len()];
+        let mut out = match residual {
+            Some(r) => r.to_vec(),
+            None => vec![T::zero(); x.len()],
+        };
         out.par_chunks_mut(CHUNK)
             .zip(x.par_chunks(CHUNK))
             .enumerate()
             .for_each(|(c, (out, x))| {
                 for (k, (o, &x)) in out.iter_mut().zip(x).enumerate() {
                     if self.0.kept(c * CHUNK + k) {
-                        *o = x * scale;
+                        *o += x * scale;
                     }
                 }
             });
         out
+    }
+
+    fn input_grad(&self, x: &Tensor, grad: &Tensor) -> candle::Result<Tensor> {
+        let grad = grad.contiguous()?;
+        if grad.elem_count() != x.elem_count() {
+            return Err(candle::Error::Msg(format!(
+                "{OP}: a gradient of {:?} for an input of {:?}",
+                grad.dims(),
+                x.dims()
+            )));
+        }
+        Ok(on_float_tensors!(OP, [&grad], T, s => {
+            Tensor::from_vec(self.apply::<T>(s[0], None), x.shape(), x.device())?
+        }))
     }
 }
 
@@ -127,23 +153,50 @@ impl CustomOp1 for Dropout {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle::Result<(CpuStorage, Shape)> {
-        let out = on_float!(s, OP, T => self.apply::<T>(contiguous(s, l, OP)?));
+        let out = on_float!(s, OP, T => self.apply::<T>(contiguous(s, l, OP)?, None));
         Ok((out, l.shape().clone()))
     }
 
     fn bwd(&self, x: &Tensor, _y: &Tensor, grad: &Tensor) -> candle::Result<Option<Tensor>> {
-        let grad = grad.contiguous()?;
-        if grad.elem_count() != x.elem_count() {
+        Ok(Some(self.input_grad(x, grad)?))
+    }
+}
+
+/// Dropout onto a residual: `residual + dropout(x)`.
+impl CustomOp2 for Dropout {
+    fn name(&self) -> &'static str {
+        OP
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        if l1.shape() != l2.shape() {
             return Err(candle::Error::Msg(format!(
-                "{OP}: a gradient of {:?} for an input of {:?}",
-                grad.dims(),
-                x.dims()
+                "{OP}: a residual of {:?} for an input of {:?}",
+                l2.dims(),
+                l1.dims()
             )));
         }
-        let dx = on_float_tensors!(OP, [&grad], T, s => {
-            Tensor::from_vec(self.apply::<T>(s[0]), x.shape(), x.device())?
-        });
-        Ok(Some(dx))
+        let out = on_float!(s1, OP, T => self.apply::<T>(
+            contiguous(s1, l1, OP)?,
+            Some(contiguous(s2, l2, OP)?),
+        ));
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        _residual: &Tensor,
+        _y: &Tensor,
+        grad: &Tensor,
+    ) -> candle::Result<(Option<Tensor>, Option<Tensor>)> {
+        Ok((Some(self.input_grad(x, grad)?), Some(grad.clone())))
     }
 }
 
@@ -165,6 +218,28 @@ pub fn dropout(x: &Tensor, p: f32, rng: Option<&mut ChaCha8Rng>) -> Result<Tenso
     mask.apply_composed(x, false)
 }
 
+/// `residual + dropout(x)` (a residual block's sum), as [`dropout`] and
+/// from the same draws; on the CPU one op, so that the graph keeps the
+/// sum alone.
+pub(crate) fn dropout_add(
+    x: &Tensor,
+    residual: &Tensor,
+    p: f32,
+    rng: Option<&mut ChaCha8Rng>,
+) -> Result<Tensor> {
+    let rng = match rng {
+        Some(rng) if p > 0.0 => rng,
+        _ => return Ok((x + residual)?),
+    };
+    let mask = Mask::draw(x.elem_count(), p, rng);
+    if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
+        return Ok(x
+            .contiguous()?
+            .apply_op2(&residual.contiguous()?, Dropout(mask))?);
+    }
+    Ok((mask.apply_composed(x, false)? + residual)?)
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     #![allow(clippy::unwrap_used)]
@@ -173,7 +248,7 @@ pub(crate) mod tests {
     use rand_chacha::ChaCha8Rng;
     use rand_chacha::rand_core::{Rng, SeedableRng};
 
-    use super::dropout;
+    use super::{dropout, dropout_add};
     use crate::cpu::max_abs_diff;
 
     /// The composed form: `relu(x)` (or `x`) times the mask as a tensor,
@@ -234,6 +309,20 @@ pub(crate) mod tests {
                 };
                 let d = max_abs_diff(&grad(&ours, &a), &grad(&theirs, &b));
                 assert!(d < tol, "gradient {dtype:?} {n}: {d}");
+                // Onto a residual: the same mask, and the residual's
+                // gradient the output's.
+                let r = Var::from_tensor(&probe.affine(0.5, 0.1).unwrap()).unwrap();
+                let (mut ra, mut rb) = (ChaCha8Rng::seed_from_u64(9), ChaCha8Rng::seed_from_u64(9));
+                let ours = dropout_add(a.as_tensor(), &r, p, Some(&mut ra)).unwrap();
+                let theirs = (composed(b.as_tensor(), p, false, &mut rb) + r.as_tensor()).unwrap();
+                assert!(
+                    max_abs_diff(&ours, &theirs) < tol,
+                    "{dtype:?} {n} + residual"
+                );
+                let d = max_abs_diff(&grad(&ours, &a), &grad(&theirs, &b));
+                assert!(d < tol, "gradient {dtype:?} {n} + residual: {d}");
+                let d = max_abs_diff(&grad(&ours, &r), &probe);
+                assert!(d < tol, "residual's gradient {dtype:?} {n}: {d}");
             }
         }
     }

@@ -5,8 +5,8 @@ use candle_nn::{Init, Linear, VarBuilder};
 
 use crate::config::StpdfaConfig;
 use crate::error::Result;
+use crate::ffn::mlp;
 use crate::gem::gem;
-use crate::nn::apply_linear;
 
 /// `[B, n, C]` tokens to a unit-norm descriptor `[B, d]`: Linear(C -> d),
 /// ReLU, Linear(d -> d) per cell, then generalised mean pooling
@@ -38,7 +38,8 @@ impl GemHead {
 
     /// The descriptors of tokens `[B, n, C]`.
     pub fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
-        let x = apply_linear(&self.fc2, &apply_linear(&self.fc1, tokens)?.relu()?)?;
+        // One op; its hidden layer is recomputed in the backward.
+        let x = mlp(tokens, &self.fc1, &self.fc2)?;
         let gem = gem(&x, &self.p, self.eps, false)?;
         let norm = gem.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?;
         Ok(gem.broadcast_div(&norm)?)

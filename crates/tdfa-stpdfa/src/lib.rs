@@ -38,7 +38,9 @@ mod conv;
 mod cpu;
 mod dfa;
 mod dropout;
+mod elementwise;
 mod error;
+mod ffn;
 mod gem;
 mod head;
 mod layer_norm;
@@ -47,6 +49,7 @@ mod nn;
 mod op;
 mod pyramid;
 mod softmax;
+mod upsample;
 
 pub use aggregator::Stpdfa;
 pub use config::{LEVELS, StpdfaConfig};

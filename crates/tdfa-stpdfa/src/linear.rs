@@ -1,5 +1,8 @@
 //! A linear layer on the CPU as one op: `y = x W^T + b` by one `gemm`
-//! call onto rows that already hold the bias, with its own backward.
+//! call onto rows that already hold the bias, with its own backward. The
+//! bias may be an addend of several rows, repeated over blocks of the
+//! output's rows: `y = x W^T + A` for a tensor `A` (a projection's other
+//! column block, computed once for several frames).
 //!
 //! candle-nn's `Linear` is a product and then a broadcast addition: two
 //! passes, and two outputs of the full size that the autograd graph keeps
@@ -12,18 +15,16 @@
 use candle::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor, WithDType};
 
 use crate::cpu::{View, contiguous, matmul_into, on_float, on_float_tensors};
-use crate::dropout::{Mask, relu_dropout_grad, relu_dropout_in_place};
 
 const OP: &str = "linear";
 
-/// `[m, in] x [out, in]^T (+ [out])`, then a ReLU and a dropout when
-/// `relu` (the FFN's first layer).
+/// `[m, in] x [out, in]^T (+ [rows, out], repeated over the `m / rows`
+/// blocks of rows; a bias is `rows = 1`).
 struct LinearOp {
     m: usize,
     inp: usize,
     out: usize,
-    /// A ReLU after the product, and the dropout mask after it if any.
-    relu: Option<Option<Mask>>,
+    rows: usize,
 }
 
 /// A 2-D weight's view (any strides, as a narrow leaves them).
@@ -37,7 +38,7 @@ fn weight_view(l: &Layout, (out, inp): (usize, usize)) -> candle::Result<View> {
 }
 
 impl LinearOp {
-    /// `x W^T`, onto `bias`'s rows when given.
+    /// `x W^T`, onto `bias`'s rows (repeated) when given.
     fn forward<T: WithDType>(
         &self,
         x: &[T],
@@ -47,10 +48,10 @@ impl LinearOp {
         let (m, inp, out) = (self.m, self.inp, self.out);
         let wv = weight_view(wl, (out, inp))?;
         let mut y = match bias {
-            Some(b) if b.len() == out => b.repeat(m),
+            Some(b) if b.len() == self.rows * out && m % self.rows == 0 => b.repeat(m / self.rows),
             Some(b) => {
                 return Err(candle::Error::Msg(format!(
-                    "{OP}: a bias of {}, expected {out}",
+                    "{OP}: an addend of {} for {m} rows of {out}",
                     b.len()
                 )));
             }
@@ -67,14 +68,11 @@ impl LinearOp {
             w,
             View::new(wv.off, wv.cs, wv.rs),
         )?;
-        if let Some(mask) = &self.relu {
-            relu_dropout_in_place(&mut y, mask.as_ref());
-        }
         Ok(y)
     }
 
-    /// The gradients of `x` (`g W`), of `W` (`g^T x`) and of the bias
-    /// (`g`'s column sums) from the output's gradient `g`.
+    /// The gradients of `x` (`g W`), of `W` (`g^T x`) and of the bias or
+    /// addend (`g`'s blocks of rows summed) from the output's gradient `g`.
     fn backward<T: WithDType>(
         &self,
         x: &[T],
@@ -105,24 +103,25 @@ impl LinearOp {
             x,
             View::new(0, inp, 1),
         )?;
-        let mut db = vec![0f64; out];
-        for row in g.chunks_exact(out) {
-            for (s, v) in db.iter_mut().zip(row) {
+        let mut db = vec![0f64; self.rows * out];
+        for block in g.chunks_exact(self.rows * out) {
+            for (s, v) in db.iter_mut().zip(block) {
                 *s += v.to_f64();
             }
         }
         Ok((dx, dw, db.into_iter().map(T::from_f64).collect()))
     }
 
-    /// The backward on tensors: `[dx, dW, db]` (`y` the output).
+    /// The backward on tensors: `[dx, dW, db]`, `db` shaped as `b` (the
+    /// bias or addend; `None`: a bias of `out`).
     fn grads(
         &self,
         x: &Tensor,
         w: &Tensor,
-        y: &Tensor,
+        b: Option<&Tensor>,
         grad: &Tensor,
     ) -> candle::Result<[Tensor; 3]> {
-        let (x, grad, y) = (x.contiguous()?, grad.contiguous()?, y.contiguous()?);
+        let (x, grad) = (x.contiguous()?, grad.contiguous()?);
         // The weight's whole storage and its view (which may skip columns).
         let (guard, wl) = w.storage_and_layout();
         let wv = weight_view(wl, (self.out, self.inp))?;
@@ -130,15 +129,15 @@ impl LinearOp {
             return Err(candle::Error::Msg(format!("{OP} runs on the CPU only")));
         };
         let dev = x.device();
-        Ok(on_float_tensors!(OP, [&x, &grad, &y], T, s => {
-            // Through the ReLU and the dropout first, from the output.
-            let through = self.relu.as_ref().map(|m| relu_dropout_grad(s[2], s[1], m.as_ref()));
-            let g = through.as_deref().unwrap_or(s[1]);
-            let (dx, dw, db) = self.backward::<T>(s[0], ws.as_slice::<T>()?, wv, g)?;
+        Ok(on_float_tensors!(OP, [&x, &grad], T, s => {
+            let (dx, dw, db) = self.backward::<T>(s[0], ws.as_slice::<T>()?, wv, s[1])?;
             [
                 Tensor::from_vec(dx, x.shape(), dev)?,
                 Tensor::from_vec(dw, (self.out, self.inp), dev)?,
-                Tensor::from_vec(db, self.out, dev)?,
+                match b {
+                    Some(b) => Tensor::from_vec(db, b.shape(), dev)?,
+                    None => Tensor::from_vec(db, self.out, dev)?,
+                },
             ]
         }))
     }
@@ -164,10 +163,10 @@ impl CustomOp2 for LinearOp {
         &self,
         x: &Tensor,
         w: &Tensor,
-        y: &Tensor,
+        _y: &Tensor,
         grad: &Tensor,
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>)> {
-        let [dx, dw, _] = self.grads(x, w, y, grad)?;
+        let [dx, dw, _] = self.grads(x, w, None, grad)?;
         Ok((Some(dx), Some(dw)))
     }
 }
@@ -198,11 +197,11 @@ impl CustomOp3 for LinearOp {
         &self,
         x: &Tensor,
         w: &Tensor,
-        _b: &Tensor,
-        y: &Tensor,
+        b: &Tensor,
+        _y: &Tensor,
         grad: &Tensor,
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let [dx, dw, db] = self.grads(x, w, y, grad)?;
+        let [dx, dw, db] = self.grads(x, w, Some(b), grad)?;
         Ok((Some(dx), Some(dw), Some(db)))
     }
 }
@@ -219,13 +218,12 @@ pub(crate) fn applies(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> boo
 }
 
 /// `x W^T + b` for `x` `[m, in]` and `weight` `[out, in]` (any strides)
-/// as one op on the CPU (f32, f64; see [`applies`]), then `relu`'s ReLU
-/// and dropout mask if given.
+/// as one op on the CPU (f32, f64; see [`applies`]); `bias` is `[out]` or
+/// an addend `[rows, out]` repeated over the `m / rows` blocks of rows.
 pub(crate) fn linear_2d(
     x: &Tensor,
     weight: &Tensor,
     bias: Option<&Tensor>,
-    relu: Option<Option<Mask>>,
 ) -> candle::Result<Tensor> {
     if !applies(x, weight, bias) {
         return Err(candle::Error::Msg(format!(
@@ -236,7 +234,14 @@ pub(crate) fn linear_2d(
     }
     let (m, inp) = x.dims2()?;
     let out = weight.dim(0)?;
-    let op = LinearOp { m, inp, out, relu };
+    let rows = bias.map_or(1, |b| b.elem_count() / out);
+    if bias.is_some_and(|b| b.dim(candle::D::Minus1).ok() != Some(out) || m % rows != 0) {
+        return Err(candle::Error::Msg(format!(
+            "{OP}: an addend of {:?} for {m} rows of {out}",
+            bias.map(|b| b.dims().to_vec())
+        )));
+    }
+    let op = LinearOp { m, inp, out, rows };
     let x = x.contiguous()?;
     match bias {
         Some(b) => x.apply_op3(weight, &b.contiguous()?, op),
@@ -279,7 +284,7 @@ mod tests {
                 let (x, w, b) = (rand(&[m, inp]), rand(&[out, wide]), rand(&[out]));
                 let part = w.narrow(1, start, inp).unwrap();
                 let bias_t = bias.then(|| b.as_tensor());
-                let ours = linear_2d(&x, &part, bias_t, None).unwrap();
+                let ours = linear_2d(&x, &part, bias_t).unwrap();
                 let mut theirs = x.matmul(&part.t().unwrap()).unwrap();
                 if bias {
                     theirs = theirs.broadcast_add(b.as_tensor()).unwrap();
@@ -303,50 +308,51 @@ mod tests {
         }
     }
 
-    /// The FFN's first layer (`nn::linear_relu_dropout`, one op) against
-    /// candle's product, addition, ReLU and the mask as a tensor, in
-    /// training (dropout) and in evaluation (the ReLU alone).
+    /// An addend of several rows repeated over blocks of the output (the
+    /// attention's advanced queries: `Q`'s block once for every older
+    /// frame) against candle's product and broadcast addition.
     #[test]
-    fn the_fused_relu_and_dropout_equal_the_composed_ops() {
-        use rand_chacha::ChaCha8Rng;
-        use rand_chacha::rand_core::SeedableRng;
-
+    fn an_addend_repeated_over_blocks_equals_the_broadcast_sum() {
         let dev = &Device::Cpu;
-        for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 1e-4)] {
-            for (m, inp, out, train) in [(9, 4, 16, true), (70, 8, 32, true), (5, 3, 7, false)] {
-                let rand = |d: &[usize]| {
-                    let t = Tensor::rand(-1f64, 1.0, d, dev).unwrap();
-                    Var::from_tensor(&t.to_dtype(dtype).unwrap()).unwrap()
-                };
-                let (x, w, b) = (rand(&[2, m, inp]), rand(&[out, inp]), rand(&[out]));
-                let lin =
-                    candle_nn::Linear::new(w.as_tensor().clone(), Some(b.as_tensor().clone()));
-                let (mut ra, mut rb) = (ChaCha8Rng::seed_from_u64(3), ChaCha8Rng::seed_from_u64(3));
-                let ours = crate::nn::linear_relu_dropout(&lin, &x, 0.3, train.then_some(&mut ra))
-                    .unwrap();
-                let pre = x
-                    .broadcast_matmul(&w.t().unwrap())
-                    .unwrap()
-                    .broadcast_add(&b)
-                    .unwrap();
-                let theirs = if train {
-                    crate::dropout::tests::composed(&pre, 0.3, true, &mut rb)
-                } else {
-                    pre.relu().unwrap()
-                };
-                assert_eq!(ours.dims(), &[2, m, out]);
-                assert!(max_abs_diff(&ours, &theirs) < tol, "{dtype:?} {m} {train}");
-                let probe = Tensor::rand(-1f64, 1.0, (2, m, out), dev)
-                    .unwrap()
-                    .to_dtype(dtype)
-                    .unwrap();
-                let grads = |y: &Tensor| (y * &probe).unwrap().sum_all().unwrap().backward();
-                let (ga, gb) = (grads(&ours).unwrap(), grads(&theirs).unwrap());
-                for v in [&x, &w, &b] {
-                    let d = max_abs_diff(gb.get(v).unwrap(), ga.get(v).unwrap());
-                    assert!(d < tol, "gradient, {dtype:?} {m} {train}: {d}");
-                }
+        for (groups, rows, inp, out) in [(1, 6, 4, 3), (3, 5, 8, 16), (2, 1, 3, 2)] {
+            let rand =
+                |d: &[usize]| Var::from_tensor(&Tensor::rand(-1f64, 1.0, d, dev).unwrap()).unwrap();
+            let (x, w, a) = (
+                rand(&[groups * rows, inp]),
+                rand(&[out, inp]),
+                rand(&[rows, out]),
+            );
+            let ours = linear_2d(&x, &w, Some(&a)).unwrap();
+            let theirs = x
+                .matmul(&w.t().unwrap())
+                .unwrap()
+                .reshape((groups, rows, out))
+                .unwrap()
+                .broadcast_add(&a)
+                .unwrap()
+                .reshape((groups * rows, out))
+                .unwrap();
+            assert!(max_abs_diff(&ours, &theirs) < 1e-12);
+            let probe = Tensor::rand(-1f64, 1.0, (groups * rows, out), dev).unwrap();
+            let grads = |y: &Tensor| (y * &probe).unwrap().sum_all().unwrap().backward();
+            let (ga, gb) = (grads(&ours).unwrap(), grads(&theirs).unwrap());
+            for v in [&x, &w, &a] {
+                let d = max_abs_diff(gb.get(v).unwrap(), ga.get(v).unwrap());
+                assert!(d < 1e-12, "gradient, {groups} x {rows}: {d}");
             }
         }
+        // Rows that do not divide the output's are an error.
+        let (x, w) = (
+            Tensor::ones((5, 2), DType::F64, dev).unwrap(),
+            Tensor::ones((3, 2), DType::F64, dev).unwrap(),
+        );
+        assert!(
+            linear_2d(
+                &x,
+                &w,
+                Some(&Tensor::ones((2, 3), DType::F64, dev).unwrap())
+            )
+            .is_err()
+        );
     }
 }

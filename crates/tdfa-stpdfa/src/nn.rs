@@ -4,9 +4,7 @@
 
 use candle::{D, DType, Device, Tensor};
 use candle_nn::{Init, Linear, Module, VarBuilder};
-use rand_chacha::ChaCha8Rng;
 
-use crate::dropout::Mask;
 use crate::error::Result;
 
 /// LayerNorm over the last dimension: one fused op with its own backward
@@ -84,61 +82,41 @@ pub fn linear_xavier(inp: usize, out: usize, vb: VarBuilder<'_>) -> Result<Linea
 /// product, 1.7x slower at the head's `[1, 13392, 256]`: benches/stpdfa.rs,
 /// `head`).
 pub(crate) fn apply_linear(lin: &Linear, x: &Tensor) -> Result<Tensor> {
-    linear(x, lin.weight(), lin.bias(), None)
+    linear(x, lin.weight(), lin.bias())
 }
 
-/// `dropout(relu(lin(x)))`, the FFN's first layer, as one op on the CPU:
-/// the graph keeps its output alone (the backward reads which elements
-/// passed from it). Dropout with probability `p` and a mask from `rng` in
-/// training; the ReLU alone without an `rng`.
-pub(crate) fn linear_relu_dropout(
-    lin: &Linear,
-    x: &Tensor,
-    p: f32,
-    rng: Option<&mut ChaCha8Rng>,
-) -> Result<Tensor> {
-    let (n_in, n_out) = (x.dim(D::Minus1)?, lin.weight().dim(0)?);
-    let mask = match rng {
-        Some(rng) if p > 0.0 && n_in > 0 => Some(Mask::draw(x.elem_count() / n_in * n_out, p, rng)),
-        _ => None,
-    };
-    linear(x, lin.weight(), lin.bias(), Some(mask))
-}
-
-/// `x weight^T + bias` on the last dimension of `x`, then a ReLU and
-/// dropout if `relu` says so; `weight` may be a view of columns of a
-/// wider matrix.
-fn linear(
-    x: &Tensor,
-    weight: &Tensor,
-    bias: Option<&Tensor>,
-    relu: Option<Option<Mask>>,
-) -> Result<Tensor> {
+/// `x weight^T + bias` on the last dimension of `x`; `weight` may be a
+/// view of columns of a wider matrix, and `bias` an addend of `x`'s shape
+/// but the last dimension's, or of its last `k` dimensions, repeated over
+/// the leading ones.
+fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     let dims = x.dims();
     let flat = if dims.len() < 2 {
         x.unsqueeze(0)?
     } else {
         x.flatten_to(dims.len() - 2)?
     };
-    let (y, relu) = match relu {
-        // The op consumes the mask; the fallback below needs it back, so
-        // the op is tried only where it applies.
-        relu if crate::linear::applies(&flat, weight, bias) => {
-            (crate::linear::linear_2d(&flat, weight, bias, relu)?, None)
-        }
-        relu => {
-            let y = flat.matmul(&weight.t()?)?;
-            let y = match bias {
-                Some(b) => y.broadcast_add(b)?,
-                None => y,
-            };
-            (y, relu)
-        }
+    // An addend as `[rows, out]`.
+    let bias = match bias {
+        Some(b) if b.rank() > 1 => Some(b.flatten_to(b.rank() - 2)?),
+        b => b.cloned(),
     };
-    let y = match relu {
-        Some(Some(mask)) => mask.apply_composed(&y, true)?,
-        Some(None) => y.relu()?,
-        None => y,
+    let bias = bias.as_ref();
+    let y = if crate::linear::applies(&flat, weight, bias) {
+        crate::linear::linear_2d(&flat, weight, bias)?
+    } else {
+        let y = flat.matmul(&weight.t()?)?;
+        match bias {
+            Some(b) if b.rank() == 2 => {
+                let (rows, out) = b.dims2()?;
+                let m = y.dim(0)?;
+                y.reshape((m / rows.max(1), rows, out))?
+                    .broadcast_add(b)?
+                    .reshape((m, out))?
+            }
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        }
     };
     let mut out = dims.to_vec();
     if let (Some(last), Ok((_, n))) = (out.last_mut(), y.dims2()) {
@@ -153,19 +131,43 @@ fn linear(
 pub(crate) fn linear_part(lin: &Linear, x: &Tensor, start: usize, bias: bool) -> Result<Tensor> {
     let width = x.dim(D::Minus1)?;
     let weight = lin.weight().narrow(1, start, width)?;
-    linear(x, &weight, lin.bias().filter(|_| bias), None)
+    linear(x, &weight, lin.bias().filter(|_| bias))
 }
 
-/// The `[n_out, n_in]` matrix of 1-D bilinear resampling with PyTorch's
-/// `align_corners = False` (pixel centres at `i + 0.5`, edges clamped).
+/// [`linear_part`] onto `addend` (in place of the bias): `x` `[G B, n,
+/// in]` gives `part(x) + addend` with `addend` `[B, n, out]` repeated over
+/// the `G` blocks, the sum of a concatenation's column blocks in one op
+/// (one output kept by the graph, where a product and a sum kept two).
+pub(crate) fn linear_part_onto(
+    lin: &Linear,
+    x: &Tensor,
+    start: usize,
+    addend: &Tensor,
+) -> Result<Tensor> {
+    let width = x.dim(D::Minus1)?;
+    let weight = lin.weight().narrow(1, start, width)?;
+    linear(x, &weight, Some(addend))
+}
+
+/// The two taps of every output position of 1-D bilinear resampling from
+/// `n_in` to `n_out` with PyTorch's `align_corners = False` (pixel centres
+/// at `i + 0.5`, edges clamped): `(i0, i1, f)`, weights `1 - f` and `f`.
+pub(crate) fn resample_taps(n_in: usize, n_out: usize) -> Vec<(usize, usize, f64)> {
+    let scale = n_in as f64 / n_out as f64;
+    (0..n_out)
+        .map(|o| {
+            let src = ((o as f64 + 0.5) * scale - 0.5).max(0.0);
+            let i0 = (src.floor() as usize).min(n_in.saturating_sub(1));
+            let i1 = (i0 + 1).min(n_in.saturating_sub(1));
+            (i0, i1, src - i0 as f64)
+        })
+        .collect()
+}
+
+/// The `[n_out, n_in]` matrix of [`resample_taps`].
 fn resample_matrix(n_in: usize, n_out: usize) -> Vec<f64> {
     let mut m = vec![0.0; n_out * n_in];
-    let scale = n_in as f64 / n_out as f64;
-    for o in 0..n_out {
-        let src = ((o as f64 + 0.5) * scale - 0.5).max(0.0);
-        let i0 = (src.floor() as usize).min(n_in - 1);
-        let i1 = (i0 + 1).min(n_in - 1);
-        let f = src - i0 as f64;
+    for (o, (i0, i1, f)) in resample_taps(n_in, n_out).into_iter().enumerate() {
         m[o * n_in + i0] += 1.0 - f;
         m[o * n_in + i1] += f;
     }

@@ -37,7 +37,10 @@ pub enum OpPath {
 /// The sizes of one call.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct Dims {
+    /// Input items (`groups` blocks of `b / groups`).
     b: usize,
+    /// Consecutive blocks of input items summed into one output item.
+    groups: usize,
     q: usize,
     heads: usize,
     points: usize,
@@ -47,6 +50,11 @@ struct Dims {
 }
 
 impl Dims {
+    /// Output items and queries: `b / groups` times `q`.
+    fn out_queries(&self) -> usize {
+        self.b / self.groups * self.q
+    }
+
     fn of(value: &Tensor, locations: &Tensor, weights: &Tensor) -> Result<Self> {
         let bad = || {
             Error::Mismatch(format!(
@@ -73,6 +81,7 @@ impl Dims {
         }
         Ok(Self {
             b,
+            groups: 1,
             q,
             heads,
             points,
@@ -90,36 +99,51 @@ pub fn deformable_sample(
     weights: &Tensor,
     path: OpPath,
 ) -> Result<Tensor> {
-    sample_op(value, locations, weights, path, false)
+    sample_op(value, locations, weights, path, None)
 }
 
-/// [`deformable_sample`] at `offsets` from each query's own cell: the
-/// queries are the value map's cells (`Q = H W`, query `q` at `(q / W, q %
-/// W)`), so the locations are `offsets + reference_points`. The CPU
-/// kernel adds the cell itself: no location tensor is built, and none is
-/// kept for the backward (the gradient of the offsets is the locations').
+/// [`deformable_sample`] at `offsets` from each query's own cell, summed
+/// over `groups` blocks of items: the queries are the value map's cells
+/// (`Q = H W`, query `q` at `(q / W, q % W)`), so the locations are
+/// `offsets + reference_points`; the `B = groups B'` items are `groups`
+/// consecutive blocks of `B'` (frames, frame-major), and output item `b`
+/// is the sum of the samples of items `b, B' + b, ...` (`[B', Q, heads,
+/// Dh]`). The CPU kernel adds the cells and the sum itself: neither a
+/// location tensor nor per-group outputs are built or kept for the
+/// backward.
 pub fn deformable_sample_from_cells(
     value: &Tensor,
     offsets: &Tensor,
     weights: &Tensor,
+    groups: usize,
     path: OpPath,
 ) -> Result<Tensor> {
-    sample_op(value, offsets, weights, path, true)
+    sample_op(value, offsets, weights, path, Some(groups))
 }
 
+/// `from_cells`: the offsets' groups (see [`deformable_sample_from_cells`]).
 fn sample_op(
     value: &Tensor,
     locations: &Tensor,
     weights: &Tensor,
     path: OpPath,
-    from_cells: bool,
+    from_cells: Option<usize>,
 ) -> Result<Tensor> {
-    let dims = Dims::of(value, locations, weights)?;
-    if from_cells && dims.q != dims.h * dims.w {
-        return Err(Error::Mismatch(format!(
-            "offsets from the cells of {} queries on a {} x {} map",
-            dims.q, dims.h, dims.w
-        )));
+    let mut dims = Dims::of(value, locations, weights)?;
+    if let Some(groups) = from_cells {
+        if dims.q != dims.h * dims.w {
+            return Err(Error::Mismatch(format!(
+                "offsets from the cells of {} queries on a {} x {} map",
+                dims.q, dims.h, dims.w
+            )));
+        }
+        if groups == 0 || dims.b % groups != 0 {
+            return Err(Error::Mismatch(format!(
+                "{} items in {groups} groups",
+                dims.b
+            )));
+        }
+        dims.groups = groups;
     }
     let fast = path == OpPath::Auto
         && value.device().is_cpu()
@@ -139,12 +163,14 @@ fn sample_op(
             DeformableSample {
                 dims,
                 token_major,
-                from_cells,
+                from_cells: from_cells.is_some(),
             },
         )?)
-    } else if from_cells {
+    } else if let Some(groups) = from_cells {
         let refs = crate::dfa::reference_points(dims.h, dims.w, locations)?;
-        reference(value, &locations.broadcast_add(&refs)?, weights, dims)
+        let all = reference(value, &locations.broadcast_add(&refs)?, weights, dims)?;
+        let (b, q, heads, dh) = all.dims4()?;
+        Ok(all.reshape((groups, b / groups, q, heads, dh))?.sum(0)?)
     } else {
         reference(value, locations, weights, dims)
     }
@@ -305,21 +331,25 @@ fn forward<T: WithDType>(
     loc: &[T],
     attn: &[T],
 ) -> Vec<T> {
-    let mut out = vec![T::zero(); d.b * d.q * d.heads * d.dh];
+    let outs = d.out_queries();
+    let mut out = vec![T::zero(); outs * d.heads * d.dh];
     out.par_chunks_mut(d.heads * d.dh)
         .enumerate()
-        .for_each(|(bq, o)| {
-            let b = bq / d.q;
+        .for_each(|(bq_out, o)| {
             let mut cs = [Corner::default(); 4];
-            for h in 0..d.heads {
-                let (base, step) = value_at(&d, token_major, b, h);
-                let o = &mut o[h * d.dh..(h + 1) * d.dh];
-                for p in 0..d.points {
-                    let s = (bq * d.heads + h) * d.points + p;
-                    let (a, n) = sample(&d, from_cells, loc, attn, s, &mut cs);
-                    for c in &cs[..n] {
-                        let at = base + c.idx * step;
-                        axpy(o, T::from_f64(a * c.w), &value[at..at + d.dh]);
+            // The same query of every group's item, summed.
+            for bq in (0..d.groups).map(|g| g * outs + bq_out) {
+                let b = bq / d.q;
+                for h in 0..d.heads {
+                    let (base, step) = value_at(&d, token_major, b, h);
+                    let o = &mut o[h * d.dh..(h + 1) * d.dh];
+                    for p in 0..d.points {
+                        let s = (bq * d.heads + h) * d.points + p;
+                        let (a, n) = sample(&d, from_cells, loc, attn, s, &mut cs);
+                        for c in &cs[..n] {
+                            let at = base + c.idx * step;
+                            axpy(o, T::from_f64(a * c.w), &value[at..at + d.dh]);
+                        }
                     }
                 }
             }
@@ -354,10 +384,12 @@ fn backward_samples<T: WithDType>(
         .enumerate()
         .for_each(|(bq, (gl, ga))| {
             let b = bq / d.q;
+            // The output query this input query was summed into.
+            let bq_out = bq % d.out_queries();
             let mut cs = [Corner::default(); 4];
             for h in 0..d.heads {
                 let (base, step) = value_at(&d, token_major, b, h);
-                let g = &grad[(bq * d.heads + h) * d.dh..(bq * d.heads + h + 1) * d.dh];
+                let g = &grad[(bq_out * d.heads + h) * d.dh..(bq_out * d.heads + h + 1) * d.dh];
                 for p in 0..d.points {
                     let s = (bq * d.heads + h) * d.points + p;
                     let (a, n) = sample(&d, from_cells, loc, attn, s, &mut cs);
@@ -397,7 +429,8 @@ fn backward_values<T: WithDType>(
             let mut cs = [Corner::default(); 4];
             for q in 0..d.q {
                 let bq = b * d.q + q;
-                let g = &grad[(bq * d.heads + h) * d.dh..(bq * d.heads + h + 1) * d.dh];
+                let bq_out = bq % d.out_queries();
+                let g = &grad[(bq_out * d.heads + h) * d.dh..(bq_out * d.heads + h + 1) * d.dh];
                 for p in 0..d.points {
                     let s = (bq * d.heads + h) * d.points + p;
                     let (a, n) = sample(&d, from_cells, loc, attn, s, &mut cs);
@@ -429,7 +462,7 @@ impl CustomOp3 for DeformableSample {
         l3: &Layout,
     ) -> candle::Result<(CpuStorage, Shape)> {
         let d = self.dims;
-        let shape = Shape::from((d.b, d.q, d.heads, d.dh));
+        let shape = Shape::from((d.b / d.groups, d.q, d.heads, d.dh));
         let out = on_float!(s1, OP, T => forward::<T>(
             d,
             (self.token_major, self.from_cells),

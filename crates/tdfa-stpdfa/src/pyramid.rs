@@ -6,6 +6,7 @@ use candle_nn::{BatchNorm, BatchNormConfig, ModuleT, VarBuilder};
 use crate::batch_norm::batch_norm_train;
 use crate::config::{LEVELS, StpdfaConfig};
 use crate::conv::{self, Conv};
+use crate::elementwise::add_relu;
 use crate::error::Result;
 
 /// ResNet's BasicBlock with a stride-2 first convolution and a projection
@@ -76,24 +77,32 @@ impl BasicBlock {
     /// The block one convolution at a time.
     fn forward_unfused(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let m = self.momentum;
-        let y = conv_bn(&self.conv1, &self.bn1, m, x, train)?.relu()?;
-        let y = conv_bn(&self.conv2, &self.bn2, m, &y, train)?;
-        let s = conv_bn(&self.shortcut, &self.bn_shortcut, m, x, train)?;
-        Ok((y + s)?.relu()?)
+        let y = conv_bn(&self.conv1, &self.bn1, m, x, train, true)?;
+        let y = conv_bn(&self.conv2, &self.bn2, m, &y, train, false)?;
+        let s = conv_bn(&self.shortcut, &self.bn_shortcut, m, x, train, false)?;
+        add_relu(&y, &s)
     }
 }
 
-/// `bn(conv(x))`; in evaluation mode the BatchNorm is folded into the
-/// convolution (`gamma / sqrt(var + eps)` scales the weights, `beta - mean
-/// gamma / sqrt(var + eps)` is added once).
-fn conv_bn(conv: &Conv, bn: &BatchNorm, momentum: f64, x: &Tensor, train: bool) -> Result<Tensor> {
+/// `bn(conv(x))`, then a ReLU if `relu`; in evaluation mode the BatchNorm
+/// is folded into the convolution (`gamma / sqrt(var + eps)` scales the
+/// weights, `beta - mean gamma / sqrt(var + eps)` is added once).
+fn conv_bn(
+    conv: &Conv,
+    bn: &BatchNorm,
+    momentum: f64,
+    x: &Tensor,
+    train: bool,
+    relu: bool,
+) -> Result<Tensor> {
     if train {
-        return batch_norm_train(bn, momentum, &conv.forward(x)?);
+        return batch_norm_train(bn, momentum, &conv.forward(x)?, relu);
     }
-    match bn_affine(bn)? {
-        Some((scale, shift)) => conv.forward_affine(x, Some((&scale, &shift))),
-        None => Ok(bn.forward_t(&conv.forward(x)?, false)?),
-    }
+    let y = match bn_affine(bn)? {
+        Some((scale, shift)) => conv.forward_affine(x, Some((&scale, &shift)))?,
+        None => bn.forward_t(&conv.forward(x)?, false)?,
+    };
+    Ok(if relu { y.relu()? } else { y })
 }
 
 /// A BatchNorm in evaluation as a per-channel scale and shift, `None`

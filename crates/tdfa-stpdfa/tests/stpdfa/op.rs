@@ -219,65 +219,75 @@ fn a_token_major_value_view_gives_the_same_values_and_gradients() {
     }
 }
 
-/// Offsets from the queries' cells (the DFA layers' form) against the
-/// absolute locations `offsets + reference_points`, on both paths, in
+/// Offsets from the queries' cells, summed over groups of items (the DFA
+/// layers' form) against the absolute locations `offsets +
+/// reference_points` and the sum of the groups' outputs, on both paths, in
 /// values and in the gradients of all three inputs.
 #[test]
-fn offsets_from_the_cells_equal_the_absolute_locations() {
+fn offsets_from_the_cells_summed_over_groups_equal_the_absolute_locations() {
     let dev = &Device::Cpu;
-    for (k, (b, nh, np, h, w, dh)) in [(1, 1, 1, 3, 4, 2), (2, 4, 4, 5, 7, 8), (3, 2, 3, 9, 2, 5)]
-        .into_iter()
-        .enumerate()
-    {
-        let q = h * w;
-        let seed = 50 + 10 * k as u64;
-        let value = Var::from_tensor(&uniform(&[b, nh, h, w, dh], -1.0, 1.0, seed, DType::F64));
-        let offsets = Var::from_tensor(&uniform(
-            &[b, q, nh, np, 2],
-            -3.0,
-            3.0,
-            seed + 1,
-            DType::F64,
-        ));
-        let attn = Var::from_tensor(&uniform(&[b, q, nh, np], 0.0, 1.0, seed + 2, DType::F64));
-        let (value, offsets, attn) = (value.unwrap(), offsets.unwrap(), attn.unwrap());
-        let probe = uniform(&[b, q, nh, dh], -1.0, 1.0, seed + 3, DType::F64);
-        let refs = reference_points(h, w, offsets.as_tensor()).unwrap();
-        let loc = offsets.as_tensor().broadcast_add(&refs).unwrap();
-        let run = |out: Tensor| {
-            let g = (&out * &probe)
+    let shapes = [(1, 1, 1, 3, 4, 2), (2, 4, 4, 5, 7, 8), (3, 2, 3, 9, 2, 5)];
+    for (k, (b, nh, np, h, w, dh)) in shapes.into_iter().enumerate() {
+        for groups in [1, 2, 3] {
+            let (q, items) = (h * w, groups * b);
+            let seed = 50 + 10 * k as u64 + groups as u64;
+            let var = |dims: &[usize], lo: f64, hi: f64, seed: u64| {
+                Var::from_tensor(&uniform(dims, lo, hi, seed, DType::F64)).unwrap()
+            };
+            let value = var(&[items, nh, h, w, dh], -1.0, 1.0, seed);
+            let offsets = var(&[items, q, nh, np, 2], -3.0, 3.0, seed + 1);
+            let attn = var(&[items, q, nh, np], 0.0, 1.0, seed + 2);
+            let probe = uniform(&[b, q, nh, dh], -1.0, 1.0, seed + 3, DType::F64);
+            let run = |out: Tensor| {
+                let g = (&out * &probe)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .backward()
+                    .unwrap();
+                let g = |v: &Var| values(g.get(v.as_tensor()).unwrap());
+                [values(&out), g(&value), g(&offsets), g(&attn)]
+            };
+            let refs = reference_points(h, w, offsets.as_tensor()).unwrap();
+            let loc = offsets.as_tensor().broadcast_add(&refs).unwrap();
+            let each = deformable_sample(value.as_tensor(), &loc, attn.as_tensor(), OpPath::Auto);
+            let summed = each
                 .unwrap()
-                .sum_all()
+                .reshape((groups, b, q, nh, dh))
                 .unwrap()
-                .backward()
+                .sum(0)
                 .unwrap();
-            let g = |v: &Var| values(g.get(v.as_tensor()).unwrap());
-            [values(&out), g(&value), g(&offsets), g(&attn)]
-        };
-        let want = run(
-            deformable_sample(value.as_tensor(), &loc, attn.as_tensor(), OpPath::Auto).unwrap(),
-        );
-        for path in [OpPath::Auto, OpPath::Reference] {
-            let got = run(deformable_sample_from_cells(
-                value.as_tensor(),
-                offsets.as_tensor(),
-                attn.as_tensor(),
-                path,
-            )
-            .unwrap());
-            for (what, (a, b)) in ["forward", "d value", "d offsets", "d weights"]
-                .iter()
-                .zip(got.iter().zip(&want))
-            {
-                let diff = max_diff(a, b);
-                assert!(diff < 1e-12, "{path:?} {what}: {diff:e}");
+            let want = run(summed);
+            for path in [OpPath::Auto, OpPath::Reference] {
+                let got = run(deformable_sample_from_cells(
+                    value.as_tensor(),
+                    offsets.as_tensor(),
+                    attn.as_tensor(),
+                    groups,
+                    path,
+                )
+                .unwrap());
+                for (what, (a, b)) in ["forward", "d value", "d offsets", "d weights"]
+                    .iter()
+                    .zip(got.iter().zip(&want))
+                {
+                    let diff = max_diff(a, b);
+                    assert!(diff < 1e-12, "{path:?} {groups} groups {what}: {diff:e}");
+                }
+                assert!(got[2].iter().any(|v| *v != 0.0));
             }
-            assert!(got[2].iter().any(|v| *v != 0.0));
         }
     }
-    // Queries that are not the map's cells are an error.
-    let value = Tensor::zeros((1, 1, 3, 3, 1), DType::F64, dev).unwrap();
-    let off = Tensor::zeros((1, 8, 1, 1, 2), DType::F64, dev).unwrap();
-    let attn = Tensor::zeros((1, 8, 1, 1), DType::F64, dev).unwrap();
-    assert!(deformable_sample_from_cells(&value, &off, &attn, OpPath::Auto).is_err());
+    // Queries that are not the map's cells, or items that do not divide
+    // into the groups, are errors.
+    let value = Tensor::zeros((2, 1, 3, 3, 1), DType::F64, dev).unwrap();
+    let off = Tensor::zeros((2, 8, 1, 1, 2), DType::F64, dev).unwrap();
+    let attn = Tensor::zeros((2, 8, 1, 1), DType::F64, dev).unwrap();
+    assert!(deformable_sample_from_cells(&value, &off, &attn, 1, OpPath::Auto).is_err());
+    let off = Tensor::zeros((2, 9, 1, 1, 2), DType::F64, dev).unwrap();
+    let attn = Tensor::zeros((2, 9, 1, 1), DType::F64, dev).unwrap();
+    assert!(deformable_sample_from_cells(&value, &off, &attn, 1, OpPath::Auto).is_ok());
+    for groups in [0, 3] {
+        assert!(deformable_sample_from_cells(&value, &off, &attn, groups, OpPath::Auto).is_err());
+    }
 }

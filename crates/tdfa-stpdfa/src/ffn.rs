@@ -1,0 +1,434 @@
+//! The DFA layers' feed-forward block with its residual as one CPU op:
+//! `z = x + drop2(drop1(relu(x W1^T + b1)) W2^T + b2)`; without the
+//! residual and the dropouts, the head's two-layer MLP.
+//!
+//! The hidden layer (`ffn_ratio` times the tokens' width: at the `paper`
+//! preset's level 0 in training, 274 MB) is not kept for the backward: the
+//! backward recomputes it from `x` with the same product and mask, so the
+//! autograd graph keeps `z` alone (and `x`, which LayerNorm keeps anyway).
+//! Composed, the graph kept the hidden layer, the second product and its
+//! dropout, and candle's backward accumulated the hidden layer's gradient
+//! through a zero tensor of its size. The recomputation is one product of
+//! the four a training step's FFN makes.
+
+use candle::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor, WithDType};
+use candle_nn::Linear;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::cpu::{View, contiguous, matmul_into, on_float, on_float_tensors};
+use crate::dropout::{Mask, relu_dropout_grad, relu_dropout_in_place};
+use crate::error::Result;
+use crate::nn::apply_linear;
+
+const OP: &str = "ffn";
+
+/// Rows per rayon task in the element-wise passes.
+const ROWS: usize = 256;
+
+/// `x` `[m, c]`; the layers packed with their biases as the last column:
+/// `p1 = [W1 | b1]` `[hid, c + 1]`, `p2 = [W2 | b2]` `[out, hid + 1]`.
+struct Ffn {
+    m: usize,
+    c: usize,
+    hid: usize,
+    out: usize,
+    /// `x` added to the output (`out = c`).
+    residual: bool,
+    /// The hidden layer's dropout (after the ReLU) and the output's.
+    masks: Option<(Mask, Mask)>,
+}
+
+impl Ffn {
+    /// The hidden layer `drop1(relu(x W1^T + b1))`, `[m, hid]`.
+    fn hidden<T: WithDType>(&self, x: &[T], p1: &[T]) -> candle::Result<Vec<T>> {
+        let (m, c, hid) = (self.m, self.c, self.hid);
+        let b1: Vec<T> = (0..hid).map(|j| p1[j * (c + 1) + c]).collect();
+        let mut h = b1.repeat(m);
+        matmul_into(
+            (m, hid, c),
+            &mut h,
+            View::new(0, hid, 1),
+            true,
+            x,
+            View::new(0, c, 1),
+            p1,
+            View::new(0, 1, c + 1),
+        )?;
+        relu_dropout_in_place(&mut h, self.masks.as_ref().map(|(m1, _)| m1));
+        Ok(h)
+    }
+
+    fn forward<T: WithDType>(&self, x: &[T], p1: &[T], p2: &[T]) -> candle::Result<Vec<T>> {
+        let (m, hid, out) = (self.m, self.hid, self.out);
+        let h = self.hidden(x, p1)?;
+        let b2: Vec<T> = (0..out).map(|j| p2[j * (hid + 1) + hid]).collect();
+        let mut z = b2.repeat(m);
+        matmul_into(
+            (m, out, hid),
+            &mut z,
+            View::new(0, out, 1),
+            true,
+            &h,
+            View::new(0, hid, 1),
+            p2,
+            View::new(0, 1, hid + 1),
+        )?;
+        drop(h);
+        let m2 = self.masks.as_ref().map(|(_, m2)| m2);
+        if !self.residual && m2.is_none() {
+            return Ok(z);
+        }
+        z.par_chunks_mut(ROWS * out).enumerate().for_each(|(k, z)| {
+            let at = k * ROWS * out;
+            for (i, z) in z.iter_mut().enumerate() {
+                let f = m2.map_or(T::one(), |m2| m2.factor(at + i));
+                let r = if self.residual { x[at + i] } else { T::zero() };
+                *z = r + *z * f;
+            }
+        });
+        Ok(z)
+    }
+
+    /// `[dx, dp1, dp2]` from the output's gradient `g`.
+    fn backward<T: WithDType>(
+        &self,
+        x: &[T],
+        p1: &[T],
+        p2: &[T],
+        g: &[T],
+    ) -> candle::Result<[Vec<T>; 3]> {
+        let (m, c, hid, out) = (self.m, self.c, self.hid, self.out);
+        // Through the second dropout.
+        let gu: Vec<T> = match &self.masks {
+            Some((_, m2)) => g
+                .par_iter()
+                .enumerate()
+                .map(|(i, &g)| g * m2.factor(i))
+                .collect(),
+            None => g.to_vec(),
+        };
+        let h = self.hidden(x, p1)?;
+        let mut dp2 = vec![T::zero(); out * (hid + 1)];
+        matmul_into(
+            (out, hid, m),
+            &mut dp2,
+            View::new(0, hid + 1, 1),
+            false,
+            &gu,
+            View::new(0, 1, out),
+            &h,
+            View::new(0, hid, 1),
+        )?;
+        column_sums(&gu, out, &mut dp2, hid + 1, hid);
+        let mut dh = vec![T::zero(); m * hid];
+        matmul_into(
+            (m, hid, out),
+            &mut dh,
+            View::new(0, hid, 1),
+            false,
+            &gu,
+            View::new(0, out, 1),
+            p2,
+            View::new(0, hid + 1, 1),
+        )?;
+        drop(gu);
+        // Through the ReLU and the first dropout: an element of `h` passed
+        // exactly where it is positive.
+        let dh = relu_dropout_grad(&h, &dh, self.masks.as_ref().map(|(m1, _)| m1));
+        drop(h);
+        let mut dp1 = vec![T::zero(); hid * (c + 1)];
+        matmul_into(
+            (hid, c, m),
+            &mut dp1,
+            View::new(0, c + 1, 1),
+            false,
+            &dh,
+            View::new(0, 1, hid),
+            x,
+            View::new(0, c, 1),
+        )?;
+        column_sums(&dh, hid, &mut dp1, c + 1, c);
+        // The residual's gradient, then the product's onto it.
+        let mut dx = if self.residual {
+            g.to_vec()
+        } else {
+            vec![T::zero(); m * c]
+        };
+        matmul_into(
+            (m, c, hid),
+            &mut dx,
+            View::new(0, c, 1),
+            true,
+            &dh,
+            View::new(0, hid, 1),
+            p1,
+            View::new(0, c + 1, 1),
+        )?;
+        Ok([dx, dp1, dp2])
+    }
+}
+
+/// The column sums of `a` (`width` wide) into column `col` of `dst`
+/// (rows `stride` apart): a bias's gradient.
+fn column_sums<T: WithDType>(a: &[T], width: usize, dst: &mut [T], stride: usize, col: usize) {
+    let mut sums = vec![0f64; width];
+    for row in a.chunks_exact(width) {
+        for (s, v) in sums.iter_mut().zip(row) {
+            *s += v.to_f64();
+        }
+    }
+    for (j, s) in sums.into_iter().enumerate() {
+        dst[j * stride + col] = T::from_f64(s);
+    }
+}
+
+impl CustomOp3 for Ffn {
+    fn name(&self) -> &'static str {
+        OP
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        let z = on_float!(xs, OP, T => self.forward::<T>(
+            contiguous(xs, xl, OP)?,
+            contiguous(s1, l1, OP)?,
+            contiguous(s2, l2, OP)?,
+        )?);
+        Ok((z, Shape::from((self.m, self.out))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        p1: &Tensor,
+        p2: &Tensor,
+        _z: &Tensor,
+        grad: &Tensor,
+    ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let dev = x.device();
+        let [dx, dp1, dp2] = on_float_tensors!(OP, [x, p1, p2, &grad], T, s => {
+            let [dx, dp1, dp2] = self.backward::<T>(s[0], s[1], s[2], s[3])?;
+            [
+                Tensor::from_vec(dx, x.shape(), dev)?,
+                Tensor::from_vec(dp1, p1.shape(), dev)?,
+                Tensor::from_vec(dp2, p2.shape(), dev)?,
+            ]
+        });
+        Ok((Some(dx), Some(dp1), Some(dp2)))
+    }
+}
+
+/// `[W | b]`: a layer's weight with its bias as the last column.
+fn packed(lin: &Linear) -> Result<Tensor> {
+    let w = lin.weight();
+    let b = match lin.bias() {
+        Some(b) => b.unsqueeze(1)?,
+        None => Tensor::zeros((w.dim(0)?, 1), w.dtype(), w.device())?,
+    };
+    Ok(Tensor::cat(&[w, &b], 1)?)
+}
+
+/// `x + dropout(ffn2(dropout(relu(ffn1(x)))))` on the last dimension of
+/// `x` `[.., c]`: dropout with probability `p` and masks from `rng` in
+/// training (the hidden layer's mask drawn first), none without an `rng`.
+/// One op on the CPU (f32, f64); elsewhere candle's ops.
+pub(crate) fn ffn_residual(
+    x: &Tensor,
+    ffn1: &Linear,
+    ffn2: &Linear,
+    p: f32,
+    rng: Option<&mut ChaCha8Rng>,
+) -> Result<Tensor> {
+    two_layers(x, (ffn1, ffn2), true, p, rng)
+}
+
+/// `fc2(relu(fc1(x)))` on the last dimension of `x` (the head's MLP), one
+/// op on the CPU whose hidden layer is recomputed in the backward.
+pub(crate) fn mlp(x: &Tensor, fc1: &Linear, fc2: &Linear) -> Result<Tensor> {
+    two_layers(x, (fc1, fc2), false, 0.0, None)
+}
+
+fn two_layers(
+    x: &Tensor,
+    (l1, l2): (&Linear, &Linear),
+    residual: bool,
+    p: f32,
+    rng: Option<&mut ChaCha8Rng>,
+) -> Result<Tensor> {
+    let mut dims = x.dims().to_vec();
+    let c = *dims.last().unwrap_or(&0);
+    let (hid, inp) = l1.weight().dims2()?;
+    let (out, hid2) = l2.weight().dims2()?;
+    let m = x.elem_count() / c.max(1);
+    let cpu = x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64);
+    if hid2 != hid || inp != c || (residual && out != c) || m == 0 || hid == 0 || out == 0 {
+        return Err(crate::error::Error::Mismatch(format!(
+            "two layers of {:?} and {:?}{} on {dims:?}",
+            l1.weight().dims(),
+            l2.weight().dims(),
+            if residual { " with a residual" } else { "" },
+        )));
+    }
+    let masks = match rng {
+        Some(rng) if p > 0.0 => {
+            let m1 = Mask::draw(m * hid, p, rng);
+            Some((m1, Mask::draw(m * out, p, rng)))
+        }
+        _ => None,
+    };
+    if !cpu {
+        let pre = apply_linear(l1, x)?;
+        let h = match &masks {
+            Some((m1, _)) => m1.apply_composed(&pre, true)?,
+            None => pre.relu()?,
+        };
+        let u = apply_linear(l2, &h)?;
+        let u = match &masks {
+            Some((_, m2)) => m2.apply_composed(&u, false)?,
+            None => u,
+        };
+        return Ok(if residual { (x + u)? } else { u });
+    }
+    let op = Ffn {
+        m,
+        c,
+        hid,
+        out,
+        residual,
+        masks,
+    };
+    let z = x
+        .reshape((m, c))?
+        .contiguous()?
+        .apply_op3(&packed(l1)?, &packed(l2)?, op)?;
+    if let Some(last) = dims.last_mut() {
+        *last = out;
+    }
+    Ok(z.reshape(dims)?)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use candle::{DType, Device, Tensor, Var};
+    use candle_nn::Linear;
+    use rand_chacha::ChaCha8Rng;
+    use rand_chacha::rand_core::SeedableRng;
+
+    use super::{ffn_residual, mlp};
+    use crate::cpu::max_abs_diff;
+    use crate::dropout::tests::composed;
+
+    /// Against candle's products, additions, ReLU and the masks as
+    /// tensors from the same draws, in training and in evaluation, in
+    /// values and in the gradients of the input and all four parameters.
+    #[test]
+    fn the_fused_ffn_equals_the_composed_block_in_values_and_gradients() {
+        let dev = &Device::Cpu;
+        for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 1e-4)] {
+            for (m, c, hid, train) in [(9, 4, 16, true), (300, 8, 32, true), (5, 3, 7, false)] {
+                let rand = |d: &[usize]| {
+                    let t = Tensor::rand(-1f64, 1.0, d, dev).unwrap();
+                    Var::from_tensor(&t.to_dtype(dtype).unwrap()).unwrap()
+                };
+                let x = rand(&[2, m, c]);
+                let (w1, b1, w2, b2) = (rand(&[hid, c]), rand(&[hid]), rand(&[c, hid]), rand(&[c]));
+                let l1 = Linear::new(w1.as_tensor().clone(), Some(b1.as_tensor().clone()));
+                let l2 = Linear::new(w2.as_tensor().clone(), Some(b2.as_tensor().clone()));
+                let (mut ra, mut rb) = (ChaCha8Rng::seed_from_u64(5), ChaCha8Rng::seed_from_u64(5));
+                let ours = ffn_residual(&x, &l1, &l2, 0.3, train.then_some(&mut ra)).unwrap();
+                let pre = x
+                    .broadcast_matmul(&w1.t().unwrap())
+                    .unwrap()
+                    .broadcast_add(&b1)
+                    .unwrap();
+                let h = if train {
+                    composed(&pre, 0.3, true, &mut rb)
+                } else {
+                    pre.relu().unwrap()
+                };
+                let u = h
+                    .broadcast_matmul(&w2.t().unwrap())
+                    .unwrap()
+                    .broadcast_add(&b2)
+                    .unwrap();
+                let u = if train {
+                    composed(&u, 0.3, false, &mut rb)
+                } else {
+                    u
+                };
+                let theirs = (x.as_tensor() + u).unwrap();
+                assert_eq!(ours.dims(), &[2, m, c]);
+                assert!(max_abs_diff(&ours, &theirs) < tol, "{dtype:?} {m} {train}");
+                let probe = Tensor::rand(-1f64, 1.0, (2, m, c), dev)
+                    .unwrap()
+                    .to_dtype(dtype)
+                    .unwrap();
+                let grads = |y: &Tensor| (y * &probe).unwrap().sum_all().unwrap().backward();
+                let (ga, gb) = (grads(&ours).unwrap(), grads(&theirs).unwrap());
+                for (name, v) in [
+                    ("x", &x),
+                    ("w1", &w1),
+                    ("b1", &b1),
+                    ("w2", &w2),
+                    ("b2", &b2),
+                ] {
+                    let d = max_abs_diff(gb.get(v).unwrap(), ga.get(v).unwrap());
+                    assert!(d < tol, "gradient of {name}, {dtype:?} {m} {train}: {d}");
+                }
+            }
+        }
+    }
+
+    /// The head's MLP (no residual, no dropout, another output width)
+    /// against candle's ops.
+    #[test]
+    fn the_fused_mlp_equals_the_composed_one_in_values_and_gradients() {
+        let dev = &Device::Cpu;
+        for (m, c, hid, out) in [(7, 4, 16, 16), (50, 8, 12, 5), (1, 1, 1, 1)] {
+            let rand =
+                |d: &[usize]| Var::from_tensor(&Tensor::rand(-1f64, 1.0, d, dev).unwrap()).unwrap();
+            let x = rand(&[3, m, c]);
+            let (w1, b1, w2, b2) = (
+                rand(&[hid, c]),
+                rand(&[hid]),
+                rand(&[out, hid]),
+                rand(&[out]),
+            );
+            let l1 = Linear::new(w1.as_tensor().clone(), Some(b1.as_tensor().clone()));
+            let l2 = Linear::new(w2.as_tensor().clone(), Some(b2.as_tensor().clone()));
+            let ours = mlp(&x, &l1, &l2).unwrap();
+            let h = x
+                .broadcast_matmul(&w1.t().unwrap())
+                .unwrap()
+                .broadcast_add(&b1)
+                .unwrap()
+                .relu()
+                .unwrap();
+            let theirs = h
+                .broadcast_matmul(&w2.t().unwrap())
+                .unwrap()
+                .broadcast_add(&b2)
+                .unwrap();
+            assert_eq!(ours.dims(), &[3, m, out]);
+            assert!(max_abs_diff(&ours, &theirs) < 1e-12);
+            let probe = Tensor::rand(-1f64, 1.0, (3, m, out), dev).unwrap();
+            let grads = |y: &Tensor| (y * &probe).unwrap().sum_all().unwrap().backward();
+            let (ga, gb) = (grads(&ours).unwrap(), grads(&theirs).unwrap());
+            for v in [&x, &w1, &b1, &w2, &b2] {
+                let d = max_abs_diff(gb.get(v).unwrap(), ga.get(v).unwrap());
+                assert!(d < 1e-12, "{m} {c} {hid} {out}: {d}");
+            }
+        }
+    }
+}
