@@ -9,8 +9,8 @@ use crate::dropout::dropout_add;
 use crate::error::Result;
 use crate::ffn::ffn_residual;
 use crate::nn::{LayerNorm, apply_linear, linear_part, linear_part_onto, linear_xavier};
-use crate::op::{OpPath, deformable_sample_from_cells};
-use crate::softmax::softmax_last_dim;
+use crate::op::{OpPath, sample_tokens};
+use crate::softmax::softmax_groups;
 use crate::upsample::upsample_tokens;
 
 /// Deformable attention, single scale (Deformable DETR): from a query
@@ -104,19 +104,20 @@ impl DeformableAttention {
         (h, w): (usize, usize),
         frames: usize,
     ) -> Result<Tensor> {
-        let (gb, n, c) = query.dims3()?;
-        let dh = c / self.heads;
-        // `[G B, heads, H, W, Dh]` as a view of the projection's
-        // token-major layout: the CPU kernel reads it without a copy.
-        let value = apply_linear(&self.value_proj, source)?
-            .reshape((gb, h, w, self.heads, dh))?
-            .permute((0, 3, 1, 2, 4))?;
-        let offsets =
-            apply_linear(&self.offsets, query)?.reshape((gb, n, self.heads, self.points, 2))?;
-        let attn = apply_linear(&self.weights, query)?.reshape((gb, n, self.heads, self.points))?;
-        let attn = softmax_last_dim(&attn)?;
-        let out = deformable_sample_from_cells(&value, &offsets, &attn, frames, self.path)?
-            .reshape((gb / frames.max(1), n, c))?;
+        // Tokens as the projections make them: no reshape node between
+        // them and the ops (the op reads the value map token-major, the
+        // softmax runs over each head's points).
+        let value = apply_linear(&self.value_proj, source)?;
+        let offsets = apply_linear(&self.offsets, query)?;
+        let attn = softmax_groups(&apply_linear(&self.weights, query)?, self.points)?;
+        let out = sample_tokens(
+            &value,
+            &offsets,
+            &attn,
+            (h, w, self.heads, self.points),
+            frames,
+            self.path,
+        )?;
         let bias = self
             .output_proj
             .bias()

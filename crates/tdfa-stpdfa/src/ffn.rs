@@ -37,6 +37,8 @@ struct Ffn {
     residual: bool,
     /// The hidden layer's dropout (after the ReLU) and the output's.
     masks: Option<(Mask, Mask)>,
+    /// The output's shape: the input's with `out` last.
+    shape: Shape,
 }
 
 impl Ffn {
@@ -202,7 +204,7 @@ impl CustomOp3 for Ffn {
             contiguous(s1, l1, OP)?,
             contiguous(s2, l2, OP)?,
         )?);
-        Ok((z, Shape::from((self.m, self.out))))
+        Ok((z, self.shape.clone()))
     }
 
     fn bwd(
@@ -298,6 +300,9 @@ fn two_layers(
         };
         return Ok(if residual { (x + u)? } else { u });
     }
+    if let Some(last) = dims.last_mut() {
+        *last = out;
+    }
     let op = Ffn {
         m,
         c,
@@ -305,15 +310,10 @@ fn two_layers(
         out,
         residual,
         masks,
+        shape: Shape::from(dims),
     };
-    let z = x
-        .reshape((m, c))?
-        .contiguous()?
-        .apply_op3(&packed(l1)?, &packed(l2)?, op)?;
-    if let Some(last) = dims.last_mut() {
-        *last = out;
-    }
-    Ok(z.reshape(dims)?)
+    // The input as it is (no reshape node for the backward to copy).
+    Ok(x.contiguous()?.apply_op3(&packed(l1)?, &packed(l2)?, op)?)
 }
 
 #[cfg(test)]

@@ -25,6 +25,8 @@ struct LinearOp {
     inp: usize,
     out: usize,
     rows: usize,
+    /// The output's shape: the input's with `out` last.
+    shape: Shape,
 }
 
 /// A 2-D weight's view (any strides, as a narrow leaves them).
@@ -156,7 +158,7 @@ impl CustomOp2 for LinearOp {
         wl: &Layout,
     ) -> candle::Result<(CpuStorage, Shape)> {
         let y = on_float!(xs, OP, T => self.forward::<T>(contiguous(xs, xl, OP)?, (ws.as_slice::<T>()?, wl), None)?);
-        Ok((y, Shape::from((self.m, self.out))))
+        Ok((y, self.shape.clone()))
     }
 
     fn bwd(
@@ -190,7 +192,7 @@ impl CustomOp3 for LinearOp {
             (ws.as_slice::<T>()?, wl),
             Some(contiguous(bs, bl, OP)?),
         )?);
-        Ok((y, Shape::from((self.m, self.out))))
+        Ok((y, self.shape.clone()))
     }
 
     fn bwd(
@@ -206,21 +208,27 @@ impl CustomOp3 for LinearOp {
     }
 }
 
-/// Whether [`linear_2d`] takes these operands: the CPU, f32 or f64
-/// throughout, a non-empty 2-D product.
+/// Whether [`linear_nd`] takes these operands: the CPU, f32 or f64
+/// throughout, a non-empty product.
 pub(crate) fn applies(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> bool {
-    let sizes = x.dims2().ok().zip(weight.dims2().ok());
+    let inp = x.dims().last().copied().unwrap_or(0);
     x.device().is_cpu()
         && matches!(x.dtype(), candle::DType::F32 | candle::DType::F64)
         && weight.dtype() == x.dtype()
         && bias.is_none_or(|b| b.dtype() == x.dtype())
-        && sizes.is_some_and(|((m, inp), (out, _))| m > 0 && inp > 0 && out > 0)
+        && x.rank() >= 2
+        && x.elem_count() > 0
+        && weight
+            .dims2()
+            .is_ok_and(|(out, w_in)| out > 0 && w_in == inp)
 }
 
-/// `x W^T + b` for `x` `[m, in]` and `weight` `[out, in]` (any strides)
-/// as one op on the CPU (f32, f64; see [`applies`]); `bias` is `[out]` or
-/// an addend `[rows, out]` repeated over the `m / rows` blocks of rows.
-pub(crate) fn linear_2d(
+/// `x W^T + b` on the last dimension of `x` `[.., in]` (its other
+/// dimensions the rows; no reshape node in the graph) and `weight` `[out,
+/// in]` (any strides) as one op on the CPU (f32, f64; see [`applies`]);
+/// `bias` is `[out]` or an addend of `rows` rows of `out` (any shape that
+/// ends in `out`) repeated over the `m / rows` blocks of rows.
+pub(crate) fn linear_nd(
     x: &Tensor,
     weight: &Tensor,
     bias: Option<&Tensor>,
@@ -232,16 +240,27 @@ pub(crate) fn linear_2d(
             weight.dims()
         )));
     }
-    let (m, inp) = x.dims2()?;
+    let inp = x.dim(candle::D::Minus1)?;
+    let m = x.elem_count() / inp;
     let out = weight.dim(0)?;
     let rows = bias.map_or(1, |b| b.elem_count() / out);
-    if bias.is_some_and(|b| b.dim(candle::D::Minus1).ok() != Some(out) || m % rows != 0) {
+    if bias.is_some_and(|b| b.dim(candle::D::Minus1).ok() != Some(out) || !m.is_multiple_of(rows)) {
         return Err(candle::Error::Msg(format!(
             "{OP}: an addend of {:?} for {m} rows of {out}",
             bias.map(|b| b.dims().to_vec())
         )));
     }
-    let op = LinearOp { m, inp, out, rows };
+    let mut shape = x.dims().to_vec();
+    if let Some(last) = shape.last_mut() {
+        *last = out;
+    }
+    let op = LinearOp {
+        m,
+        inp,
+        out,
+        rows,
+        shape: Shape::from(shape),
+    };
     let x = x.contiguous()?;
     match bias {
         Some(b) => x.apply_op3(weight, &b.contiguous()?, op),
@@ -255,7 +274,7 @@ mod tests {
 
     use candle::{DType, Device, Tensor, Var};
 
-    use super::linear_2d;
+    use super::linear_nd;
     use crate::cpu::max_abs_diff;
 
     /// Against candle's product and broadcast addition, in values and in
@@ -284,7 +303,7 @@ mod tests {
                 let (x, w, b) = (rand(&[m, inp]), rand(&[out, wide]), rand(&[out]));
                 let part = w.narrow(1, start, inp).unwrap();
                 let bias_t = bias.then(|| b.as_tensor());
-                let ours = linear_2d(&x, &part, bias_t).unwrap();
+                let ours = linear_nd(&x, &part, bias_t).unwrap();
                 let mut theirs = x.matmul(&part.t().unwrap()).unwrap();
                 if bias {
                     theirs = theirs.broadcast_add(b.as_tensor()).unwrap();
@@ -322,7 +341,7 @@ mod tests {
                 rand(&[out, inp]),
                 rand(&[rows, out]),
             );
-            let ours = linear_2d(&x, &w, Some(&a)).unwrap();
+            let ours = linear_nd(&x, &w, Some(&a)).unwrap();
             let theirs = x
                 .matmul(&w.t().unwrap())
                 .unwrap()
@@ -347,7 +366,7 @@ mod tests {
             Tensor::ones((3, 2), DType::F64, dev).unwrap(),
         );
         assert!(
-            linear_2d(
+            linear_nd(
                 &x,
                 &w,
                 Some(&Tensor::ones((2, 3), DType::F64, dev).unwrap())

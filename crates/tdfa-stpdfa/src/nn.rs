@@ -90,33 +90,28 @@ pub(crate) fn apply_linear(lin: &Linear, x: &Tensor) -> Result<Tensor> {
 /// but the last dimension's, or of its last `k` dimensions, repeated over
 /// the leading ones.
 fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    if crate::linear::applies(x, weight, bias) {
+        return Ok(crate::linear::linear_nd(x, weight, bias)?);
+    }
     let dims = x.dims();
     let flat = if dims.len() < 2 {
         x.unsqueeze(0)?
     } else {
         x.flatten_to(dims.len() - 2)?
     };
-    // An addend as `[rows, out]`.
-    let bias = match bias {
-        Some(b) if b.rank() > 1 => Some(b.flatten_to(b.rank() - 2)?),
-        b => b.cloned(),
-    };
-    let bias = bias.as_ref();
-    let y = if crate::linear::applies(&flat, weight, bias) {
-        crate::linear::linear_2d(&flat, weight, bias)?
-    } else {
-        let y = flat.matmul(&weight.t()?)?;
-        match bias {
-            Some(b) if b.rank() == 2 => {
-                let (rows, out) = b.dims2()?;
-                let m = y.dim(0)?;
-                y.reshape((m / rows.max(1), rows, out))?
-                    .broadcast_add(b)?
-                    .reshape((m, out))?
-            }
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
+    let y = flat.matmul(&weight.t()?)?;
+    let y = match bias {
+        // An addend: `[rows, out]`, repeated over blocks of rows.
+        Some(b) if b.rank() > 1 => {
+            let b = b.flatten_to(b.rank() - 2)?;
+            let (rows, out) = b.dims2()?;
+            let m = y.dim(0)?;
+            y.reshape((m / rows.max(1), rows, out))?
+                .broadcast_add(&b)?
+                .reshape((m, out))?
         }
+        Some(b) => y.broadcast_add(b)?,
+        None => y,
     };
     let mut out = dims.to_vec();
     if let (Some(last), Ok((_, n))) = (out.last_mut(), y.dims2()) {

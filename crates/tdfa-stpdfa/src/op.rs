@@ -137,7 +137,7 @@ fn sample_op(
                 dims.q, dims.h, dims.w
             )));
         }
-        if groups == 0 || dims.b % groups != 0 {
+        if groups == 0 || !dims.b.is_multiple_of(groups) {
             return Err(Error::Mismatch(format!(
                 "{} items in {groups} groups",
                 dims.b
@@ -164,6 +164,7 @@ fn sample_op(
                 dims,
                 token_major,
                 from_cells: from_cells.is_some(),
+                shape: Shape::from((dims.b / dims.groups, dims.q, dims.heads, dims.dh)),
             },
         )?)
     } else if let Some(groups) = from_cells {
@@ -174,6 +175,82 @@ fn sample_op(
     } else {
         reference(value, locations, weights, dims)
     }
+}
+
+/// The DFA layers' call on tokens as the projections make them, with no
+/// reshape or permute nodes in the graph (each would cost the backward a
+/// full-size copy): `value` `[G B, H W, heads Dh]` (token-major),
+/// `offsets` `[G B, H W, heads points 2]` from the query cells, `weights`
+/// `[G B, H W, heads points]`; the sum over the `frames = G` groups, `[B,
+/// H W, heads Dh]`. [`deformable_sample_from_cells`] with those shapes
+/// (the reference path runs it so).
+pub(crate) fn sample_tokens(
+    value: &Tensor,
+    offsets: &Tensor,
+    weights: &Tensor,
+    (h, w, heads, points): (usize, usize, usize, usize),
+    frames: usize,
+    path: OpPath,
+) -> Result<Tensor> {
+    let (gb, n, c) = value.dims3()?;
+    let bad = |what: &str| {
+        Error::Mismatch(format!(
+            "tokens: {what}; value {:?}, offsets {:?}, weights {:?} on {h} x {w}, {heads} heads, \
+             {points} points, {frames} frames",
+            value.dims(),
+            offsets.dims(),
+            weights.dims()
+        ))
+    };
+    if n != h * w
+        || heads == 0
+        || !c.is_multiple_of(heads)
+        || frames == 0
+        || !gb.is_multiple_of(frames)
+    {
+        return Err(bad("sizes"));
+    }
+    let dh = c / heads;
+    let dims = Dims {
+        b: gb,
+        groups: frames,
+        q: n,
+        heads,
+        points,
+        h,
+        w,
+        dh,
+    };
+    let fast = path == OpPath::Auto
+        && value.device().is_cpu()
+        && matches!(value.dtype(), DType::F32 | DType::F64)
+        && value.is_contiguous();
+    if !fast {
+        let v = value
+            .reshape((gb, h, w, heads, dh))?
+            .permute((0, 3, 1, 2, 4))?;
+        let o = offsets.reshape((gb, n, heads, points, 2))?;
+        let a = weights.reshape((gb, n, heads, points))?;
+        return Ok(
+            deformable_sample_from_cells(&v, &o, &a, frames, path)?.reshape((gb / frames, n, c))?,
+        );
+    }
+    if offsets.dims() != [gb, n, heads * points * 2] || weights.dims() != [gb, n, heads * points] {
+        return Err(bad("shapes"));
+    }
+    if value.dtype() != offsets.dtype() || value.dtype() != weights.dtype() {
+        return Err(bad("dtypes"));
+    }
+    Ok(value.apply_op3(
+        &offsets.contiguous()?,
+        &weights.contiguous()?,
+        DeformableSample {
+            dims,
+            token_major: true,
+            from_cells: true,
+            shape: Shape::from((gb / frames, n, c)),
+        },
+    )?)
 }
 
 fn reference(value: &Tensor, locations: &Tensor, weights: &Tensor, d: Dims) -> Result<Tensor> {
@@ -281,6 +358,9 @@ struct DeformableSample {
     /// The locations are offsets from each query's own cell (`Q = H W`,
     /// query `q` at `(q / W, q % W)`), added in the kernel.
     from_cells: bool,
+    /// The output's shape (`[B, Q, heads, Dh]`, or `[B, Q, heads Dh]` for
+    /// tokens).
+    shape: Shape,
 }
 
 /// Where head `h` of item `b` starts in the value buffer and how far apart
@@ -462,7 +542,7 @@ impl CustomOp3 for DeformableSample {
         l3: &Layout,
     ) -> candle::Result<(CpuStorage, Shape)> {
         let d = self.dims;
-        let shape = Shape::from((d.b / d.groups, d.q, d.heads, d.dh));
+        let shape = self.shape.clone();
         let out = on_float!(s1, OP, T => forward::<T>(
             d,
             (self.token_major, self.from_cells),
@@ -500,6 +580,8 @@ impl CustomOp3 for DeformableSample {
         } else {
             gv
         };
+        // In the argument's own shape (tokens `[B, H W, heads Dh]` too).
+        let gv = gv.reshape(value.shape())?;
         Ok((Some(gv), Some(gl), Some(ga)))
     }
 }

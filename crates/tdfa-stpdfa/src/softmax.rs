@@ -85,11 +85,28 @@ impl CustomOp1 for SoftmaxLastDim {
 
 /// Softmax over the last dimension: the fused op on the CPU (f32, f64),
 /// candle-nn's composition elsewhere; both differentiable.
+#[cfg(test)]
 pub(crate) fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    let n = x.dim(candle::D::Minus1)?;
+    softmax_groups(x, x.dim(candle::D::Minus1)?)
+}
+
+/// Softmax over consecutive groups of `n` in the last dimension (the
+/// attention's points of each head, without a reshape node): the fused op
+/// on the CPU (f32, f64), candle-nn's composition elsewhere.
+pub(crate) fn softmax_groups(x: &Tensor, n: usize) -> Result<Tensor> {
+    let last = x.dim(candle::D::Minus1)?;
+    if n == 0 || !last.is_multiple_of(n) {
+        return Err(crate::error::Error::Mismatch(format!(
+            "softmax over groups of {n} in a last dimension of {last}"
+        )));
+    }
     let cpu = x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64);
-    if !cpu || n == 0 {
-        return Ok(candle_nn::ops::softmax(x, candle::D::Minus1)?);
+    if !cpu {
+        let mut dims = x.dims().to_vec();
+        dims.pop();
+        dims.extend([last / n, n]);
+        let y = candle_nn::ops::softmax(&x.reshape(dims)?, candle::D::Minus1)?;
+        return Ok(y.reshape(x.shape())?);
     }
     Ok(x.contiguous()?.apply_op1(SoftmaxLastDim { n })?)
 }
@@ -141,5 +158,17 @@ mod tests {
                 assert!(d < tol, "gradient {dtype:?} {dims:?}: {d}");
             }
         }
+    }
+
+    #[test]
+    fn softmax_over_groups_equals_the_softmax_of_the_reshaped_tensor() {
+        let x = Tensor::rand(-4f64, 4.0, (3, 5, 12), &Device::Cpu).unwrap();
+        let ours = super::softmax_groups(&x, 4).unwrap();
+        let theirs = candle_nn::ops::softmax(&x.reshape((3, 5, 3, 4)).unwrap(), D::Minus1)
+            .unwrap()
+            .reshape((3, 5, 12))
+            .unwrap();
+        assert!(max_abs_diff(&ours, &theirs) < 1e-12);
+        assert!(super::softmax_groups(&x, 5).is_err());
     }
 }
