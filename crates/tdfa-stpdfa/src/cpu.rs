@@ -181,6 +181,14 @@ pub(crate) fn matmul_into<T: WithDType>(
     Ok(())
 }
 
+/// `y += k x`.
+#[inline]
+pub(crate) fn axpy<T: WithDType>(y: &mut [T], k: T, x: &[T]) {
+    for (y, &x) in y.iter_mut().zip(x) {
+        *y += k * x;
+    }
+}
+
 /// `ln x` for positive normal `x` in f32 without a branch or a call, so
 /// that loops of it vectorise (in code dispatched by `pulp`) (Cephes' `logf`: the exponent apart, a
 /// degree-9 polynomial on the mantissa in `[sqrt(1/2), sqrt(2))`; within

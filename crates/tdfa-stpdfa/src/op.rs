@@ -21,7 +21,7 @@
 use candle::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::{contiguous, on_float, on_float_tensors};
+use crate::cpu::{axpy, contiguous, on_float, on_float_tensors};
 use crate::error::{Error, Result};
 
 /// Which implementation [`deformable_sample`] runs.
@@ -394,14 +394,6 @@ fn sample<T: WithDType>(
     }
     let n = corners(r, c, d.h, d.w, cs);
     (attn[s].to_f64(), n)
-}
-
-/// `y += k x`.
-#[inline]
-fn axpy<T: WithDType>(y: &mut [T], k: T, x: &[T]) {
-    for (y, &x) in y.iter_mut().zip(x) {
-        *y += k * x;
-    }
 }
 
 fn forward<T: WithDType>(

@@ -10,7 +10,7 @@
 use candle::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::{contiguous, on_float, on_float_tensors};
+use crate::cpu::{axpy, contiguous, on_float, on_float_tensors};
 use crate::error::{Error, Result};
 use crate::nn::{from_tokens, resample_taps, to_tokens, upsample_bilinear};
 
@@ -23,14 +23,6 @@ struct Upsample {
     to: (usize, usize),
     rows: Vec<(usize, usize, f64)>,
     cols: Vec<(usize, usize, f64)>,
-}
-
-/// `y += k x`.
-#[inline]
-fn axpy<T: WithDType>(y: &mut [T], k: T, x: &[T]) {
-    for (y, &x) in y.iter_mut().zip(x) {
-        *y += k * x;
-    }
 }
 
 /// The four taps of a 2-D cell from its row's and column's.
