@@ -227,8 +227,8 @@ impl DfaLayer {
                     )));
                 }
                 Some(match &self.attention {
-                    Some((_, attention)) => {
-                        let d = self.advanced(&query, older, frames)?;
+                    Some((proj, attention)) => {
+                        let d = advanced(proj, &query, older)?;
                         attention.forward(&d, older, hw, frames)?
                     }
                     None => older.reshape((frames, b, n, c))?.sum(0)?,
@@ -266,21 +266,13 @@ impl DfaLayer {
             _ => current.clone(),
         })
     }
+}
 
-    /// `D_{t-k,l}` (eq. 8) of the `frames` older frames, `[(K - 1) B, n,
-    /// c]` like `older`, `Q_l`'s part once. Only with deformable attention.
-    fn advanced(&self, query: &Tensor, older: &Tensor, frames: usize) -> Result<Tensor> {
-        let Some((proj, _)) = self.attention.as_ref() else {
-            return Err(crate::error::Error::Mismatch(
-                "advanced queries without deformable attention".into(),
-            ));
-        };
-        let (b, n, c) = query.dims3()?;
-        let from_query = linear_part(proj, query, 0, true)?;
-        let d = linear_part_onto(proj, older, c, &from_query)?;
-        debug_assert_eq!(d.dims(), [frames * b, n, c]);
-        Ok(d)
-    }
+/// `D_{t-k,l}` (eq. 8) of the older frames `[(K - 1) B, n, c]` by the
+/// attention's `proj`: `Q_l`'s block once, onto which each frame's goes.
+fn advanced(proj: &Linear, query: &Tensor, older: &Tensor) -> Result<Tensor> {
+    let from_query = linear_part(proj, query, 0, true)?;
+    linear_part_onto(proj, older, query.dim(D::Minus1)?, &from_query)
 }
 
 #[cfg(test)]
@@ -324,7 +316,8 @@ mod tests {
         let (q_want, d_want) =
             queries_concatenated(&layer, &current, &frame, (&a, (ah, aw)), (h, w));
         let q = layer.query(&current, Some((&a, (ah, aw))), (h, w)).unwrap();
-        let d = layer.advanced(&q, &frame, 1).unwrap();
+        let (proj, _) = layer.attention.as_ref().unwrap();
+        let d = super::advanced(proj, &q, &frame).unwrap();
         for (got, want) in [(&q, &q_want), (&d, &d_want)] {
             let diff = crate::cpu::max_abs_diff(got, want);
             assert!(diff < 1e-12, "{diff}");

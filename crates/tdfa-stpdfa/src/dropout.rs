@@ -90,22 +90,19 @@ pub(crate) fn relu_dropout_in_place<T: WithDType>(y: &mut [T], mask: Option<&Mas
     });
 }
 
-/// The input gradient of [`relu_dropout_in_place`] from its output `y`:
-/// an element passed (`y > 0`) exactly when its input was positive and it
-/// was kept, so the mask itself is not needed.
-pub(crate) fn relu_dropout_grad<T: WithDType>(y: &[T], g: &[T], mask: Option<&Mask>) -> Vec<T> {
+/// The input gradient of [`relu_dropout_in_place`] from its output `y`,
+/// in place of the output's gradient `g`: an element passed (`y > 0`)
+/// exactly when its input was positive and it was kept, so the mask itself
+/// is not needed.
+pub(crate) fn relu_dropout_grad<T: WithDType>(y: &[T], g: &mut [T], mask: Option<&Mask>) {
     let scale = T::from_f64(mask.map_or(1.0, |m| m.scale));
-    let mut dx = vec![T::zero(); y.len()];
-    dx.par_chunks_mut(CHUNK)
-        .zip(y.par_chunks(CHUNK).zip(g.par_chunks(CHUNK)))
-        .for_each(|(dx, (y, g))| {
-            for (dx, (&y, &g)) in dx.iter_mut().zip(y.iter().zip(g)) {
-                if y > T::zero() {
-                    *dx = g * scale;
-                }
+    g.par_chunks_mut(CHUNK)
+        .zip(y.par_chunks(CHUNK))
+        .for_each(|(g, y)| {
+            for (g, &y) in g.iter_mut().zip(y) {
+                *g = if y > T::zero() { *g * scale } else { T::zero() };
             }
         });
-    dx
 }
 
 struct Dropout(Mask);
@@ -207,15 +204,7 @@ impl CustomOp2 for Dropout {
 /// one op whose mask is bits; elsewhere the product with a mask tensor,
 /// from the same draws.
 pub fn dropout(x: &Tensor, p: f32, rng: Option<&mut ChaCha8Rng>) -> Result<Tensor> {
-    let rng = match rng {
-        Some(rng) if p > 0.0 => rng,
-        _ => return Ok(x.clone()),
-    };
-    let mask = Mask::draw(x.elem_count(), p, rng);
-    if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
-        return Ok(x.contiguous()?.apply_op1(Dropout(mask))?);
-    }
-    mask.apply_composed(x, false)
+    masked(x, None, p, rng)
 }
 
 /// `residual + dropout(x)` (a residual block's sum), as [`dropout`] and
@@ -227,17 +216,37 @@ pub(crate) fn dropout_add(
     p: f32,
     rng: Option<&mut ChaCha8Rng>,
 ) -> Result<Tensor> {
+    masked(x, Some(residual), p, rng)
+}
+
+fn masked(
+    x: &Tensor,
+    residual: Option<&Tensor>,
+    p: f32,
+    rng: Option<&mut ChaCha8Rng>,
+) -> Result<Tensor> {
     let rng = match rng {
         Some(rng) if p > 0.0 => rng,
-        _ => return Ok((x + residual)?),
+        _ => {
+            return Ok(match residual {
+                Some(r) => (x + r)?,
+                None => x.clone(),
+            });
+        }
     };
     let mask = Mask::draw(x.elem_count(), p, rng);
-    if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
-        return Ok(x
-            .contiguous()?
-            .apply_op2(&residual.contiguous()?, Dropout(mask))?);
+    if !(x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64)) {
+        let y = mask.apply_composed(x, false)?;
+        return Ok(match residual {
+            Some(r) => (y + r)?,
+            None => y,
+        });
     }
-    Ok((mask.apply_composed(x, false)? + residual)?)
+    let x = x.contiguous()?;
+    Ok(match residual {
+        Some(r) => x.apply_op2(&r.contiguous()?, Dropout(mask))?,
+        None => x.apply_op1(Dropout(mask))?,
+    })
 }
 
 #[cfg(test)]

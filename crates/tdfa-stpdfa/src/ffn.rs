@@ -8,17 +8,19 @@
 //! autograd graph keeps `z` alone (and `x`, which LayerNorm keeps anyway).
 //! Composed, the graph kept the hidden layer, the second product and its
 //! dropout, and candle's backward accumulated the hidden layer's gradient
-//! through a zero tensor of its size. The recomputation is one product of
-//! the four a training step's FFN makes.
+//! through a zero tensor of its size. The recomputation adds one product
+//! to the six of a training step's FFN (two forward, four backward). Each
+//! layer is the linear op's product and gradients (`linear.rs`).
 
 use candle::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor, WithDType};
 use candle_nn::Linear;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::cpu::{View, contiguous, matmul_into, on_float, on_float_tensors};
+use crate::cpu::{View, contiguous, on_float, on_float_tensors};
 use crate::dropout::{Mask, relu_dropout_grad, relu_dropout_in_place};
 use crate::error::Result;
+use crate::linear::{product, product_grads};
 use crate::nn::apply_linear;
 
 const OP: &str = "ffn";
@@ -41,22 +43,25 @@ struct Ffn {
     shape: Shape,
 }
 
+/// Layer `[W | b]`'s weight view and bias, `rows x (cols + 1)` packed.
+fn unpack<T: WithDType>(p: &[T], rows: usize, cols: usize) -> (View, Vec<T>) {
+    let bias = (0..rows).map(|j| p[j * (cols + 1) + cols]).collect();
+    (View::new(0, cols + 1, 1), bias)
+}
+
+/// A weight `[rows, cols]` and its bias packed as `[W | b]`.
+fn pack<T: WithDType>(w: &[T], b: &[T], cols: usize) -> Vec<T> {
+    w.chunks_exact(cols)
+        .zip(b)
+        .flat_map(|(row, &b)| row.iter().copied().chain(std::iter::once(b)))
+        .collect()
+}
+
 impl Ffn {
     /// The hidden layer `drop1(relu(x W1^T + b1))`, `[m, hid]`.
     fn hidden<T: WithDType>(&self, x: &[T], p1: &[T]) -> candle::Result<Vec<T>> {
-        let (m, c, hid) = (self.m, self.c, self.hid);
-        let b1: Vec<T> = (0..hid).map(|j| p1[j * (c + 1) + c]).collect();
-        let mut h = b1.repeat(m);
-        matmul_into(
-            (m, hid, c),
-            &mut h,
-            View::new(0, hid, 1),
-            true,
-            x,
-            View::new(0, c, 1),
-            p1,
-            View::new(0, 1, c + 1),
-        )?;
+        let (view, b1) = unpack(p1, self.hid, self.c);
+        let mut h = product(x, (self.m, self.c, self.hid), (p1, view), Some((&b1, 1)))?;
         relu_dropout_in_place(&mut h, self.masks.as_ref().map(|(m1, _)| m1));
         Ok(h)
     }
@@ -64,18 +69,8 @@ impl Ffn {
     fn forward<T: WithDType>(&self, x: &[T], p1: &[T], p2: &[T]) -> candle::Result<Vec<T>> {
         let (m, hid, out) = (self.m, self.hid, self.out);
         let h = self.hidden(x, p1)?;
-        let b2: Vec<T> = (0..out).map(|j| p2[j * (hid + 1) + hid]).collect();
-        let mut z = b2.repeat(m);
-        matmul_into(
-            (m, out, hid),
-            &mut z,
-            View::new(0, out, 1),
-            true,
-            &h,
-            View::new(0, hid, 1),
-            p2,
-            View::new(0, 1, hid + 1),
-        )?;
+        let (view, b2) = unpack(p2, out, hid);
+        let mut z = product(&h, (m, hid, out), (p2, view), Some((&b2, 1)))?;
         drop(h);
         let m2 = self.masks.as_ref().map(|(_, m2)| m2);
         if !self.residual && m2.is_none() {
@@ -92,7 +87,8 @@ impl Ffn {
         Ok(z)
     }
 
-    /// `[dx, dp1, dp2]` from the output's gradient `g`.
+    /// `[dx, dp1, dp2]` from the output's gradient `g`: the linear op's
+    /// gradients of each layer, the hidden layer recomputed.
     fn backward<T: WithDType>(
         &self,
         x: &[T],
@@ -111,77 +107,18 @@ impl Ffn {
             None => g.to_vec(),
         };
         let h = self.hidden(x, p1)?;
-        let mut dp2 = vec![T::zero(); out * (hid + 1)];
-        matmul_into(
-            (out, hid, m),
-            &mut dp2,
-            View::new(0, hid + 1, 1),
-            false,
-            &gu,
-            View::new(0, 1, out),
-            &h,
-            View::new(0, hid, 1),
-        )?;
-        column_sums(&gu, out, &mut dp2, hid + 1, hid);
-        let mut dh = vec![T::zero(); m * hid];
-        matmul_into(
-            (m, hid, out),
-            &mut dh,
-            View::new(0, hid, 1),
-            false,
-            &gu,
-            View::new(0, out, 1),
-            p2,
-            View::new(0, hid + 1, 1),
-        )?;
+        let (v2, _) = unpack(p2, out, hid);
+        let (mut dh, dw2, db2) = product_grads(&h, (m, hid, out), (p2, v2), &gu, (1, None))?;
         drop(gu);
         // Through the ReLU and the first dropout: an element of `h` passed
         // exactly where it is positive.
-        let dh = relu_dropout_grad(&h, &dh, self.masks.as_ref().map(|(m1, _)| m1));
+        relu_dropout_grad(&h, &mut dh, self.masks.as_ref().map(|(m1, _)| m1));
         drop(h);
-        let mut dp1 = vec![T::zero(); hid * (c + 1)];
-        matmul_into(
-            (hid, c, m),
-            &mut dp1,
-            View::new(0, c + 1, 1),
-            false,
-            &dh,
-            View::new(0, 1, hid),
-            x,
-            View::new(0, c, 1),
-        )?;
-        column_sums(&dh, hid, &mut dp1, c + 1, c);
-        // The residual's gradient, then the product's onto it.
-        let mut dx = if self.residual {
-            g.to_vec()
-        } else {
-            vec![T::zero(); m * c]
-        };
-        matmul_into(
-            (m, c, hid),
-            &mut dx,
-            View::new(0, c, 1),
-            true,
-            &dh,
-            View::new(0, hid, 1),
-            p1,
-            View::new(0, c + 1, 1),
-        )?;
-        Ok([dx, dp1, dp2])
-    }
-}
-
-/// The column sums of `a` (`width` wide) into column `col` of `dst`
-/// (rows `stride` apart): a bias's gradient.
-fn column_sums<T: WithDType>(a: &[T], width: usize, dst: &mut [T], stride: usize, col: usize) {
-    let mut sums = vec![0f64; width];
-    for row in a.chunks_exact(width) {
-        for (s, v) in sums.iter_mut().zip(row) {
-            *s += v.to_f64();
-        }
-    }
-    for (j, s) in sums.into_iter().enumerate() {
-        dst[j * stride + col] = T::from_f64(s);
+        let (v1, _) = unpack(p1, hid, c);
+        // The residual's gradient, the first layer's onto it.
+        let onto = self.residual.then_some(g);
+        let (dx, dw1, db1) = product_grads(x, (m, c, hid), (p1, v1), &dh, (1, onto))?;
+        Ok([dx, pack(&dw1, &db1, c), pack(&dw2, &db2, hid)])
     }
 }
 

@@ -13,6 +13,7 @@
 //! view's shape.
 
 use candle::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor, WithDType};
+use rayon::prelude::*;
 
 use crate::cpu::{View, contiguous, matmul_into, on_float, on_float_tensors};
 
@@ -39,81 +40,105 @@ fn weight_view(l: &Layout, (out, inp): (usize, usize)) -> candle::Result<View> {
     }
 }
 
-impl LinearOp {
-    /// `x W^T`, onto `bias`'s rows (repeated) when given.
-    fn forward<T: WithDType>(
-        &self,
-        x: &[T],
-        (w, wl): (&[T], &Layout),
-        bias: Option<&[T]>,
-    ) -> candle::Result<Vec<T>> {
-        let (m, inp, out) = (self.m, self.inp, self.out);
-        let wv = weight_view(wl, (out, inp))?;
-        let mut y = match bias {
-            Some(b) if b.len() == self.rows * out && m % self.rows == 0 => b.repeat(m / self.rows),
-            Some(b) => {
-                return Err(candle::Error::Msg(format!(
-                    "{OP}: an addend of {} for {m} rows of {out}",
-                    b.len()
-                )));
-            }
-            None => vec![T::zero(); m * out],
-        };
-        // `W^T`'s element (k, j) is `W`'s (j, k): the view's strides swapped.
-        matmul_into(
-            (m, out, inp),
-            &mut y,
-            View::new(0, out, 1),
-            bias.is_some(),
-            x,
-            View::new(0, inp, 1),
-            w,
-            View::new(wv.off, wv.cs, wv.rs),
-        )?;
-        Ok(y)
-    }
-
-    /// The gradients of `x` (`g W`), of `W` (`g^T x`) and of the bias or
-    /// addend (`g`'s blocks of rows summed) from the output's gradient `g`.
-    fn backward<T: WithDType>(
-        &self,
-        x: &[T],
-        w: &[T],
-        wv: View,
-        g: &[T],
-    ) -> candle::Result<(Vec<T>, Vec<T>, Vec<T>)> {
-        let (m, inp, out) = (self.m, self.inp, self.out);
-        let mut dx = vec![T::zero(); m * inp];
-        matmul_into(
-            (m, inp, out),
-            &mut dx,
-            View::new(0, inp, 1),
-            false,
-            g,
-            View::new(0, out, 1),
-            w,
-            wv,
-        )?;
-        let mut dw = vec![T::zero(); out * inp];
-        matmul_into(
-            (out, inp, m),
-            &mut dw,
-            View::new(0, inp, 1),
-            false,
-            g,
-            View::new(0, 1, out),
-            x,
-            View::new(0, inp, 1),
-        )?;
-        let mut db = vec![0f64; self.rows * out];
-        for block in g.chunks_exact(self.rows * out) {
-            for (s, v) in db.iter_mut().zip(block) {
-                *s += v.to_f64();
-            }
+/// `x W^T` for `x` `[m, inp]` (contiguous) and `W` `[out, inp]` (any
+/// view `wv` into `w`), onto `bias` (`rows` rows of `out`, repeated over
+/// the `m / rows` blocks of rows) when given: the forward of the linear op
+/// and of the FFN's layers.
+pub(crate) fn product<T: WithDType>(
+    x: &[T],
+    (m, inp, out): (usize, usize, usize),
+    (w, wv): (&[T], View),
+    bias: Option<(&[T], usize)>,
+) -> candle::Result<Vec<T>> {
+    let mut y = match bias {
+        Some((b, rows)) if b.len() == rows * out && rows > 0 && m.is_multiple_of(rows) => {
+            b.repeat(m / rows)
         }
-        Ok((dx, dw, db.into_iter().map(T::from_f64).collect()))
-    }
+        Some((b, _)) => {
+            return Err(candle::Error::Msg(format!(
+                "{OP}: an addend of {} for {m} rows of {out}",
+                b.len()
+            )));
+        }
+        None => vec![T::zero(); m * out],
+    };
+    // `W^T`'s element (k, j) is `W`'s (j, k): the view's strides swapped.
+    matmul_into(
+        (m, out, inp),
+        &mut y,
+        View::new(0, out, 1),
+        bias.is_some(),
+        x,
+        View::new(0, inp, 1),
+        w,
+        View::new(wv.off, wv.cs, wv.rs),
+    )?;
+    Ok(y)
+}
 
+/// The gradients of [`product`] from the output's gradient `g`: of `x`
+/// (`g W`, onto `dx_onto` when given: a residual's gradient), of `W` (`g^T
+/// x`, `[out, inp]`) and of the bias or addend (`g`'s blocks of `rows`
+/// rows summed).
+pub(crate) fn product_grads<T: WithDType>(
+    x: &[T],
+    (m, inp, out): (usize, usize, usize),
+    (w, wv): (&[T], View),
+    g: &[T],
+    (rows, dx_onto): (usize, Option<&[T]>),
+) -> candle::Result<(Vec<T>, Vec<T>, Vec<T>)> {
+    let mut dx = match dx_onto {
+        Some(d) => d.to_vec(),
+        None => vec![T::zero(); m * inp],
+    };
+    matmul_into(
+        (m, inp, out),
+        &mut dx,
+        View::new(0, inp, 1),
+        dx_onto.is_some(),
+        g,
+        View::new(0, out, 1),
+        w,
+        wv,
+    )?;
+    let mut dw = vec![T::zero(); out * inp];
+    matmul_into(
+        (out, inp, m),
+        &mut dw,
+        View::new(0, inp, 1),
+        false,
+        g,
+        View::new(0, 1, out),
+        x,
+        View::new(0, inp, 1),
+    )?;
+    Ok((dx, dw, block_sums(g, rows * out)))
+}
+
+/// The sum of `g`'s consecutive blocks of `len`, in f64, over rayon tasks.
+fn block_sums<T: WithDType>(g: &[T], len: usize) -> Vec<T> {
+    /// Blocks per rayon task.
+    const BLOCKS: usize = 1024;
+    let add = |mut a: Vec<f64>, b: Vec<f64>| {
+        a.iter_mut().zip(b).for_each(|(a, b)| *a += b);
+        a
+    };
+    let sums = g
+        .par_chunks(BLOCKS * len.max(1))
+        .map(|chunk| {
+            let mut s = vec![0f64; len];
+            for block in chunk.chunks_exact(len.max(1)) {
+                for (s, v) in s.iter_mut().zip(block) {
+                    *s += v.to_f64();
+                }
+            }
+            s
+        })
+        .reduce(|| vec![0f64; len], add);
+    sums.into_iter().map(T::from_f64).collect()
+}
+
+impl LinearOp {
     /// The backward on tensors: `[dx, dW, db]`, `db` shaped as `b` (the
     /// bias or addend; `None`: a bias of `out`).
     fn grads(
@@ -132,7 +157,9 @@ impl LinearOp {
         };
         let dev = x.device();
         Ok(on_float_tensors!(OP, [&x, &grad], T, s => {
-            let (dx, dw, db) = self.backward::<T>(s[0], ws.as_slice::<T>()?, wv, s[1])?;
+            let sizes = (self.m, self.inp, self.out);
+            let (dx, dw, db) =
+                product_grads::<T>(s[0], sizes, (ws.as_slice::<T>()?, wv), s[1], (self.rows, None))?;
             [
                 Tensor::from_vec(dx, x.shape(), dev)?,
                 Tensor::from_vec(dw, (self.out, self.inp), dev)?,
@@ -157,7 +184,9 @@ impl CustomOp2 for LinearOp {
         ws: &CpuStorage,
         wl: &Layout,
     ) -> candle::Result<(CpuStorage, Shape)> {
-        let y = on_float!(xs, OP, T => self.forward::<T>(contiguous(xs, xl, OP)?, (ws.as_slice::<T>()?, wl), None)?);
+        let wv = weight_view(wl, (self.out, self.inp))?;
+        let sizes = (self.m, self.inp, self.out);
+        let y = on_float!(xs, OP, T => product::<T>(contiguous(xs, xl, OP)?, sizes, (ws.as_slice::<T>()?, wv), None)?);
         Ok((y, self.shape.clone()))
     }
 
@@ -187,10 +216,13 @@ impl CustomOp3 for LinearOp {
         bs: &CpuStorage,
         bl: &Layout,
     ) -> candle::Result<(CpuStorage, Shape)> {
-        let y = on_float!(xs, OP, T => self.forward::<T>(
+        let wv = weight_view(wl, (self.out, self.inp))?;
+        let sizes = (self.m, self.inp, self.out);
+        let y = on_float!(xs, OP, T => product::<T>(
             contiguous(xs, xl, OP)?,
-            (ws.as_slice::<T>()?, wl),
-            Some(contiguous(bs, bl, OP)?),
+            sizes,
+            (ws.as_slice::<T>()?, wv),
+            Some((contiguous(bs, bl, OP)?, self.rows)),
         )?);
         Ok((y, self.shape.clone()))
     }

@@ -124,9 +124,13 @@ fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> 
 /// with the bias if `bias`: one part of `lin` applied to a concatenation,
 /// without building it (`lin([a, b]) = part(a, 0, bias) + part(b, |a|)`).
 pub(crate) fn linear_part(lin: &Linear, x: &Tensor, start: usize, bias: bool) -> Result<Tensor> {
-    let width = x.dim(D::Minus1)?;
-    let weight = lin.weight().narrow(1, start, width)?;
-    linear(x, &weight, lin.bias().filter(|_| bias))
+    linear(x, &columns(lin, x, start)?, lin.bias().filter(|_| bias))
+}
+
+/// The columns of `lin`'s weight from `start` as wide as `x`'s last
+/// dimension (a view).
+fn columns(lin: &Linear, x: &Tensor, start: usize) -> Result<Tensor> {
+    Ok(lin.weight().narrow(1, start, x.dim(D::Minus1)?)?)
 }
 
 /// [`linear_part`] onto `addend` (in place of the bias): `x` `[G B, n,
@@ -139,9 +143,7 @@ pub(crate) fn linear_part_onto(
     start: usize,
     addend: &Tensor,
 ) -> Result<Tensor> {
-    let width = x.dim(D::Minus1)?;
-    let weight = lin.weight().narrow(1, start, width)?;
-    linear(x, &weight, Some(addend))
+    linear(x, &columns(lin, x, start)?, Some(addend))
 }
 
 /// The two taps of every output position of 1-D bilinear resampling from

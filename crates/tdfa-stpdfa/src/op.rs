@@ -121,6 +121,13 @@ pub fn deformable_sample_from_cells(
     sample_op(value, offsets, weights, path, Some(groups))
 }
 
+/// Whether `path` takes the CPU kernel for `value` (else the reference).
+fn kernel_runs(value: &Tensor, path: OpPath) -> bool {
+    path == OpPath::Auto
+        && value.device().is_cpu()
+        && matches!(value.dtype(), DType::F32 | DType::F64)
+}
+
 /// `from_cells`: the offsets' groups (see [`deformable_sample_from_cells`]).
 fn sample_op(
     value: &Tensor,
@@ -145,10 +152,7 @@ fn sample_op(
         }
         dims.groups = groups;
     }
-    let fast = path == OpPath::Auto
-        && value.device().is_cpu()
-        && matches!(value.dtype(), DType::F32 | DType::F64);
-    if fast {
+    if kernel_runs(value, path) {
         // A value stored token-major (a view of `[B, H, W, heads, Dh]`, as
         // the value projection makes it) is read as it is, not copied.
         let token_major = value.permute((0, 2, 3, 1, 4))?;
@@ -221,11 +225,7 @@ pub(crate) fn sample_tokens(
         w,
         dh,
     };
-    let fast = path == OpPath::Auto
-        && value.device().is_cpu()
-        && matches!(value.dtype(), DType::F32 | DType::F64)
-        && value.is_contiguous();
-    if !fast {
+    if !(kernel_runs(value, path) && value.is_contiguous()) {
         let v = value
             .reshape((gb, h, w, heads, dh))?
             .permute((0, 3, 1, 2, 4))?;

@@ -83,13 +83,6 @@ impl CustomOp1 for SoftmaxLastDim {
     }
 }
 
-/// Softmax over the last dimension: the fused op on the CPU (f32, f64),
-/// candle-nn's composition elsewhere; both differentiable.
-#[cfg(test)]
-pub(crate) fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    softmax_groups(x, x.dim(candle::D::Minus1)?)
-}
-
 /// Softmax over consecutive groups of `n` in the last dimension (the
 /// attention's points of each head, without a reshape node): the fused op
 /// on the CPU (f32, f64), candle-nn's composition elsewhere.
@@ -117,7 +110,7 @@ mod tests {
 
     use candle::{D, DType, Device, Tensor, Var};
 
-    use super::softmax_last_dim;
+    use super::softmax_groups;
     use crate::cpu::max_abs_diff;
 
     #[test]
@@ -132,7 +125,8 @@ mod tests {
                     Var::from_tensor(&x0).unwrap(),
                     Var::from_tensor(&x0).unwrap(),
                 );
-                let ours = softmax_last_dim(a.as_tensor()).unwrap();
+                let last = *dims.last().unwrap();
+                let ours = softmax_groups(a.as_tensor(), last).unwrap();
                 let theirs = candle_nn::ops::softmax(b.as_tensor(), D::Minus1).unwrap();
                 assert!(max_abs_diff(&ours, &theirs) < tol, "{dtype:?} {dims:?}");
                 let probe = Tensor::rand(-1f64, 1.0, dims.as_slice(), &Device::Cpu)
@@ -163,12 +157,12 @@ mod tests {
     #[test]
     fn softmax_over_groups_equals_the_softmax_of_the_reshaped_tensor() {
         let x = Tensor::rand(-4f64, 4.0, (3, 5, 12), &Device::Cpu).unwrap();
-        let ours = super::softmax_groups(&x, 4).unwrap();
+        let ours = softmax_groups(&x, 4).unwrap();
         let theirs = candle_nn::ops::softmax(&x.reshape((3, 5, 3, 4)).unwrap(), D::Minus1)
             .unwrap()
             .reshape((3, 5, 12))
             .unwrap();
         assert!(max_abs_diff(&ours, &theirs) < 1e-12);
-        assert!(super::softmax_groups(&x, 5).is_err());
+        assert!(softmax_groups(&x, 5).is_err());
     }
 }
