@@ -325,9 +325,12 @@ fn corners(r: f64, c: f64, h: usize, w: usize, out: &mut [Corner; 4]) -> usize {
     if !(r > -1.0 && r < h as f64 && c > -1.0 && c < w as f64) {
         return 0;
     }
-    let (r0, c0) = (r.floor(), c.floor());
-    let (fr, fc) = (r - r0, c - c0);
-    let (r0, c0) = (r0 as isize, c0 as isize);
+    // The floors without a call (the baseline x86-64 target has no
+    // rounding instruction): past the test above both lie in (-1, size),
+    // where truncation is the floor except on (-1, 0).
+    let floor = |v: f64| if v < 0.0 { -1 } else { v as isize };
+    let (r0, c0) = (floor(r), floor(c));
+    let (fr, fc) = (r - r0 as f64, c - c0 as f64);
     let mut n = 0;
     for (dr, dc) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
         let (rr, cc) = (r0 + dr, c0 + dc);
@@ -375,25 +378,90 @@ fn value_at(d: &Dims, token_major: bool, b: usize, h: usize) -> (usize, usize) {
     }
 }
 
-/// Sample `s`'s attention weight and its corners on the map; with
-/// `from_cells`, its location is an offset from its query's cell.
+/// What the locations of query `q`'s samples are offsets from: its own
+/// cell with `from_cells`, else the origin. Computed once a query, not a
+/// sample (two integer divisions).
+#[inline]
+fn cell_of(d: &Dims, from_cells: bool, q: usize) -> (f64, f64) {
+    if from_cells {
+        ((q / d.w) as f64, (q % d.w) as f64)
+    } else {
+        (0.0, 0.0)
+    }
+}
+
+/// Sample `s`'s location (row, column) on the map.
+#[inline]
+fn location<T: WithDType>(loc: &[T], s: usize, cell: (f64, f64)) -> (f64, f64) {
+    (
+        loc[2 * s].to_f64() + cell.0,
+        loc[2 * s + 1].to_f64() + cell.1,
+    )
+}
+
+/// Sample `s`'s attention weight and its corners on the map, its location
+/// an offset from `cell` ([`cell_of`] its query).
 #[inline]
 fn sample<T: WithDType>(
     d: &Dims,
-    from_cells: bool,
+    cell: (f64, f64),
     loc: &[T],
     attn: &[T],
     s: usize,
     cs: &mut [Corner; 4],
 ) -> (f64, usize) {
-    let (mut r, mut c) = (loc[2 * s].to_f64(), loc[2 * s + 1].to_f64());
-    if from_cells {
-        let q = (s / (d.heads * d.points)) % d.q;
-        r += (q / d.w) as f64;
-        c += (q % d.w) as f64;
-    }
+    let (r, c) = location(loc, s, cell);
     let n = corners(r, c, d.h, d.w, cs);
     (attn[s].to_f64(), n)
+}
+
+/// The forward's common case, a sample whose four corners all lie on the
+/// map: its top-left cell and the four corners' weights times the
+/// attention weight (row-major: `(r0, c0)`, `(r0, c0 + 1)`, `(r0 + 1,
+/// c0)`, `(r0 + 1, c0 + 1)`). `None` at the map's edges (and for NaN),
+/// which [`corners`] takes.
+#[inline]
+fn interior<T: WithDType>(
+    d: &Dims,
+    cell: (f64, f64),
+    loc: &[T],
+    attn: &[T],
+    s: usize,
+) -> Option<(usize, [T; 4])> {
+    let (r, c) = location(loc, s, cell);
+    if !(r >= 0.0 && c >= 0.0 && r < d.h as f64 - 1.0 && c < d.w as f64 - 1.0) {
+        return None;
+    }
+    // Non-negative here, so truncation is the floor.
+    let (r0, c0) = (r as usize, c as usize);
+    let (fr, fc) = (r - r0 as f64, c - c0 as f64);
+    let a = attn[s].to_f64();
+    let (top, bottom) = (a * (1.0 - fr), a * fr);
+    let w = [top * (1.0 - fc), top * fc, bottom * (1.0 - fc), bottom * fc];
+    Some((r0 * d.w + c0, w.map(T::from_f64)))
+}
+
+/// `o += sum_k w_k v_k` over an interior sample's four corners (the cell
+/// `idx` and its right, lower and lower-right neighbours), values of a
+/// head at `base` with cells `step` apart on a map `d.w` wide.
+#[inline]
+fn four_taps<T: WithDType>(
+    o: &mut [T],
+    value: &[T],
+    (base, step, w): (usize, usize, usize),
+    (idx, k): (usize, [T; 4]),
+) {
+    let dh = o.len();
+    let at = base + idx * step;
+    let row = w * step;
+    let (v00, v01) = (&value[at..at + dh], &value[at + step..at + step + dh]);
+    let (v10, v11) = (
+        &value[at + row..at + row + dh],
+        &value[at + row + step..at + row + step + dh],
+    );
+    for ((((o, &a), &b), &c), &e) in o.iter_mut().zip(v00).zip(v01).zip(v10).zip(v11) {
+        *o += k[0] * a + k[1] * b + k[2] * c + k[3] * e;
+    }
 }
 
 fn forward<T: WithDType>(
@@ -411,13 +479,17 @@ fn forward<T: WithDType>(
             let mut cs = [Corner::default(); 4];
             // The same query of every group's item, summed.
             for bq in (0..d.groups).map(|g| g * outs + bq_out) {
-                let b = bq / d.q;
+                let (b, cell) = (bq / d.q, cell_of(&d, from_cells, bq % d.q));
                 for h in 0..d.heads {
                     let (base, step) = value_at(&d, token_major, b, h);
                     let o = &mut o[h * d.dh..(h + 1) * d.dh];
                     for p in 0..d.points {
                         let s = (bq * d.heads + h) * d.points + p;
-                        let (a, n) = sample(&d, from_cells, loc, attn, s, &mut cs);
+                        if let Some(taps) = interior(&d, cell, loc, attn, s) {
+                            four_taps(o, value, (base, step, d.w), taps);
+                            continue;
+                        }
+                        let (a, n) = sample(&d, cell, loc, attn, s, &mut cs);
                         for c in &cs[..n] {
                             let at = base + c.idx * step;
                             axpy(o, T::from_f64(a * c.w), &value[at..at + d.dh]);
@@ -455,7 +527,7 @@ fn backward_samples<T: WithDType>(
         .zip(g_attn.par_chunks_mut(per_q))
         .enumerate()
         .for_each(|(bq, (gl, ga))| {
-            let b = bq / d.q;
+            let (b, cell) = (bq / d.q, cell_of(&d, from_cells, bq % d.q));
             // The output query this input query was summed into.
             let bq_out = bq % d.out_queries();
             let mut cs = [Corner::default(); 4];
@@ -464,7 +536,7 @@ fn backward_samples<T: WithDType>(
                 let g = &grad[(bq_out * d.heads + h) * d.dh..(bq_out * d.heads + h + 1) * d.dh];
                 for p in 0..d.points {
                     let s = (bq * d.heads + h) * d.points + p;
-                    let (a, n) = sample(&d, from_cells, loc, attn, s, &mut cs);
+                    let (a, n) = sample(&d, cell, loc, attn, s, &mut cs);
                     let (mut sa, mut sr, mut sc) = (0.0, 0.0, 0.0);
                     for c in &cs[..n] {
                         let at = base + c.idx * step;
@@ -500,12 +572,12 @@ fn backward_values<T: WithDType>(
             let (b, h) = (bh / d.heads, bh % d.heads);
             let mut cs = [Corner::default(); 4];
             for q in 0..d.q {
-                let bq = b * d.q + q;
+                let (bq, cell) = (b * d.q + q, cell_of(&d, from_cells, q));
                 let bq_out = bq % d.out_queries();
                 let g = &grad[(bq_out * d.heads + h) * d.dh..(bq_out * d.heads + h + 1) * d.dh];
                 for p in 0..d.points {
                     let s = (bq * d.heads + h) * d.points + p;
-                    let (a, n) = sample(&d, from_cells, loc, attn, s, &mut cs);
+                    let (a, n) = sample(&d, cell, loc, attn, s, &mut cs);
                     for c in &cs[..n] {
                         axpy(
                             &mut gv[c.idx * d.dh..(c.idx + 1) * d.dh],
