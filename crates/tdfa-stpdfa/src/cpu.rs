@@ -142,8 +142,10 @@ pub(crate) fn matmul_into<T: WithDType>(
             rhs.len()
         )));
     }
+    // Inside a rayon task (one of several products in parallel) the
+    // product runs on the task's thread.
     let threads = rayon::current_num_threads();
-    let parallelism = if threads > 1 {
+    let parallelism = if threads > 1 && rayon::current_thread_index().is_none() {
         gemm::Parallelism::Rayon(threads)
     } else {
         gemm::Parallelism::None

@@ -77,17 +77,24 @@ impl Mask {
 
 /// `y = dropout(relu(y))` in place, or the ReLU alone without a mask.
 pub(crate) fn relu_dropout_in_place<T: WithDType>(y: &mut [T], mask: Option<&Mask>) {
+    y.par_chunks_mut(CHUNK)
+        .enumerate()
+        .for_each(|(c, y)| relu_dropout_at(y, mask, c * CHUNK));
+}
+
+/// [`relu_dropout_in_place`] on this thread for the mask's elements `at..`
+/// (a block of rows of a larger layer).
+pub(crate) fn relu_dropout_at<T: WithDType>(y: &mut [T], mask: Option<&Mask>, at: usize) {
     let scale = T::from_f64(mask.map_or(1.0, |m| m.scale));
-    y.par_chunks_mut(CHUNK).enumerate().for_each(|(c, y)| {
-        for (k, y) in y.iter_mut().enumerate() {
-            let kept = mask.is_none_or(|m| m.kept(c * CHUNK + k));
-            *y = if *y > T::zero() && kept {
-                *y * scale
-            } else {
-                T::zero()
-            };
-        }
-    });
+    for (k, y) in y.iter_mut().enumerate() {
+        let kept = mask.is_none_or(|m| m.kept(at + k));
+        // A select, not a conditional store, so that it vectorises.
+        *y = if *y > T::zero() && kept {
+            *y * scale
+        } else {
+            T::zero()
+        };
+    }
 }
 
 /// The input gradient of [`relu_dropout_in_place`] from its output `y`,

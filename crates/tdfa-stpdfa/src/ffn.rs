@@ -18,15 +18,21 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::cpu::{View, contiguous, on_float, on_float_tensors};
-use crate::dropout::{Mask, relu_dropout_grad, relu_dropout_in_place};
+use crate::dropout::{Mask, relu_dropout_at, relu_dropout_grad, relu_dropout_in_place};
 use crate::error::Result;
 use crate::linear::{product, product_grads};
 use crate::nn::apply_linear;
 
 const OP: &str = "ffn";
 
-/// Rows per rayon task in the element-wise passes.
-const ROWS: usize = 256;
+/// Rows per rayon task: of the forward's blocks through both layers (the
+/// products pack the weights once a block, so a block is not smaller) and
+/// of the element-wise passes.
+const ROWS: usize = 512;
+
+/// The forward goes block by block from this many rows (eight blocks, so
+/// that the tasks balance on the threads).
+const BLOCKED_FROM: usize = 8 * ROWS;
 
 /// `x` `[m, c]`; the layers packed with their biases as the last column:
 /// `p1 = [W1 | b1]` `[hid, c + 1]`, `p2 = [W2 | b2]` `[out, hid + 1]`.
@@ -66,24 +72,46 @@ impl Ffn {
         Ok(h)
     }
 
+    /// The output. On many rows, [`ROWS`] rows a rayon task go through
+    /// both layers (a block's hidden layer stays in the task's cache and
+    /// is never whole; in training the backward recomputes it anyway); on
+    /// fewer than [`BLOCKED_FROM`] rows, both products run on all threads.
     fn forward<T: WithDType>(&self, x: &[T], p1: &[T], p2: &[T]) -> candle::Result<Vec<T>> {
-        let (m, hid, out) = (self.m, self.hid, self.out);
-        let h = self.hidden(x, p1)?;
-        let (view, b2) = unpack(p2, out, hid);
-        let mut z = product(&h, (m, hid, out), (p2, view), Some((&b2, 1)))?;
-        drop(h);
-        let m2 = self.masks.as_ref().map(|(_, m2)| m2);
-        if !self.residual && m2.is_none() {
+        let (c, hid, out) = (self.c, self.hid, self.out);
+        let (v1, b1) = unpack(p1, hid, c);
+        let (v2, b2) = unpack(p2, out, hid);
+        let layers = [(p1, v1, &b1[..]), (p2, v2, &b2[..])];
+        let (m1, m2) = match &self.masks {
+            Some((m1, m2)) => (Some(m1), Some(m2)),
+            None => (None, None),
+        };
+        // Rows `first..` of the output from the second product's `y`.
+        let finish = |z: &mut [T], y: &[T], first: usize| {
+            let (at, xb) = (first * out, &x[first * c..]);
+            for (i, (z, &y)) in z.iter_mut().zip(y).enumerate() {
+                let f = m2.map_or(T::one(), |m2| m2.factor(at + i));
+                let r = if self.residual { xb[i] } else { T::zero() };
+                *z = r + y * f;
+            }
+        };
+        let mut z = vec![T::zero(); self.m * out];
+        if self.m < BLOCKED_FROM {
+            let y = two_layer_rows(x, (c, hid, out), layers, 0, m1)?;
+            z.par_chunks_mut(ROWS * out)
+                .zip(y.par_chunks(ROWS * out))
+                .enumerate()
+                .for_each(|(k, (z, y))| finish(z, y, k * ROWS));
             return Ok(z);
         }
-        z.par_chunks_mut(ROWS * out).enumerate().for_each(|(k, z)| {
-            let at = k * ROWS * out;
-            for (i, z) in z.iter_mut().enumerate() {
-                let f = m2.map_or(T::one(), |m2| m2.factor(at + i));
-                let r = if self.residual { x[at + i] } else { T::zero() };
-                *z = r + *z * f;
-            }
-        });
+        z.par_chunks_mut(ROWS * out)
+            .enumerate()
+            .try_for_each(|(k, z)| -> candle::Result<()> {
+                let (first, rows) = (k * ROWS, z.len() / out);
+                let xb = &x[first * c..(first + rows) * c];
+                let y = two_layer_rows(xb, (c, hid, out), layers, first, m1)?;
+                finish(z, &y, first);
+                Ok(())
+            })?;
         Ok(z)
     }
 
@@ -164,6 +192,26 @@ impl CustomOp3 for Ffn {
         });
         Ok((Some(dx), Some(dp1), Some(dp2)))
     }
+}
+
+/// A layer on the CPU: its weight (a view into a slice) and its bias.
+pub(crate) type Layer<'a, T> = (&'a [T], View, &'a [T]);
+
+/// `drop1(relu(x W1^T + b1)) W2^T + b2` for a block of rows `x` (`[rows,
+/// c]`, the rows from `first` on of a larger input, where the mask's
+/// elements start): the FFN's forward before its second dropout, and the
+/// head's MLP. Inside a rayon task the products run on its thread.
+pub(crate) fn two_layer_rows<T: WithDType>(
+    x: &[T],
+    (c, hid, out): (usize, usize, usize),
+    [(w1, v1, b1), (w2, v2, b2)]: [Layer<'_, T>; 2],
+    first: usize,
+    mask: Option<&Mask>,
+) -> candle::Result<Vec<T>> {
+    let rows = x.len() / c;
+    let mut h = product(x, (rows, c, hid), (w1, v1), Some((b1, 1)))?;
+    relu_dropout_at(&mut h, mask, first * hid);
+    product(&h, (rows, hid, out), (w2, v2), Some((b2, 1)))
 }
 
 /// `[W | b]`: a layer's weight with its bias as the last column.
@@ -273,7 +321,13 @@ mod tests {
     fn the_fused_ffn_equals_the_composed_block_in_values_and_gradients() {
         let dev = &Device::Cpu;
         for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 1e-4)] {
-            for (m, c, hid, train) in [(9, 4, 16, true), (300, 8, 32, true), (5, 3, 7, false)] {
+            // 2 x 2100 rows: the block-by-block forward.
+            for (m, c, hid, train) in [
+                (9, 4, 16, true),
+                (300, 8, 32, true),
+                (5, 3, 7, false),
+                (2100, 4, 8, true),
+            ] {
                 let rand = |d: &[usize]| {
                     let t = Tensor::rand(-1f64, 1.0, d, dev).unwrap();
                     Var::from_tensor(&t.to_dtype(dtype).unwrap()).unwrap()
@@ -320,7 +374,16 @@ mod tests {
                     ("w2", &w2),
                     ("b2", &b2),
                 ] {
-                    let d = max_abs_diff(gb.get(v).unwrap(), ga.get(v).unwrap());
+                    // Relative to the gradient's size: the parameters'
+                    // gradients sum over all rows.
+                    let want = gb.get(v).unwrap();
+                    let size = want.abs().unwrap().max_all().unwrap();
+                    let size = size
+                        .to_dtype(DType::F64)
+                        .unwrap()
+                        .to_scalar::<f64>()
+                        .unwrap();
+                    let d = max_abs_diff(want, ga.get(v).unwrap()) / size.max(1.0);
                     assert!(d < tol, "gradient of {name}, {dtype:?} {m} {train}: {d}");
                 }
             }

@@ -9,8 +9,9 @@
 use candle::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::{contiguous, exp_f32, ln_f32, on_float, on_float_tensors};
+use crate::cpu::{View, contiguous, exp_f32, ln_f32, on_float, on_float_tensors};
 use crate::error::{Error, Result};
+use crate::ffn::two_layer_rows;
 
 /// Rows of tokens a rayon task sums.
 const CHUNK: usize = 512;
@@ -246,4 +247,151 @@ pub fn gem(tokens: &Tensor, p: &Tensor, eps: f64, composed: bool) -> Result<Tens
     let logs = tokens.clamp(eps, f64::INFINITY)?.log()?;
     let pooled = logs.broadcast_mul(p)?.exp()?.mean(1)?;
     Ok(pooled.log()?.broadcast_div(p)?.exp()?)
+}
+
+/// The descriptors of inference's head in one pass: per item of `x` `[B,
+/// n, C]`, the L2-normalised GeM of `relu(x W1^T + b1) W2^T + b2`
+/// (`[B, d]`), without the `[B, n, d]` output or the hidden layer: each
+/// rayon task takes [`CHUNK`] rows through both layers (the products on
+/// its own thread) into its GeM sums, the blocks [`sums`] takes. `None`
+/// where it does not apply (a tensor whose gradient is tracked, another
+/// device or dtype, a layer without a bias): the caller composes the ops.
+pub(crate) fn gem_of_mlp(
+    x: &Tensor,
+    (fc1, fc2): (&candle_nn::Linear, &candle_nn::Linear),
+    p: &Tensor,
+    eps: f64,
+) -> Result<Option<Tensor>> {
+    let (Some(b1), Some(b2)) = (fc1.bias(), fc2.bias()) else {
+        return Ok(None);
+    };
+    let (w1, w2) = (fc1.weight(), fc2.weight());
+    let all = [x, w1, b1, w2, b2, p];
+    let dtype = x.dtype();
+    if !x.device().is_cpu()
+        || !matches!(dtype, DType::F32 | DType::F64)
+        || all.iter().any(|t| t.track_op() || t.dtype() != dtype)
+    {
+        return Ok(None);
+    }
+    let (b, n, c) = x.dims3()?;
+    let (hid, d) = (w1.dim(0)?, w2.dim(0)?);
+    if w1.dims() != [hid, c]
+        || w2.dims() != [d, hid]
+        || b1.elem_count() != hid
+        || b2.elem_count() != d
+        || p.elem_count() != 1
+        || n == 0
+    {
+        return Err(Error::Mismatch(format!(
+            "the head's layers {:?} and {:?} on tokens {:?}",
+            w1.dims(),
+            w2.dims(),
+            x.dims()
+        )));
+    }
+    let c_all: Vec<Tensor> = all
+        .iter()
+        .map(|t| t.contiguous())
+        .collect::<candle::Result<_>>()?;
+    let [x, w1, b1, w2, b2, p] = [0, 1, 2, 3, 4, 5].map(|i| &c_all[i]);
+    let out = on_float_tensors!("gem_of_mlp", [x, w1, b1, w2, b2, p], T, s => {
+        let layers = [(s[1], s[2]), (s[3], s[4])];
+        let v = mlp_descriptors::<T>(s[0], (b, n, c), layers, (hid, d), s[5][0].to_f64(), eps)?;
+        Tensor::from_vec(v, (b, d), x.device())?
+    });
+    Ok(Some(out))
+}
+
+/// [`gem_of_mlp`]'s kernel on contiguous slices: `layers` are `(W, b)`
+/// of `[hid, c]` and `[d, hid]`.
+fn mlp_descriptors<T: Real>(
+    x: &[T],
+    (b, n, c): (usize, usize, usize),
+    [(w1, b1), (w2, b2)]: [(&[T], &[T]); 2],
+    (hid, d): (usize, usize),
+    p: f64,
+    eps: f64,
+) -> candle::Result<Vec<T>> {
+    let mut out = Vec::with_capacity(b * d);
+    for rows in x.chunks_exact(n * c) {
+        let layers = [(w1, View::new(0, c, 1), b1), (w2, View::new(0, hid, 1), b2)];
+        let block = |blk: &[T]| -> candle::Result<Vec<f64>> {
+            let y = two_layer_rows(blk, (c, hid, d), layers, 0, None)?;
+            let (mut s0, mut s1) = (vec![0.0f64; d], vec![0.0f64; d]);
+            T::accumulate(&y, eps, p, &mut s0, &mut s1, false);
+            Ok(s0)
+        };
+        let s0 = rows.par_chunks(CHUNK * c).map(block).try_reduce(
+            || vec![0.0; d],
+            |mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
+                Ok(a)
+            },
+        )?;
+        let g: Vec<T> = s0
+            .iter()
+            .map(|s| T::from_f64(((s / n as f64).ln() / p).exp()))
+            .collect();
+        let norm = g
+            .iter()
+            .map(|v| v.to_f64() * v.to_f64())
+            .sum::<f64>()
+            .sqrt();
+        out.extend(g.iter().map(|v| T::from_f64(v.to_f64() / norm)));
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use candle::{D, DType, Device, Tensor, Var};
+    use candle_nn::Linear;
+
+    use super::{gem, gem_of_mlp};
+    use crate::cpu::max_abs_diff;
+    use crate::ffn::mlp;
+
+    /// The one-pass head against the MLP op, the GeM op and the L2
+    /// normalisation as tensors, over several blocks of rows and a ragged
+    /// last one, in both float types; a tracked input takes the op path.
+    #[test]
+    fn the_one_pass_head_equals_the_mlp_then_gem() {
+        let dev = &Device::Cpu;
+        for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 2e-6)] {
+            for (b, n, c, hid, d) in [(2, 1300, 8, 32, 24), (1, 7, 3, 5, 4)] {
+                let rand = |dims: &[usize]| {
+                    Tensor::rand(-1f64, 1.0, dims, dev)
+                        .unwrap()
+                        .to_dtype(dtype)
+                        .unwrap()
+                };
+                let x = rand(&[b, n, c]);
+                let fc1 = Linear::new(rand(&[hid, c]), Some(rand(&[hid])));
+                let fc2 = Linear::new(rand(&[d, hid]), Some(rand(&[d])));
+                let p = Tensor::new(&[2.7f64], dev)
+                    .unwrap()
+                    .to_dtype(dtype)
+                    .unwrap();
+                let ours = gem_of_mlp(&x, (&fc1, &fc2), &p, 1e-6).unwrap().unwrap();
+                let g = gem(&mlp(&x, &fc1, &fc2).unwrap(), &p, 1e-6, false).unwrap();
+                let norm = g
+                    .sqr()
+                    .unwrap()
+                    .sum_keepdim(D::Minus1)
+                    .unwrap()
+                    .sqrt()
+                    .unwrap();
+                let theirs = g.broadcast_div(&norm).unwrap();
+                assert_eq!(ours.dims(), &[b, d]);
+                let diff = max_abs_diff(&ours, &theirs);
+                assert!(diff < tol, "{dtype:?} {n}: {diff}");
+                let tracked = Var::from_tensor(&x).unwrap();
+                let none = gem_of_mlp(tracked.as_tensor(), (&fc1, &fc2), &p, 1e-6).unwrap();
+                assert!(none.is_none());
+            }
+        }
+    }
 }

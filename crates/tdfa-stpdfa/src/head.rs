@@ -6,7 +6,7 @@ use candle_nn::{Init, Linear, VarBuilder};
 use crate::config::StpdfaConfig;
 use crate::error::Result;
 use crate::ffn::mlp;
-use crate::gem::gem;
+use crate::gem::{gem, gem_of_mlp};
 
 /// `[B, n, C]` tokens to a unit-norm descriptor `[B, d]`: Linear(C -> d),
 /// ReLU, Linear(d -> d) per cell, then generalised mean pooling
@@ -38,6 +38,10 @@ impl GemHead {
 
     /// The descriptors of tokens `[B, n, C]`.
     pub fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
+        // Inference: the MLP and GeM block by block, never the whole output.
+        if let Some(d) = gem_of_mlp(tokens, (&self.fc1, &self.fc2), &self.p, self.eps)? {
+            return Ok(d);
+        }
         // One op; its hidden layer is recomputed in the backward.
         let x = mlp(tokens, &self.fc1, &self.fc2)?;
         let gem = gem(&x, &self.p, self.eps, false)?;
