@@ -49,6 +49,7 @@ mod nn;
 mod op;
 mod pyramid;
 mod softmax;
+mod transpose;
 mod upsample;
 
 pub use aggregator::Stpdfa;

@@ -6,6 +6,7 @@ use candle::{D, DType, Device, Tensor};
 use candle_nn::{Init, Linear, Module, VarBuilder};
 
 use crate::error::Result;
+use crate::transpose::transpose_last;
 
 /// LayerNorm over the last dimension: one fused op with its own backward
 /// on the CPU (f32, f64), the composition of primitive ops elsewhere or
@@ -187,11 +188,13 @@ pub fn upsample_bilinear(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
 /// `[B, C, H, W]` to tokens `[B, H * W, C]`.
 pub fn to_tokens(x: &Tensor) -> Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
-    // One copy from `[B, C, H, W]`; none from a map stored channels last
-    // (the pyramid's levels in evaluation).
-    Ok(x.permute((0, 2, 3, 1))?
-        .contiguous()?
-        .reshape((b, h * w, c))?)
+    // None from a map stored channels last (the pyramid's levels in
+    // evaluation); a tiled transpose from `[B, C, H, W]`.
+    let cl = x.permute((0, 2, 3, 1))?;
+    if cl.is_contiguous() || !x.is_contiguous() {
+        return Ok(cl.contiguous()?.reshape((b, h * w, c))?);
+    }
+    transpose_last(&x.reshape((b, c, h * w))?)
 }
 
 /// Tokens `[B, H * W, C]` to `[B, C, H, W]`.
