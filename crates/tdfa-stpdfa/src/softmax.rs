@@ -7,7 +7,7 @@
 use candle::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::{contiguous, on_float, on_float_tensors};
+use crate::cpu::{contiguous, exp_f32, on_float, on_float_tensors};
 use crate::error::Result;
 
 const OP: &str = "softmax-last-dim";
@@ -20,27 +20,61 @@ struct SoftmaxLastDim {
     n: usize,
 }
 
-fn forward<T: WithDType>(x: &[T], n: usize) -> Vec<T> {
+/// The element types of the forward kernel: f32 on [`exp_f32`] over
+/// whole blocks in code dispatched by `pulp` (on the `paper` level 0's 3.4
+/// million weights in groups of 4, a one-off timing: 10-11 ms with the
+/// library's `exp` in f64, 6-8 ms so; the rest is the output's fresh
+/// pages), f64 on the library's.
+trait Real: WithDType {
+    /// Softmax of each row of `n` of `x` into `out`.
+    fn rows(x: &[Self], n: usize, out: &mut [Self]);
+}
+
+impl Real for f32 {
+    fn rows(x: &[f32], n: usize, out: &mut [f32]) {
+        struct Op<'a>(&'a [f32], usize, &'a mut [f32]);
+        impl pulp::WithSimd for Op<'_> {
+            type Output = ();
+            #[inline(always)]
+            fn with_simd<S: pulp::Simd>(self, _: S) {
+                let Op(x, n, out) = self;
+                // Three passes, so that the exponentials, the costly part,
+                // run over the whole block in the vector lanes (rows are
+                // as short as the attention's 4 points).
+                for (o, x) in out.chunks_exact_mut(n).zip(x.chunks_exact(n)) {
+                    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    o.iter_mut().zip(x).for_each(|(o, &x)| *o = x - max);
+                }
+                out.iter_mut().for_each(|o| *o = exp_f32(*o));
+                for o in out.chunks_exact_mut(n) {
+                    let inv = 1.0 / o.iter().sum::<f32>();
+                    o.iter_mut().for_each(|o| *o *= inv);
+                }
+            }
+        }
+        pulp::Arch::new().dispatch(Op(x, n, out));
+    }
+}
+
+impl Real for f64 {
+    fn rows(x: &[f64], n: usize, out: &mut [f64]) {
+        for (o, x) in out.chunks_exact_mut(n).zip(x.chunks_exact(n)) {
+            let max = x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            let mut sum = 0.0;
+            for (o, &x) in o.iter_mut().zip(x) {
+                *o = (x - max).exp();
+                sum += *o;
+            }
+            o.iter_mut().for_each(|o| *o /= sum);
+        }
+    }
+}
+
+fn forward<T: Real>(x: &[T], n: usize) -> Vec<T> {
     let mut out = vec![T::zero(); x.len()];
     out.par_chunks_mut(ROWS * n)
         .zip(x.par_chunks(ROWS * n))
-        .for_each(|(o, x)| {
-            for (o, x) in o.chunks_exact_mut(n).zip(x.chunks_exact(n)) {
-                let max = x
-                    .iter()
-                    .map(|v| v.to_f64())
-                    .fold(f64::NEG_INFINITY, f64::max);
-                let mut sum = 0.0;
-                for (o, x) in o.iter_mut().zip(x) {
-                    let e = (x.to_f64() - max).exp();
-                    sum += e;
-                    *o = T::from_f64(e);
-                }
-                for o in o.iter_mut() {
-                    *o = T::from_f64(o.to_f64() / sum);
-                }
-            }
-        });
+        .for_each(|(o, x)| T::rows(x, n, o));
     out
 }
 
