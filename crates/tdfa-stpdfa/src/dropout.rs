@@ -21,6 +21,9 @@ const OP: &str = "dropout";
 /// Elements per rayon task (a multiple of 64: whole mask words).
 const CHUNK: usize = 1 << 16;
 
+/// Mask words a rayon task draws (65 536 elements).
+const DRAW_WORDS: usize = 1024;
+
 /// A drawn keep mask and its scale.
 pub(crate) struct Mask {
     /// Bit `i % 64` of word `i / 64`: element `i` is kept.
@@ -33,15 +36,34 @@ impl Mask {
     /// The mask of `n` elements for dropout probability `p`, one
     /// `next_u32` of `rng` an element in order (kept when it falls below
     /// `(1 - p) 2^32`).
+    ///
+    /// Element `i` takes the stream's word `start + i`, so rayon tasks
+    /// draw blocks of [`DRAW_WORDS`] mask words each from a copy of `rng`
+    /// set to their first element's word, and `rng` is left past the last:
+    /// the mask and the stream after it are the sequential draw's whatever
+    /// the thread count (tested).
     pub(crate) fn draw(n: usize, p: f32, rng: &mut ChaCha8Rng) -> Self {
         let keep = 1.0 - f64::from(p);
         let threshold = (keep * 4_294_967_296.0) as u64;
         let mut words = vec![0u64; n.div_ceil(64)];
-        for i in 0..n {
-            if u64::from(rng.next_u32()) < threshold {
-                words[i / 64] |= 1 << (i % 64);
-            }
-        }
+        let (start, base) = (rng.get_word_pos(), rng.clone());
+        words
+            .par_chunks_mut(DRAW_WORDS)
+            .enumerate()
+            .for_each(|(k, ws)| {
+                let first = k * DRAW_WORDS * 64;
+                let mut r = base.clone();
+                r.set_word_pos(start + first as u128);
+                for (j, w) in ws.iter_mut().enumerate() {
+                    let bits = (n - first - j * 64).min(64);
+                    for b in 0..bits {
+                        if u64::from(r.next_u32()) < threshold {
+                            *w |= 1 << b;
+                        }
+                    }
+                }
+            });
+        rng.set_word_pos(start + n as u128);
         Self {
             keep: words,
             scale: 1.0 / keep,
@@ -264,8 +286,30 @@ pub(crate) mod tests {
     use rand_chacha::ChaCha8Rng;
     use rand_chacha::rand_core::{Rng, SeedableRng};
 
-    use super::{dropout, dropout_add};
+    use super::{Mask, dropout, dropout_add};
     use crate::cpu::max_abs_diff;
+
+    /// The blocks drawn in parallel give the sequential draw's mask, over
+    /// several blocks and a ragged last word, and leave the stream where
+    /// the sequential draw does.
+    #[test]
+    fn the_parallel_draw_equals_the_sequential_one() {
+        let n = 3 * 65_536 + 1_001;
+        let (mut a, mut b) = (ChaCha8Rng::seed_from_u64(9), ChaCha8Rng::seed_from_u64(9));
+        a.next_u32();
+        b.next_u32();
+        let mask = Mask::draw(n, 0.3, &mut a);
+        let threshold = ((1.0 - f64::from(0.3f32)) * 4_294_967_296.0) as u64;
+        for i in 0..n {
+            assert_eq!(
+                mask.kept(i),
+                u64::from(b.next_u32()) < threshold,
+                "element {i}"
+            );
+        }
+        assert!(!mask.kept(n) && mask.keep.len() == n.div_ceil(64));
+        assert_eq!(a.next_u32(), b.next_u32());
+    }
 
     /// The composed form: `relu(x)` (or `x`) times the mask as a tensor,
     /// from the same draws as the op's.
