@@ -101,18 +101,54 @@ pub(crate) fn product_grads<T: WithDType>(
         w,
         wv,
     )?;
-    let mut dw = vec![T::zero(); out * inp];
-    matmul_into(
-        (out, inp, m),
-        &mut dw,
-        View::new(0, inp, 1),
-        false,
-        g,
-        View::new(0, 1, out),
-        x,
-        View::new(0, inp, 1),
-    )?;
-    Ok((dx, dw, block_sums(g, rows * out)))
+    Ok((
+        dx,
+        weight_grad(x, g, (m, inp, out))?,
+        block_sums(g, rows * out),
+    ))
+}
+
+/// Rows of a weight gradient's product a rayon task sums.
+const DW_ROWS: usize = 8192;
+
+/// `g^T x` (`[out, inp]`) for `g` `[m, out]` and `x` `[m, inp]`. Over
+/// many rows, blocks of [`DW_ROWS`] rows are products of their own in
+/// rayon tasks, summed in order (so the result does not depend on the
+/// threads): one product with an inner dimension of `m` ran at 150-185
+/// GFLOP/s here, the blocks at 235-245 (the head's second layer in
+/// `tiny` training, `m` = 66 960, one-off timings).
+fn weight_grad<T: WithDType>(
+    x: &[T],
+    g: &[T],
+    (m, inp, out): (usize, usize, usize),
+) -> candle::Result<Vec<T>> {
+    let block = |first: usize, rows: usize| -> candle::Result<Vec<T>> {
+        let mut dw = vec![T::zero(); out * inp];
+        matmul_into(
+            (out, inp, rows),
+            &mut dw,
+            View::new(0, inp, 1),
+            false,
+            &g[first * out..(first + rows) * out],
+            View::new(0, 1, out),
+            &x[first * inp..(first + rows) * inp],
+            View::new(0, inp, 1),
+        )?;
+        Ok(dw)
+    };
+    if m < 2 * DW_ROWS {
+        return block(0, m);
+    }
+    let parts = (0..m.div_ceil(DW_ROWS))
+        .into_par_iter()
+        .map(|b| block(b * DW_ROWS, DW_ROWS.min(m - b * DW_ROWS)))
+        .collect::<candle::Result<Vec<_>>>()?;
+    let mut parts = parts.into_iter();
+    let mut dw = parts.next().unwrap_or_else(|| vec![T::zero(); out * inp]);
+    for p in parts {
+        dw.iter_mut().zip(&p).for_each(|(a, &b)| *a += b);
+    }
+    Ok(dw)
 }
 
 /// The sum of `g`'s consecutive blocks of `len`, in f64, over rayon tasks.
@@ -322,6 +358,8 @@ mod tests {
                 (1, 1, 1, 0, 1, false),
                 (300, 64, 32, 64, 128, true),
                 (20, 6, 9, 2, 11, false),
+                // The weight gradient in blocks of rows.
+                (2 * 8192 + 77, 3, 4, 1, 5, true),
             ] {
                 let rand = |d: &[usize]| {
                     Var::from_tensor(
@@ -352,7 +390,15 @@ mod tests {
                     vars.push(&b);
                 }
                 for v in vars {
-                    let d = max_abs_diff(gb.get(v).unwrap(), ga.get(v).unwrap());
+                    // Relative to the gradient's size (sums over all rows).
+                    let want = gb.get(v).unwrap();
+                    let size = want.abs().unwrap().max_all().unwrap();
+                    let size = size
+                        .to_dtype(DType::F64)
+                        .unwrap()
+                        .to_scalar::<f64>()
+                        .unwrap();
+                    let d = max_abs_diff(want, ga.get(v).unwrap()) / size.max(1.0);
                     assert!(d < tol, "gradient, {dtype:?} {m} {inp} {out}: {d}");
                 }
             }
