@@ -97,15 +97,9 @@ impl Mask {
     }
 }
 
-/// `y = dropout(relu(y))` in place, or the ReLU alone without a mask.
-pub(crate) fn relu_dropout_in_place<T: WithDType>(y: &mut [T], mask: Option<&Mask>) {
-    y.par_chunks_mut(CHUNK)
-        .enumerate()
-        .for_each(|(c, y)| relu_dropout_at(y, mask, c * CHUNK));
-}
-
-/// [`relu_dropout_in_place`] on this thread for the mask's elements `at..`
-/// (a block of rows of a larger layer).
+/// `y = dropout(relu(y))` in place, or the ReLU alone without a mask, on
+/// this thread, for the mask's elements `at..` (a block of rows of a
+/// larger layer).
 pub(crate) fn relu_dropout_at<T: WithDType>(y: &mut [T], mask: Option<&Mask>, at: usize) {
     let scale = T::from_f64(mask.map_or(1.0, |m| m.scale));
     for (k, y) in y.iter_mut().enumerate() {
@@ -119,7 +113,7 @@ pub(crate) fn relu_dropout_at<T: WithDType>(y: &mut [T], mask: Option<&Mask>, at
     }
 }
 
-/// The input gradient of [`relu_dropout_in_place`] from its output `y`,
+/// The input gradient of [`relu_dropout_at`] from its output `y`,
 /// in place of the output's gradient `g`: an element passed (`y > 0`)
 /// exactly when its input was positive and it was kept, so the mask itself
 /// is not needed.

@@ -18,7 +18,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::cpu::{View, contiguous, on_float, on_float_tensors};
-use crate::dropout::{Mask, relu_dropout_at, relu_dropout_grad, relu_dropout_in_place};
+use crate::dropout::{Mask, relu_dropout_at, relu_dropout_grad};
 use crate::error::Result;
 use crate::linear::{product, product_grads};
 use crate::nn::apply_linear;
@@ -64,14 +64,6 @@ fn pack<T: WithDType>(w: &[T], b: &[T], cols: usize) -> Vec<T> {
 }
 
 impl Ffn {
-    /// The hidden layer `drop1(relu(x W1^T + b1))`, `[m, hid]`.
-    fn hidden<T: WithDType>(&self, x: &[T], p1: &[T]) -> candle::Result<Vec<T>> {
-        let (view, b1) = unpack(p1, self.hid, self.c);
-        let mut h = product(x, (self.m, self.c, self.hid), (p1, view), Some((&b1, 1)))?;
-        relu_dropout_in_place(&mut h, self.masks.as_ref().map(|(m1, _)| m1));
-        Ok(h)
-    }
-
     /// The output. On many rows, [`ROWS`] rows a rayon task go through
     /// both layers (a block's hidden layer stays in the task's cache and
     /// is never whole; in training the backward recomputes it anyway); on
@@ -115,8 +107,11 @@ impl Ffn {
         Ok(z)
     }
 
-    /// `[dx, dp1, dp2]` from the output's gradient `g`: the linear op's
-    /// gradients of each layer, the hidden layer recomputed.
+    /// `[dx, dp1, dp2]` from the output's gradient `g`. On many rows,
+    /// each rayon task takes [`BLOCKED_FROM`] of them, [`ROWS`] at a time
+    /// through [`Ffn::backward_rows`] (the hidden layer and its gradient
+    /// never whole), and the tasks' parameter gradients are summed in
+    /// order, so the result does not depend on the threads.
     fn backward<T: WithDType>(
         &self,
         x: &[T],
@@ -124,28 +119,82 @@ impl Ffn {
         p2: &[T],
         g: &[T],
     ) -> candle::Result<[Vec<T>; 3]> {
-        let (m, c, hid, out) = (self.m, self.c, self.hid, self.out);
-        // Through the second dropout.
-        let gu: Vec<T> = match &self.masks {
-            Some((_, m2)) => g
-                .par_iter()
-                .enumerate()
-                .map(|(i, &g)| g * m2.factor(i))
-                .collect(),
-            None => g.to_vec(),
+        let (m, c, out) = (self.m, self.c, self.out);
+        if m < BLOCKED_FROM {
+            return self.backward_rows(x, p1, p2, g, 0);
+        }
+        let add = |a: &mut [T], b: &[T]| a.iter_mut().zip(b).for_each(|(a, &b)| *a += b);
+        let mut dx = vec![T::zero(); m * c];
+        let parts = dx
+            .par_chunks_mut(BLOCKED_FROM * c)
+            .enumerate()
+            .map(|(k, dx)| -> candle::Result<Option<[Vec<T>; 2]>> {
+                let mut acc: Option<[Vec<T>; 2]> = None;
+                for (j, dx) in dx.chunks_mut(ROWS * c).enumerate() {
+                    let (first, rows) = (k * BLOCKED_FROM + j * ROWS, dx.len() / c);
+                    let xb = &x[first * c..(first + rows) * c];
+                    let gb = &g[first * out..(first + rows) * out];
+                    let [d, q1, q2] = self.backward_rows(xb, p1, p2, gb, first)?;
+                    dx.copy_from_slice(&d);
+                    match &mut acc {
+                        None => acc = Some([q1, q2]),
+                        Some([a1, a2]) => {
+                            add(a1, &q1);
+                            add(a2, &q2);
+                        }
+                    }
+                }
+                Ok(acc)
+            })
+            .collect::<candle::Result<Vec<_>>>()?;
+        let mut parts = parts.into_iter().flatten();
+        let [mut dp1, mut dp2] = parts.next().unwrap_or_default();
+        for [q1, q2] in parts {
+            add(&mut dp1, &q1);
+            add(&mut dp2, &q2);
+        }
+        Ok([dx, dp1, dp2])
+    }
+
+    /// [`Ffn::backward`] for the rows `first..` that `x` and `g` hold:
+    /// the linear op's gradients of each layer, the hidden layer
+    /// recomputed; the rows' input gradient and the packed parameters'.
+    fn backward_rows<T: WithDType>(
+        &self,
+        x: &[T],
+        p1: &[T],
+        p2: &[T],
+        g: &[T],
+        first: usize,
+    ) -> candle::Result<[Vec<T>; 3]> {
+        let (c, hid, out) = (self.c, self.hid, self.out);
+        let rows = x.len() / c;
+        let (m1, m2) = match &self.masks {
+            Some((m1, m2)) => (Some(m1), Some(m2)),
+            None => (None, None),
         };
-        let h = self.hidden(x, p1)?;
+        // Through the second dropout.
+        let gu: std::borrow::Cow<'_, [T]> = match m2 {
+            Some(m2) => g
+                .iter()
+                .enumerate()
+                .map(|(i, &g)| g * m2.factor(first * out + i))
+                .collect(),
+            None => g.into(),
+        };
+        let (v1, b1) = unpack(p1, hid, c);
+        let mut h = product(x, (rows, c, hid), (p1, v1), Some((&b1, 1)))?;
+        relu_dropout_at(&mut h, m1, first * hid);
         let (v2, _) = unpack(p2, out, hid);
-        let (mut dh, dw2, db2) = product_grads(&h, (m, hid, out), (p2, v2), &gu, (1, None))?;
+        let (mut dh, dw2, db2) = product_grads(&h, (rows, hid, out), (p2, v2), &gu, (1, None))?;
         drop(gu);
         // Through the ReLU and the first dropout: an element of `h` passed
         // exactly where it is positive.
-        relu_dropout_grad(&h, &mut dh, self.masks.as_ref().map(|(m1, _)| m1));
+        relu_dropout_grad(&h, &mut dh, m1);
         drop(h);
-        let (v1, _) = unpack(p1, hid, c);
         // The residual's gradient, the first layer's onto it.
         let onto = self.residual.then_some(g);
-        let (dx, dw1, db1) = product_grads(x, (m, c, hid), (p1, v1), &dh, (1, onto))?;
+        let (dx, dw1, db1) = product_grads(x, (rows, c, hid), (p1, v1), &dh, (1, onto))?;
         Ok([dx, pack(&dw1, &db1, c), pack(&dw2, &db2, hid)])
     }
 }
@@ -395,7 +444,13 @@ mod tests {
     #[test]
     fn the_fused_mlp_equals_the_composed_one_in_values_and_gradients() {
         let dev = &Device::Cpu;
-        for (m, c, hid, out) in [(7, 4, 16, 16), (50, 8, 12, 5), (1, 1, 1, 1)] {
+        // 3 x 2100 rows: block by block.
+        for (m, c, hid, out) in [
+            (7, 4, 16, 16),
+            (50, 8, 12, 5),
+            (1, 1, 1, 1),
+            (2100, 4, 16, 5),
+        ] {
             let rand =
                 |d: &[usize]| Var::from_tensor(&Tensor::rand(-1f64, 1.0, d, dev).unwrap()).unwrap();
             let x = rand(&[3, m, c]);
