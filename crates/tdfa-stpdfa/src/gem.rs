@@ -62,24 +62,46 @@ impl Real for f32 {
     }
 }
 
-/// [`Real::accumulate`] for f32, inlined into the dispatched code.
+/// [`Real::accumulate`] for f32, inlined into the dispatched code: the
+/// terms of [`ROW_GROUP`] rows summed in f32, each group's sums added to
+/// the f64 totals (the sums with logs of a `tiny` training head's 5 x
+/// 13 392 x 256 tokens, a one-off timing: 27 ms with an f64 addition an
+/// element, 16-18 ms so).
 #[inline(always)]
 fn accumulate_f32(block: &[f32], eps: f32, p: f32, s0: &mut [f64], s1: &mut [f64], logs: bool) {
-    for row in block.chunks_exact(s0.len()) {
+    let c = s0.len();
+    let (mut t0, mut t1) = (vec![0f32; c], vec![0f32; c]);
+    for group in block.chunks(ROW_GROUP * c) {
+        t0.iter_mut().for_each(|t| *t = 0.0);
+        t1.iter_mut().for_each(|t| *t = 0.0);
+        for row in group.chunks_exact(c) {
+            if logs {
+                for ((a, b), &v) in t0.iter_mut().zip(t1.iter_mut()).zip(row) {
+                    let l = ln_f32(v.max(eps));
+                    let e = exp_f32(p * l);
+                    *a += e;
+                    *b += e * l;
+                }
+            } else {
+                for (a, &v) in t0.iter_mut().zip(row) {
+                    *a += exp_f32(p * ln_f32(v.max(eps)));
+                }
+            }
+        }
+        s0.iter_mut()
+            .zip(&t0)
+            .for_each(|(s, &t)| *s += f64::from(t));
         if logs {
-            for ((a, b), &v) in s0.iter_mut().zip(s1.iter_mut()).zip(row) {
-                let l = ln_f32(v.max(eps));
-                let e = exp_f32(p * l);
-                *a += f64::from(e);
-                *b += f64::from(e * l);
-            }
-        } else {
-            for (a, &v) in s0.iter_mut().zip(row) {
-                *a += f64::from(exp_f32(p * ln_f32(v.max(eps))));
-            }
+            s1.iter_mut()
+                .zip(&t1)
+                .for_each(|(s, &t)| *s += f64::from(t));
         }
     }
 }
+
+/// Rows whose f32 terms [`accumulate_f32`] sums before the f64 totals
+/// (a relative error of at most about `16 x 2^-24` on a group's sum).
+const ROW_GROUP: usize = 16;
 
 /// [`Real::scaled_pow`] for f32 with `pm1 = p - 1`, inlined into the
 /// dispatched code.
