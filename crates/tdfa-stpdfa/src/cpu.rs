@@ -251,6 +251,21 @@ pub(crate) fn exp_f32(x: f32) -> f32 {
     y * f32::from_bits(two_n)
 }
 
+/// [`max_abs_diff`] over the largest magnitude of `want` (at least
+/// `floor`): for gradients that sum over many rows.
+#[cfg(test)]
+pub(crate) fn max_rel_diff(want: &candle::Tensor, got: &candle::Tensor, floor: f64) -> f64 {
+    let size = want
+        .abs()
+        .and_then(|a| {
+            a.max_all()?
+                .to_dtype(candle::DType::F64)?
+                .to_scalar::<f64>()
+        })
+        .unwrap_or(f64::NAN);
+    max_abs_diff(want, got) / size.max(floor)
+}
+
 /// The largest absolute difference of two tensors of one shape, in f64
 /// (the unit tests' comparison).
 #[cfg(test)]

@@ -50,7 +50,7 @@ struct Ffn {
 }
 
 /// Layer `[W | b]`'s weight view and bias, `rows x (cols + 1)` packed.
-fn unpack<T: WithDType>(p: &[T], rows: usize, cols: usize) -> (View, Vec<T>) {
+pub(crate) fn unpack<T: WithDType>(p: &[T], rows: usize, cols: usize) -> (View, Vec<T>) {
     let bias = (0..rows).map(|j| p[j * (cols + 1) + cols]).collect();
     (View::new(0, cols + 1, 1), bias)
 }
@@ -107,11 +107,8 @@ impl Ffn {
         Ok(z)
     }
 
-    /// `[dx, dp1, dp2]` from the output's gradient `g`. On many rows,
-    /// each rayon task takes [`BLOCKED_FROM`] of them, [`ROWS`] at a time
-    /// through [`Ffn::backward_rows`] (the hidden layer and its gradient
-    /// never whole), and the tasks' parameter gradients are summed in
-    /// order, so the result does not depend on the threads.
+    /// `[dx, dp1, dp2]` from the output's gradient `g`, by
+    /// [`grads_by_blocks`] on many rows.
     fn backward<T: WithDType>(
         &self,
         x: &[T],
@@ -119,46 +116,15 @@ impl Ffn {
         p2: &[T],
         g: &[T],
     ) -> candle::Result<[Vec<T>; 3]> {
-        let (m, c, out) = (self.m, self.c, self.out);
-        if m < BLOCKED_FROM {
-            return self.backward_rows(x, p1, p2, g, 0);
-        }
-        let add = |a: &mut [T], b: &[T]| a.iter_mut().zip(b).for_each(|(a, &b)| *a += b);
-        let mut dx = vec![T::zero(); m * c];
-        let parts = dx
-            .par_chunks_mut(BLOCKED_FROM * c)
-            .enumerate()
-            .map(|(k, dx)| -> candle::Result<Option<[Vec<T>; 2]>> {
-                let mut acc: Option<[Vec<T>; 2]> = None;
-                for (j, dx) in dx.chunks_mut(ROWS * c).enumerate() {
-                    let (first, rows) = (k * BLOCKED_FROM + j * ROWS, dx.len() / c);
-                    let xb = &x[first * c..(first + rows) * c];
-                    let gb = &g[first * out..(first + rows) * out];
-                    let [d, q1, q2] = self.backward_rows(xb, p1, p2, gb, first)?;
-                    dx.copy_from_slice(&d);
-                    match &mut acc {
-                        None => acc = Some([q1, q2]),
-                        Some([a1, a2]) => {
-                            add(a1, &q1);
-                            add(a2, &q2);
-                        }
-                    }
-                }
-                Ok(acc)
-            })
-            .collect::<candle::Result<Vec<_>>>()?;
-        let mut parts = parts.into_iter().flatten();
-        let [mut dp1, mut dp2] = parts.next().unwrap_or_default();
-        for [q1, q2] in parts {
-            add(&mut dp1, &q1);
-            add(&mut dp2, &q2);
-        }
-        Ok([dx, dp1, dp2])
+        let (c, out) = (self.c, self.out);
+        grads_by_blocks(self.m, c, |first, rows| {
+            let xb = &x[first * c..(first + rows) * c];
+            let gb = &g[first * out..(first + rows) * out];
+            self.backward_rows(xb, p1, p2, gb, first)
+        })
     }
 
-    /// [`Ffn::backward`] for the rows `first..` that `x` and `g` hold:
-    /// the linear op's gradients of each layer, the hidden layer
-    /// recomputed; the rows' input gradient and the packed parameters'.
+    /// [`Ffn::backward`] for the rows `first..` that `x` and `g` hold.
     fn backward_rows<T: WithDType>(
         &self,
         x: &[T],
@@ -168,7 +134,6 @@ impl Ffn {
         first: usize,
     ) -> candle::Result<[Vec<T>; 3]> {
         let (c, hid, out) = (self.c, self.hid, self.out);
-        let rows = x.len() / c;
         let (m1, m2) = match &self.masks {
             Some((m1, m2)) => (Some(m1), Some(m2)),
             None => (None, None),
@@ -182,21 +147,85 @@ impl Ffn {
                 .collect(),
             None => g.into(),
         };
-        let (v1, b1) = unpack(p1, hid, c);
-        let mut h = product(x, (rows, c, hid), (p1, v1), Some((&b1, 1)))?;
-        relu_dropout_at(&mut h, m1, first * hid);
-        let (v2, _) = unpack(p2, out, hid);
-        let (mut dh, dw2, db2) = product_grads(&h, (rows, hid, out), (p2, v2), &gu, (1, None))?;
-        drop(gu);
-        // Through the ReLU and the first dropout: an element of `h` passed
-        // exactly where it is positive.
-        relu_dropout_grad(&h, &mut dh, m1);
-        drop(h);
         // The residual's gradient, the first layer's onto it.
         let onto = self.residual.then_some(g);
-        let (dx, dw1, db1) = product_grads(x, (rows, c, hid), (p1, v1), &dh, (1, onto))?;
-        Ok([dx, pack(&dw1, &db1, c), pack(&dw2, &db2, hid)])
+        two_layer_grads(x, (c, hid, out), [p1, p2], &gu, (first, m1), onto)
     }
+}
+
+/// The gradients of [`two_layer_rows`] for its rows `x` (the rows from
+/// `first` on, where `mask`'s elements start) from `gu`, the gradient of
+/// its output: the hidden layer recomputed, then the linear op's gradients
+/// of each layer. `[dx (onto `onto` when given), dp1, dp2]`, the layers
+/// packed as `[W | b]` (a longer `p2` is read as its first `out` rows).
+pub(crate) fn two_layer_grads<T: WithDType>(
+    x: &[T],
+    (c, hid, out): (usize, usize, usize),
+    [p1, p2]: [&[T]; 2],
+    gu: &[T],
+    (first, mask): (usize, Option<&Mask>),
+    onto: Option<&[T]>,
+) -> candle::Result<[Vec<T>; 3]> {
+    let rows = x.len() / c;
+    let (v1, b1) = unpack(p1, hid, c);
+    let mut h = product(x, (rows, c, hid), (p1, v1), Some((&b1, 1)))?;
+    relu_dropout_at(&mut h, mask, first * hid);
+    let (v2, _) = unpack(p2, out, hid);
+    let (mut dh, dw2, db2) = product_grads(&h, (rows, hid, out), (p2, v2), gu, (1, None))?;
+    // Through the ReLU and the first dropout: an element of `h` passed
+    // exactly where it is positive.
+    relu_dropout_grad(&h, &mut dh, mask);
+    drop(h);
+    let (dx, dw1, db1) = product_grads(x, (rows, c, hid), (p1, v1), &dh, (1, onto))?;
+    Ok([dx, pack(&dw1, &db1, c), pack(&dw2, &db2, hid)])
+}
+
+/// The gradients of `m` rows of width `c` from `rows_grads(first, rows)`
+/// (those rows' input gradient and two parameter gradients). On fewer
+/// than [`BLOCKED_FROM`] rows one call; else rayon tasks of that many
+/// rows, [`ROWS`] a call (a block's hidden layer and its gradient stay in
+/// the task's cache and are never whole), the parameter gradients summed
+/// in order, so that the result does not depend on the threads.
+pub(crate) fn grads_by_blocks<T, F>(
+    m: usize,
+    c: usize,
+    rows_grads: F,
+) -> candle::Result<[Vec<T>; 3]>
+where
+    T: WithDType,
+    F: Fn(usize, usize) -> candle::Result<[Vec<T>; 3]> + Sync,
+{
+    if m < BLOCKED_FROM {
+        return rows_grads(0, m);
+    }
+    let add = |a: &mut [T], b: &[T]| a.iter_mut().zip(b).for_each(|(a, &b)| *a += b);
+    let mut dx = vec![T::zero(); m * c];
+    let parts = dx
+        .par_chunks_mut(BLOCKED_FROM * c)
+        .enumerate()
+        .map(|(k, dx)| -> candle::Result<Option<[Vec<T>; 2]>> {
+            let mut acc: Option<[Vec<T>; 2]> = None;
+            for (j, dx) in dx.chunks_mut(ROWS * c).enumerate() {
+                let [d, q1, q2] = rows_grads(k * BLOCKED_FROM + j * ROWS, dx.len() / c)?;
+                dx.copy_from_slice(&d);
+                match &mut acc {
+                    None => acc = Some([q1, q2]),
+                    Some([a1, a2]) => {
+                        add(a1, &q1);
+                        add(a2, &q2);
+                    }
+                }
+            }
+            Ok(acc)
+        })
+        .collect::<candle::Result<Vec<_>>>()?;
+    let mut parts = parts.into_iter().flatten();
+    let [mut dp1, mut dp2] = parts.next().unwrap_or_default();
+    for [q1, q2] in parts {
+        add(&mut dp1, &q1);
+        add(&mut dp2, &q2);
+    }
+    Ok([dx, dp1, dp2])
 }
 
 impl CustomOp3 for Ffn {
@@ -264,7 +293,7 @@ pub(crate) fn two_layer_rows<T: WithDType>(
 }
 
 /// `[W | b]`: a layer's weight with its bias as the last column.
-fn packed(lin: &Linear) -> Result<Tensor> {
+pub(crate) fn packed(lin: &Linear) -> Result<Tensor> {
     let w = lin.weight();
     let b = match lin.bias() {
         Some(b) => b.unsqueeze(1)?,
@@ -360,7 +389,7 @@ mod tests {
     use rand_chacha::rand_core::SeedableRng;
 
     use super::{ffn_residual, mlp};
-    use crate::cpu::max_abs_diff;
+    use crate::cpu::{max_abs_diff, max_rel_diff};
     use crate::dropout::tests::composed;
 
     /// Against candle's products, additions, ReLU and the masks as
@@ -425,14 +454,7 @@ mod tests {
                 ] {
                     // Relative to the gradient's size: the parameters'
                     // gradients sum over all rows.
-                    let want = gb.get(v).unwrap();
-                    let size = want.abs().unwrap().max_all().unwrap();
-                    let size = size
-                        .to_dtype(DType::F64)
-                        .unwrap()
-                        .to_scalar::<f64>()
-                        .unwrap();
-                    let d = max_abs_diff(want, ga.get(v).unwrap()) / size.max(1.0);
+                    let d = max_rel_diff(gb.get(v).unwrap(), ga.get(v).unwrap(), 1.0);
                     assert!(d < tol, "gradient of {name}, {dtype:?} {m} {train}: {d}");
                 }
             }

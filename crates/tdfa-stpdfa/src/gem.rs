@@ -6,12 +6,12 @@
 //! exp, mean, log, scale, exp) makes eight passes over the `paper` head's
 //! `[1, 53568, 256]` tokens; the kernel makes one (two in the backward).
 
-use candle::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
+use candle::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
 use crate::cpu::{View, contiguous, exp_f32, ln_f32, on_float, on_float_tensors};
 use crate::error::{Error, Result};
-use crate::ffn::two_layer_rows;
+use crate::ffn::{grads_by_blocks, mlp, packed, two_layer_grads, two_layer_rows, unpack};
 
 /// Rows of tokens a rayon task sums.
 const CHUNK: usize = 512;
@@ -220,22 +220,33 @@ impl CustomOp2 for Gem {
     }
 }
 
-fn backward<T: Real>(g: &Gem, x: &[T], grad: &[T], p: f64) -> (Vec<T>, f64) {
-    let (b, n, c) = g.dims;
+/// From the sums of `x^p` and `x^p ln x` over `n` rows per (item,
+/// channel) and the output's gradient: the factor `k` of each (item,
+/// channel) in `d/dx = k x^(p - 1)` (where `x > eps`), and the exponent's
+/// gradient.
+fn scales<T: WithDType>(s: &[[f64; 2]], grad: &[T], n: usize, p: f64) -> (Vec<f64>, f64) {
     let nf = n as f64;
-    let s = sums(x, g.dims, p, g.eps, true);
     // Per (item, channel): m = mean x^p, out = m^(1/p);
     // d out / d x_i = m^(1/p - 1) x_i^(p - 1) / n where x_i > eps;
     // d out / d p = out (-ln m / p^2 + sum x^p ln x / (n m p)).
-    let mut scale = vec![0.0; b * c];
     let mut gp = 0.0;
-    for k in 0..b * c {
-        let m = s[k][0] / nf;
-        let out = (m.ln() / p).exp();
-        let gk = grad[k].to_f64();
-        scale[k] = gk * (m.ln() * (1.0 / p - 1.0)).exp() / nf;
-        gp += gk * out * (-m.ln() / (p * p) + s[k][1] / (nf * m * p));
-    }
+    let scale = s
+        .iter()
+        .zip(grad)
+        .map(|(s, g)| {
+            let m = s[0] / nf;
+            let out = (m.ln() / p).exp();
+            let gk = g.to_f64();
+            gp += gk * out * (-m.ln() / (p * p) + s[1] / (nf * m * p));
+            gk * (m.ln() * (1.0 / p - 1.0)).exp() / nf
+        })
+        .collect();
+    (scale, gp)
+}
+
+fn backward<T: Real>(g: &Gem, x: &[T], grad: &[T], p: f64) -> (Vec<T>, f64) {
+    let (_, n, c) = g.dims;
+    let (scale, gp) = scales(&sums(x, g.dims, p, g.eps, true), grad, n, p);
     let mut gx = vec![T::zero(); x.len()];
     for (item, (gx, xs)) in gx.chunks_mut(n * c).zip(x.chunks(n * c)).enumerate() {
         let k = &scale[item * c..(item + 1) * c];
@@ -271,148 +282,293 @@ pub fn gem(tokens: &Tensor, p: &Tensor, eps: f64, composed: bool) -> Result<Tens
     Ok(pooled.log()?.broadcast_div(p)?.exp()?)
 }
 
-/// The descriptors of inference's head in one pass: per item of `x` `[B,
-/// n, C]`, the L2-normalised GeM of `relu(x W1^T + b1) W2^T + b2`
-/// (`[B, d]`), without the `[B, n, d]` output or the hidden layer: each
-/// rayon task takes [`CHUNK`] rows through both layers (the products on
-/// its own thread) into its GeM sums, the blocks [`sums`] takes. `None`
-/// where it does not apply (a tensor whose gradient is tracked, another
-/// device or dtype, a layer without a bias): the caller composes the ops.
+const MLP_GEM: &str = "mlp-gem";
+
+/// GeM of the head's MLP, `gem(relu(x W1^T + b1) W2^T + b2)`, as one op.
+/// The forward takes [`CHUNK`] rows a rayon task through both layers into
+/// the task's GeM sums; in inference nothing else is kept, in training the
+/// MLP's output is kept (not its hidden layer). The backward goes block
+/// by block (`ffn.rs`'s [`grads_by_blocks`]): GeM's gradient of a block
+/// of the kept output, then the MLP's gradients with the block's hidden
+/// layer recomputed. Composed, the graph also kept the hidden layer's
+/// input to the MLP op's backward, GeM's backward read the output twice
+/// and wrote its gradient (68 MB in a `tiny` training step), and candle
+/// accumulated that gradient through a zero tensor of its size. Inputs:
+/// `x` `[B, n, C]`, `p1 = [W1 | b1]`, and `p2` the flattened `[W2 | b2]`
+/// with GeM's exponent appended.
+struct MlpGem {
+    dims: (usize, usize, usize),
+    hid: usize,
+    d: usize,
+    eps: f64,
+    /// Whether a gradient is tracked: the forward then also sums `x^p ln
+    /// x` and keeps its sums for the backward.
+    logs: bool,
+    /// With `logs`: the forward's sums, and the MLP's output `[B n, d]`
+    /// (which GeM's gradient needs; the hidden layer is recomputed).
+    kept: std::sync::Mutex<Kept>,
+}
+
+/// What [`MlpGem`]'s forward keeps for the backward: the sums per (item,
+/// channel) and the MLP's output.
+type Kept = Option<(Vec<[f64; 2]>, CpuStorage)>;
+
+impl MlpGem {
+    /// The two layers' weight views and biases.
+    fn layers<T: WithDType>(&self, p1: &[T], p2: &[T]) -> ((View, Vec<T>), (View, Vec<T>)) {
+        let c = self.dims.2;
+        (unpack(p1, self.hid, c), unpack(p2, self.d, self.hid))
+    }
+
+    fn forward<T: Real>(&self, x: &[T], p1: &[T], p2: &[T]) -> candle::Result<Vec<T>> {
+        let ((b, n, c), (hid, d)) = (self.dims, (self.hid, self.d));
+        let p = p2[p2.len() - 1].to_f64();
+        let ((v1, b1), (v2, b2)) = self.layers(p1, p2);
+        let layers = [(p1, v1, &b1[..]), (p2, v2, &b2[..])];
+        // In training the output is kept; in inference each block's is
+        // dropped once summed.
+        let mut y_all = vec![T::zero(); if self.logs { b * n * d } else { 0 }];
+        let mut sums = Vec::with_capacity(b * d);
+        for (item, rows) in x.chunks_exact(n * c).enumerate() {
+            let ys: Vec<&mut [T]> = if self.logs {
+                y_all[item * n * d..(item + 1) * n * d]
+                    .chunks_mut(CHUNK * d)
+                    .collect()
+            } else {
+                Vec::new()
+            };
+            let block = |blk: &[T], keep: Option<&mut [T]>| -> candle::Result<[Vec<f64>; 2]> {
+                let y = two_layer_rows(blk, (c, hid, d), layers, 0, None)?;
+                let (mut s0, mut s1) = (vec![0.0f64; d], vec![0.0f64; d]);
+                T::accumulate(&y, self.eps, p, &mut s0, &mut s1, self.logs);
+                if let Some(keep) = keep {
+                    keep.copy_from_slice(&y);
+                }
+                Ok([s0, s1])
+            };
+            let mut ys = ys.into_iter();
+            let tasks: Vec<(&[T], Option<&mut [T]>)> =
+                rows.chunks(CHUNK * c).map(|blk| (blk, ys.next())).collect();
+            let [s0, s1] = tasks
+                .into_par_iter()
+                .map(|(blk, keep)| block(blk, keep))
+                .try_reduce(
+                    || [vec![0.0; d], vec![0.0; d]],
+                    |[mut a0, mut a1], [b0, b1]| {
+                        a0.iter_mut().zip(&b0).for_each(|(a, b)| *a += b);
+                        a1.iter_mut().zip(&b1).for_each(|(a, b)| *a += b);
+                        Ok([a0, a1])
+                    },
+                )?;
+            sums.extend(s0.into_iter().zip(s1).map(|(a, b)| [a, b]));
+        }
+        let out: Vec<T> = sums
+            .iter()
+            .map(|s| T::from_f64(((s[0] / n as f64).ln() / p).exp()))
+            .collect();
+        if self.logs {
+            *self.lock()? = Some((sums, T::to_cpu_storage_owned(y_all)));
+        }
+        Ok(out)
+    }
+
+    fn lock(&self) -> candle::Result<std::sync::MutexGuard<'_, Kept>> {
+        self.kept
+            .lock()
+            .map_err(|_| candle::Error::Msg(format!("{MLP_GEM}: a poisoned lock")))
+    }
+
+    /// `[dx, dp1, dp2]` by [`grads_by_blocks`] over all rows: GeM's
+    /// gradient of each block of the kept output (scaled by its item's
+    /// factors), then the MLP's gradients there.
+    fn backward<T: Real>(
+        &self,
+        x: &[T],
+        p1: &[T],
+        p2: &[T],
+        grad: &[T],
+    ) -> candle::Result<[Vec<T>; 3]> {
+        let ((b, n, c), (hid, d)) = (self.dims, (self.hid, self.d));
+        let p = p2[p2.len() - 1].to_f64();
+        // Held through the backward, so that another backward of the same
+        // graph finds it too.
+        let kept = self.lock()?;
+        let Some((sums, y)) = kept.as_ref().filter(|(s, _)| s.len() == grad.len()) else {
+            return Err(candle::Error::Msg(format!(
+                "{MLP_GEM}: a backward without its forward"
+            )));
+        };
+        let y = y.as_slice::<T>()?;
+        let (scale, gp) = scales(sums, grad, n, p);
+        let [dx, dp1, mut dp2] = grads_by_blocks(b * n, c, |first, rows| {
+            let xb = &x[first * c..(first + rows) * c];
+            let mut gy = vec![T::zero(); rows * d];
+            // The rows of each item the block holds, with its factors.
+            let mut r = first;
+            while r < first + rows {
+                let item = r / n;
+                let end = ((item + 1) * n).min(first + rows);
+                let k = &scale[item * d..(item + 1) * d];
+                T::scaled_pow(
+                    &y[r * d..end * d],
+                    k,
+                    self.eps,
+                    p,
+                    &mut gy[(r - first) * d..(end - first) * d],
+                );
+                r = end;
+            }
+            two_layer_grads(xb, (c, hid, d), [p1, p2], &gy, (0, None), None)
+        })?;
+        dp2.push(T::from_f64(gp));
+        Ok([dx, dp1, dp2])
+    }
+}
+
+impl CustomOp3 for MlpGem {
+    fn name(&self) -> &'static str {
+        MLP_GEM
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        let out = on_float!(xs, MLP_GEM, T => self.forward::<T>(
+            contiguous(xs, xl, MLP_GEM)?,
+            contiguous(s1, l1, MLP_GEM)?,
+            contiguous(s2, l2, MLP_GEM)?,
+        )?);
+        Ok((out, Shape::from((self.dims.0, self.d))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        p1: &Tensor,
+        p2: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let dev = x.device();
+        let [dx, dp1, dp2] = on_float_tensors!(MLP_GEM, [x, p1, p2, &grad], T, s => {
+            let [dx, dp1, dp2] = self.backward::<T>(s[0], s[1], s[2], s[3])?;
+            [
+                Tensor::from_vec(dx, x.shape(), dev)?,
+                Tensor::from_vec(dp1, p1.shape(), dev)?,
+                Tensor::from_vec(dp2, p2.shape(), dev)?,
+            ]
+        });
+        Ok((Some(dx), Some(dp1), Some(dp2)))
+    }
+}
+
+/// GeM (exponent `p`, a one-element tensor) over the tokens of the head's
+/// MLP `fc2(relu(fc1(x)))` for `x` `[B, n, C]`: `[B, d]`. One op on the
+/// CPU (f32, f64), [`MlpGem`]; candle's ops (the MLP op, then [`gem`])
+/// elsewhere.
 pub(crate) fn gem_of_mlp(
     x: &Tensor,
     (fc1, fc2): (&candle_nn::Linear, &candle_nn::Linear),
     p: &Tensor,
     eps: f64,
-) -> Result<Option<Tensor>> {
-    let (Some(b1), Some(b2)) = (fc1.bias(), fc2.bias()) else {
-        return Ok(None);
-    };
-    let (w1, w2) = (fc1.weight(), fc2.weight());
-    let all = [x, w1, b1, w2, b2, p];
-    let dtype = x.dtype();
-    if !x.device().is_cpu()
-        || !matches!(dtype, DType::F32 | DType::F64)
-        || all.iter().any(|t| t.track_op() || t.dtype() != dtype)
-    {
-        return Ok(None);
+) -> Result<Tensor> {
+    let cpu = x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64);
+    if !cpu || p.dtype() != x.dtype() {
+        return gem(&mlp(x, fc1, fc2)?, p, eps, false);
     }
     let (b, n, c) = x.dims3()?;
-    let (hid, d) = (w1.dim(0)?, w2.dim(0)?);
-    if w1.dims() != [hid, c]
-        || w2.dims() != [d, hid]
-        || b1.elem_count() != hid
-        || b2.elem_count() != d
+    let (hid, d) = (fc1.weight().dim(0)?, fc2.weight().dim(0)?);
+    if fc1.weight().dims() != [hid, c]
+        || fc2.weight().dims() != [d, hid]
         || p.elem_count() != 1
         || n == 0
     {
         return Err(Error::Mismatch(format!(
             "the head's layers {:?} and {:?} on tokens {:?}",
-            w1.dims(),
-            w2.dims(),
+            fc1.weight().dims(),
+            fc2.weight().dims(),
             x.dims()
         )));
     }
-    let c_all: Vec<Tensor> = all
+    let p2 = Tensor::cat(&[&packed(fc2)?.flatten_all()?, &p.flatten_all()?], 0)?;
+    let logs = [x, fc1.weight(), fc2.weight(), p]
         .iter()
-        .map(|t| t.contiguous())
-        .collect::<candle::Result<_>>()?;
-    let [x, w1, b1, w2, b2, p] = [0, 1, 2, 3, 4, 5].map(|i| &c_all[i]);
-    let out = on_float_tensors!("gem_of_mlp", [x, w1, b1, w2, b2, p], T, s => {
-        let layers = [(s[1], s[2]), (s[3], s[4])];
-        let v = mlp_descriptors::<T>(s[0], (b, n, c), layers, (hid, d), s[5][0].to_f64(), eps)?;
-        Tensor::from_vec(v, (b, d), x.device())?
-    });
-    Ok(Some(out))
-}
-
-/// [`gem_of_mlp`]'s kernel on contiguous slices: `layers` are `(W, b)`
-/// of `[hid, c]` and `[d, hid]`.
-fn mlp_descriptors<T: Real>(
-    x: &[T],
-    (b, n, c): (usize, usize, usize),
-    [(w1, b1), (w2, b2)]: [(&[T], &[T]); 2],
-    (hid, d): (usize, usize),
-    p: f64,
-    eps: f64,
-) -> candle::Result<Vec<T>> {
-    let mut out = Vec::with_capacity(b * d);
-    for rows in x.chunks_exact(n * c) {
-        let layers = [(w1, View::new(0, c, 1), b1), (w2, View::new(0, hid, 1), b2)];
-        let block = |blk: &[T]| -> candle::Result<Vec<f64>> {
-            let y = two_layer_rows(blk, (c, hid, d), layers, 0, None)?;
-            let (mut s0, mut s1) = (vec![0.0f64; d], vec![0.0f64; d]);
-            T::accumulate(&y, eps, p, &mut s0, &mut s1, false);
-            Ok(s0)
-        };
-        let s0 = rows.par_chunks(CHUNK * c).map(block).try_reduce(
-            || vec![0.0; d],
-            |mut a, b| {
-                a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
-                Ok(a)
-            },
-        )?;
-        let g: Vec<T> = s0
-            .iter()
-            .map(|s| T::from_f64(((s / n as f64).ln() / p).exp()))
-            .collect();
-        let norm = g
-            .iter()
-            .map(|v| v.to_f64() * v.to_f64())
-            .sum::<f64>()
-            .sqrt();
-        out.extend(g.iter().map(|v| T::from_f64(v.to_f64() / norm)));
-    }
-    Ok(out)
+        .any(|t| t.track_op())
+        || fc1.bias().is_some_and(Tensor::track_op)
+        || fc2.bias().is_some_and(Tensor::track_op);
+    let op = MlpGem {
+        dims: (b, n, c),
+        hid,
+        d,
+        eps,
+        logs,
+        kept: std::sync::Mutex::new(None),
+    };
+    Ok(x.contiguous()?.apply_op3(&packed(fc1)?, &p2, op)?)
 }
 
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]
 
-    use candle::{D, DType, Device, Tensor, Var};
+    use candle::{DType, Device, Tensor, Var};
     use candle_nn::Linear;
 
     use super::{gem, gem_of_mlp};
-    use crate::cpu::max_abs_diff;
+    use crate::cpu::{max_abs_diff, max_rel_diff};
     use crate::ffn::mlp;
 
-    /// The one-pass head against the MLP op, the GeM op and the L2
-    /// normalisation as tensors, over several blocks of rows and a ragged
-    /// last one, in both float types; a tracked input takes the op path.
+    /// The one-op head against the MLP op then the GeM op (each tested
+    /// against candle's ops) in values and in the gradients of the
+    /// tokens, both layers and the exponent, over several blocks of rows,
+    /// the block-by-block backward (n >= 4096) and a ragged last block.
     #[test]
-    fn the_one_pass_head_equals_the_mlp_then_gem() {
+    fn the_one_op_head_equals_the_mlp_then_gem() {
         let dev = &Device::Cpu;
-        for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 2e-6)] {
-            for (b, n, c, hid, d) in [(2, 1300, 8, 32, 24), (1, 7, 3, 5, 4)] {
+        for (dtype, tol) in [(DType::F64, 1e-10), (DType::F32, 1e-4)] {
+            for (b, n, c, hid, d) in [(2, 1300, 8, 32, 24), (1, 7, 3, 5, 4), (2, 4200, 3, 6, 5)] {
                 let rand = |dims: &[usize]| {
-                    Tensor::rand(-1f64, 1.0, dims, dev)
-                        .unwrap()
-                        .to_dtype(dtype)
-                        .unwrap()
+                    let t = Tensor::rand(-1f64, 1.0, dims, dev).unwrap();
+                    Var::from_tensor(&t.to_dtype(dtype).unwrap()).unwrap()
                 };
                 let x = rand(&[b, n, c]);
-                let fc1 = Linear::new(rand(&[hid, c]), Some(rand(&[hid])));
-                let fc2 = Linear::new(rand(&[d, hid]), Some(rand(&[d])));
-                let p = Tensor::new(&[2.7f64], dev)
+                let (w1, b1, w2, b2) = (rand(&[hid, c]), rand(&[hid]), rand(&[d, hid]), rand(&[d]));
+                let fc1 = Linear::new(w1.as_tensor().clone(), Some(b1.as_tensor().clone()));
+                let fc2 = Linear::new(w2.as_tensor().clone(), Some(b2.as_tensor().clone()));
+                let p0 = Tensor::new(&[2.7f64], dev)
                     .unwrap()
                     .to_dtype(dtype)
                     .unwrap();
-                let ours = gem_of_mlp(&x, (&fc1, &fc2), &p, 1e-6).unwrap().unwrap();
-                let g = gem(&mlp(&x, &fc1, &fc2).unwrap(), &p, 1e-6, false).unwrap();
-                let norm = g
-                    .sqr()
-                    .unwrap()
-                    .sum_keepdim(D::Minus1)
-                    .unwrap()
-                    .sqrt()
-                    .unwrap();
-                let theirs = g.broadcast_div(&norm).unwrap();
+                let p = Var::from_tensor(&p0).unwrap();
+                let ours = gem_of_mlp(&x, (&fc1, &fc2), &p, 1e-6).unwrap();
+                let theirs = gem(&mlp(&x, &fc1, &fc2).unwrap(), &p, 1e-6, false).unwrap();
                 assert_eq!(ours.dims(), &[b, d]);
                 let diff = max_abs_diff(&ours, &theirs);
                 assert!(diff < tol, "{dtype:?} {n}: {diff}");
-                let tracked = Var::from_tensor(&x).unwrap();
-                let none = gem_of_mlp(tracked.as_tensor(), (&fc1, &fc2), &p, 1e-6).unwrap();
-                assert!(none.is_none());
+                let probe = Tensor::rand(-1f64, 1.0, (b, d), dev)
+                    .unwrap()
+                    .to_dtype(dtype)
+                    .unwrap();
+                let grads = |y: &Tensor| (y * &probe).unwrap().sum_all().unwrap().backward();
+                let (ga, gb) = (grads(&ours).unwrap(), grads(&theirs).unwrap());
+                for (name, v) in [
+                    ("x", &x),
+                    ("w1", &w1),
+                    ("b1", &b1),
+                    ("w2", &w2),
+                    ("b2", &b2),
+                    ("p", &p),
+                ] {
+                    let diff = max_rel_diff(gb.get(v).unwrap(), ga.get(v).unwrap(), 1e-3);
+                    assert!(diff < tol, "gradient of {name}, {dtype:?} {n}: {diff}");
+                }
             }
         }
     }

@@ -5,8 +5,7 @@ use candle_nn::{Init, Linear, VarBuilder};
 
 use crate::config::StpdfaConfig;
 use crate::error::Result;
-use crate::ffn::mlp;
-use crate::gem::{gem, gem_of_mlp};
+use crate::gem::gem_of_mlp;
 
 /// `[B, n, C]` tokens to a unit-norm descriptor `[B, d]`: Linear(C -> d),
 /// ReLU, Linear(d -> d) per cell, then generalised mean pooling
@@ -38,13 +37,8 @@ impl GemHead {
 
     /// The descriptors of tokens `[B, n, C]`.
     pub fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
-        // Inference: the MLP and GeM block by block, never the whole output.
-        if let Some(d) = gem_of_mlp(tokens, (&self.fc1, &self.fc2), &self.p, self.eps)? {
-            return Ok(d);
-        }
-        // One op; its hidden layer is recomputed in the backward.
-        let x = mlp(tokens, &self.fc1, &self.fc2)?;
-        let gem = gem(&x, &self.p, self.eps, false)?;
+        // One op: the MLP's output is never whole.
+        let gem = gem_of_mlp(tokens, (&self.fc1, &self.fc2), &self.p, self.eps)?;
         let norm = gem.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?;
         Ok(gem.broadcast_div(&norm)?)
     }

@@ -343,7 +343,7 @@ mod tests {
     use candle::{DType, Device, Tensor, Var};
 
     use super::linear_nd;
-    use crate::cpu::max_abs_diff;
+    use crate::cpu::{max_abs_diff, max_rel_diff};
 
     /// Against candle's product and broadcast addition, in values and in
     /// the gradients of the input, the weight (a column view of a wider
@@ -391,14 +391,7 @@ mod tests {
                 }
                 for v in vars {
                     // Relative to the gradient's size (sums over all rows).
-                    let want = gb.get(v).unwrap();
-                    let size = want.abs().unwrap().max_all().unwrap();
-                    let size = size
-                        .to_dtype(DType::F64)
-                        .unwrap()
-                        .to_scalar::<f64>()
-                        .unwrap();
-                    let d = max_abs_diff(want, ga.get(v).unwrap()) / size.max(1.0);
+                    let d = max_rel_diff(gb.get(v).unwrap(), ga.get(v).unwrap(), 1.0);
                     assert!(d < tol, "gradient, {dtype:?} {m} {inp} {out}: {d}");
                 }
             }
