@@ -97,10 +97,17 @@ impl Mask {
     }
 }
 
-/// `y = dropout(relu(y))` in place, or the ReLU alone without a mask, on
-/// this thread, for the mask's elements `at..` (a block of rows of a
-/// larger layer).
+/// `y = dropout(relu(y))` in place, or the ReLU alone without a mask, for
+/// the mask's elements `at..` (a block of rows of a larger layer): on the
+/// calling thread inside a rayon task (one block of many), else in
+/// [`CHUNK`]-element tasks (a whole layer), as `cpu::matmul_into` splits.
 pub(crate) fn relu_dropout_at<T: WithDType>(y: &mut [T], mask: Option<&Mask>, at: usize) {
+    if y.len() > CHUNK && rayon::current_thread_index().is_none() {
+        y.par_chunks_mut(CHUNK)
+            .enumerate()
+            .for_each(|(c, y)| relu_dropout_at(y, mask, at + c * CHUNK));
+        return;
+    }
     let scale = T::from_f64(mask.map_or(1.0, |m| m.scale));
     for (k, y) in y.iter_mut().enumerate() {
         let kept = mask.is_none_or(|m| m.kept(at + k));

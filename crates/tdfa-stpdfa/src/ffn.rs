@@ -116,11 +116,13 @@ impl Ffn {
         p2: &[T],
         g: &[T],
     ) -> candle::Result<[Vec<T>; 3]> {
-        let (c, out) = (self.c, self.out);
+        let (c, hid, out) = (self.c, self.hid, self.out);
+        let ((v1, b1), (v2, b2)) = (unpack(p1, hid, c), unpack(p2, out, hid));
+        let layers = [(p1, v1, &b1[..]), (p2, v2, &b2[..])];
         grads_by_blocks(self.m, c, |first, rows| {
             let xb = &x[first * c..(first + rows) * c];
             let gb = &g[first * out..(first + rows) * out];
-            self.backward_rows(xb, p1, p2, gb, first)
+            self.backward_rows(xb, layers, gb, first)
         })
     }
 
@@ -128,8 +130,7 @@ impl Ffn {
     fn backward_rows<T: WithDType>(
         &self,
         x: &[T],
-        p1: &[T],
-        p2: &[T],
+        layers: [Layer<'_, T>; 2],
         g: &[T],
         first: usize,
     ) -> candle::Result<[Vec<T>; 3]> {
@@ -149,28 +150,26 @@ impl Ffn {
         };
         // The residual's gradient, the first layer's onto it.
         let onto = self.residual.then_some(g);
-        two_layer_grads(x, (c, hid, out), [p1, p2], &gu, (first, m1), onto)
+        two_layer_grads(x, (c, hid, out), layers, &gu, (first, m1), onto)
     }
 }
 
 /// The gradients of [`two_layer_rows`] for its rows `x` (the rows from
 /// `first` on, where `mask`'s elements start) from `gu`, the gradient of
 /// its output: the hidden layer recomputed, then the linear op's gradients
-/// of each layer. `[dx (onto `onto` when given), dp1, dp2]`, the layers
-/// packed as `[W | b]` (a longer `p2` is read as its first `out` rows).
+/// of each layer. `[dx (onto `onto` when given), dp1, dp2]`, the layers'
+/// gradients packed as `[W | b]`.
 pub(crate) fn two_layer_grads<T: WithDType>(
     x: &[T],
     (c, hid, out): (usize, usize, usize),
-    [p1, p2]: [&[T]; 2],
+    [(p1, v1, b1), (p2, v2, _)]: [Layer<'_, T>; 2],
     gu: &[T],
     (first, mask): (usize, Option<&Mask>),
     onto: Option<&[T]>,
 ) -> candle::Result<[Vec<T>; 3]> {
     let rows = x.len() / c;
-    let (v1, b1) = unpack(p1, hid, c);
-    let mut h = product(x, (rows, c, hid), (p1, v1), Some((&b1, 1)))?;
+    let mut h = product(x, (rows, c, hid), (p1, v1), Some((b1, 1)))?;
     relu_dropout_at(&mut h, mask, first * hid);
-    let (v2, _) = unpack(p2, out, hid);
     let (mut dh, dw2, db2) = product_grads(&h, (rows, hid, out), (p2, v2), gu, (1, None))?;
     // Through the ReLU and the first dropout: an element of `h` passed
     // exactly where it is positive.

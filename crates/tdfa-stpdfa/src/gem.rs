@@ -140,6 +140,13 @@ impl Real for f64 {
     }
 }
 
+/// Two blocks' sums of `x^p` and `x^p ln x` added.
+fn add_sums([mut a0, mut a1]: [Vec<f64>; 2], [b0, b1]: [Vec<f64>; 2]) -> [Vec<f64>; 2] {
+    a0.iter_mut().zip(&b0).for_each(|(a, b)| *a += b);
+    a1.iter_mut().zip(&b1).for_each(|(a, b)| *a += b);
+    [a0, a1]
+}
+
 /// Per (item, channel), the sums of `x^p` and of `x^p ln x` over the rows.
 fn sums<T: Real>(
     x: &[T],
@@ -151,21 +158,14 @@ fn sums<T: Real>(
     let mut out = vec![[0.0; 2]; b * c];
     for (item, acc) in out.chunks_mut(c).enumerate() {
         let rows = &x[item * n * c..(item + 1) * n * c];
-        let (s0, s1) = rows
+        let [s0, s1] = rows
             .par_chunks(CHUNK * c)
             .map(|block| {
                 let (mut s0, mut s1) = (vec![0.0f64; c], vec![0.0f64; c]);
                 T::accumulate(block, eps, p, &mut s0, &mut s1, logs);
-                (s0, s1)
+                [s0, s1]
             })
-            .reduce(
-                || (vec![0.0; c], vec![0.0; c]),
-                |(mut a0, mut a1), (b0, b1)| {
-                    a0.iter_mut().zip(&b0).for_each(|(a, b)| *a += b);
-                    a1.iter_mut().zip(&b1).for_each(|(a, b)| *a += b);
-                    (a0, a1)
-                },
-            );
+            .reduce(|| [vec![0.0; c], vec![0.0; c]], add_sums);
         for ((a, s0), s1) in acc.iter_mut().zip(s0).zip(s1) {
             *a = [s0, s1];
         }
@@ -290,10 +290,10 @@ const MLP_GEM: &str = "mlp-gem";
 /// MLP's output is kept (not its hidden layer). The backward goes block
 /// by block (`ffn.rs`'s [`grads_by_blocks`]): GeM's gradient of a block
 /// of the kept output, then the MLP's gradients with the block's hidden
-/// layer recomputed. Composed, the graph also kept the hidden layer's
-/// input to the MLP op's backward, GeM's backward read the output twice
-/// and wrote its gradient (68 MB in a `tiny` training step), and candle
-/// accumulated that gradient through a zero tensor of its size. Inputs:
+/// layer recomputed. Composed (the MLP op, then [`gem`]), GeM's backward
+/// read the whole output twice and wrote its gradient, the MLP op's
+/// backward read that gradient, and candle accumulated it through a zero
+/// tensor of its size (each 68 MB in a `tiny` training step). Inputs:
 /// `x` `[B, n, C]`, `p1 = [W1 | b1]`, and `p2` the flattened `[W2 | b2]`
 /// with GeM's exponent appended.
 struct MlpGem {
@@ -329,37 +329,28 @@ impl MlpGem {
         // dropped once summed.
         let mut y_all = vec![T::zero(); if self.logs { b * n * d } else { 0 }];
         let mut sums = Vec::with_capacity(b * d);
+        let block = |blk: &[T], keep: Option<&mut [T]>| -> candle::Result<[Vec<f64>; 2]> {
+            let y = two_layer_rows(blk, (c, hid, d), layers, 0, None)?;
+            let (mut s0, mut s1) = (vec![0.0f64; d], vec![0.0f64; d]);
+            T::accumulate(&y, self.eps, p, &mut s0, &mut s1, self.logs);
+            if let Some(keep) = keep {
+                keep.copy_from_slice(&y);
+            }
+            Ok([s0, s1])
+        };
+        let zero = || [vec![0.0; d], vec![0.0; d]];
+        let add = |a, b| Ok(add_sums(a, b));
         for (item, rows) in x.chunks_exact(n * c).enumerate() {
-            let ys: Vec<&mut [T]> = if self.logs {
-                y_all[item * n * d..(item + 1) * n * d]
-                    .chunks_mut(CHUNK * d)
-                    .collect()
+            let blocks = rows.par_chunks(CHUNK * c);
+            let [s0, s1] = if self.logs {
+                let keep = &mut y_all[item * n * d..(item + 1) * n * d];
+                blocks
+                    .zip(keep.par_chunks_mut(CHUNK * d))
+                    .map(|(blk, keep)| block(blk, Some(keep)))
+                    .try_reduce(zero, add)?
             } else {
-                Vec::new()
+                blocks.map(|blk| block(blk, None)).try_reduce(zero, add)?
             };
-            let block = |blk: &[T], keep: Option<&mut [T]>| -> candle::Result<[Vec<f64>; 2]> {
-                let y = two_layer_rows(blk, (c, hid, d), layers, 0, None)?;
-                let (mut s0, mut s1) = (vec![0.0f64; d], vec![0.0f64; d]);
-                T::accumulate(&y, self.eps, p, &mut s0, &mut s1, self.logs);
-                if let Some(keep) = keep {
-                    keep.copy_from_slice(&y);
-                }
-                Ok([s0, s1])
-            };
-            let mut ys = ys.into_iter();
-            let tasks: Vec<(&[T], Option<&mut [T]>)> =
-                rows.chunks(CHUNK * c).map(|blk| (blk, ys.next())).collect();
-            let [s0, s1] = tasks
-                .into_par_iter()
-                .map(|(blk, keep)| block(blk, keep))
-                .try_reduce(
-                    || [vec![0.0; d], vec![0.0; d]],
-                    |[mut a0, mut a1], [b0, b1]| {
-                        a0.iter_mut().zip(&b0).for_each(|(a, b)| *a += b);
-                        a1.iter_mut().zip(&b1).for_each(|(a, b)| *a += b);
-                        Ok([a0, a1])
-                    },
-                )?;
             sums.extend(s0.into_iter().zip(s1).map(|(a, b)| [a, b]));
         }
         let out: Vec<T> = sums
@@ -400,6 +391,8 @@ impl MlpGem {
         };
         let y = y.as_slice::<T>()?;
         let (scale, gp) = scales(sums, grad, n, p);
+        let ((v1, b1), (v2, b2)) = self.layers(p1, p2);
+        let layers = [(p1, v1, &b1[..]), (p2, v2, &b2[..])];
         let [dx, dp1, mut dp2] = grads_by_blocks(b * n, c, |first, rows| {
             let xb = &x[first * c..(first + rows) * c];
             let mut gy = vec![T::zero(); rows * d];
@@ -418,7 +411,7 @@ impl MlpGem {
                 );
                 r = end;
             }
-            two_layer_grads(xb, (c, hid, d), [p1, p2], &gy, (0, None), None)
+            two_layer_grads(xb, (c, hid, d), layers, &gy, (0, None), None)
         })?;
         dp2.push(T::from_f64(gp));
         Ok([dx, dp1, dp2])

@@ -23,8 +23,8 @@ struct SoftmaxLastDim {
 /// The element types of the forward kernel: f32 on [`exp_f32`] over
 /// whole blocks in code dispatched by `pulp` (on the `paper` level 0's 3.4
 /// million weights in groups of 4, a one-off timing: 10-11 ms with the
-/// library's `exp` in f64, 6-8 ms so; the rest is the output's fresh
-/// pages), f64 on the library's.
+/// library's `exp` in f64, 6-8 ms so; allocating and filling an output of
+/// that size alone took 3-7 ms), f64 on the library's.
 trait Real: WithDType {
     /// Softmax of each row of `n` of `x` into `out`.
     fn rows(x: &[Self], n: usize, out: &mut [Self]);

@@ -22,13 +22,12 @@ struct Transpose {
     cols: usize,
 }
 
-/// `dst[b][j][i] = src[b][i][j]` for `src` `[b, rows, cols]`.
-fn transpose<T: WithDType>(src: &[T], (b, rows, cols): (usize, usize, usize)) -> Vec<T> {
+/// `dst[b][j][i] = src[b][i][j]` for `src` of items `[rows, cols]`.
+fn transpose<T: WithDType>(src: &[T], (rows, cols): (usize, usize)) -> Vec<T> {
     let mut dst = vec![T::zero(); src.len()];
     for (d, s) in dst
         .chunks_exact_mut(rows * cols)
         .zip(src.chunks_exact(rows * cols))
-        .take(b)
     {
         d.par_chunks_mut(TILE * rows)
             .enumerate()
@@ -50,9 +49,9 @@ impl CustomOp1 for Transpose {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle::Result<(CpuStorage, Shape)> {
-        let dims = (self.b, self.rows, self.cols);
+        let dims = (self.rows, self.cols);
         let out = on_float!(s, OP, T => transpose::<T>(contiguous(s, l, OP)?, dims));
-        Ok((out, Shape::from(dims_swapped(dims))))
+        Ok((out, Shape::from((self.b, self.cols, self.rows))))
     }
 
     fn bwd(&self, _x: &Tensor, _y: &Tensor, grad: &Tensor) -> candle::Result<Option<Tensor>> {
@@ -63,10 +62,6 @@ impl CustomOp1 for Transpose {
         };
         Ok(Some(grad.contiguous()?.apply_op1(back)?))
     }
-}
-
-fn dims_swapped((b, rows, cols): (usize, usize, usize)) -> (usize, usize, usize) {
-    (b, cols, rows)
 }
 
 /// `x` `[B, R, C]` as `[B, C, R]`, contiguous: the op on the CPU (f32,
