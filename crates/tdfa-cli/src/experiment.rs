@@ -22,8 +22,11 @@ use crate::train::{load, model_config, open_run, training};
 /// What `tdfa demo` and `tdfa experiment` take.
 #[derive(Debug, Clone, clap::Args)]
 pub(crate) struct DemoArgs {
-    /// The output folder (dataset/, runs/, reports/, report.md,
-    /// summary.json); default target/demo-run or target/<experiment>.
+    /// The output folder: dataset/ and runs/ in it; report.md,
+    /// summary.json and reports/ in it for the demo, in <out>/ablation/ or
+    /// <out>/baselines/ for a table. Default target/demo-run, or
+    /// target/experiments for both tables (the second reuses the plain and
+    /// full models the first trained).
     #[arg(long)]
     pub(crate) out: Option<PathBuf>,
     /// The simulated world: tiny, demo or paper.
@@ -46,7 +49,8 @@ pub(crate) struct DemoArgs {
     #[arg(long, default_value_t = 4)]
     pub(crate) query_stride: usize,
     /// Also score every model on a held-out world: another seed, twice the
-    /// appearance change and the traffic (report in `<out>/held-out/`).
+    /// appearance change and the traffic (its report in `held-out/` beside
+    /// the main one).
     #[arg(long)]
     pub(crate) held_out: bool,
 }
@@ -130,13 +134,24 @@ pub(crate) enum Experiment {
 }
 
 impl Experiment {
-    /// Where its outputs go without `--out`.
+    /// Where its outputs go without `--out`: the two tables share one
+    /// folder (world, held-out world, runs), so the second reuses the plain
+    /// and full models the first trained.
     fn default_out(self) -> PathBuf {
         PathBuf::from(match self {
             Self::Demo => "target/demo-run",
-            Self::Ablation => "target/ablation",
-            Self::Baselines => "target/baselines",
+            Self::Ablation | Self::Baselines => "target/experiments",
         })
+    }
+
+    /// Where its report goes in the output folder: the folder itself for
+    /// the demo, `<out>/<name>/` for a table (the two share the folder).
+    fn report_dir(self, out: &Path) -> PathBuf {
+        match self {
+            Self::Demo => out.to_path_buf(),
+            Self::Ablation => out.join("ablation"),
+            Self::Baselines => out.join("baselines"),
+        }
     }
 
     /// By name: demo, ablation, baselines.
@@ -334,9 +349,16 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
         reports.push((method, report, t.elapsed().as_secs_f64()));
     }
     let secs = started.elapsed().as_secs_f64();
-    write_outputs(experiment, a, &out, &reports, secs)?;
+    let report_dir = experiment.report_dir(&out);
+    write_outputs(experiment, a, &report_dir, &reports, secs)?;
     if held.is_some() {
-        write_outputs(experiment, a, &out.join("held-out"), &held_reports, secs)?;
+        write_outputs(
+            experiment,
+            a,
+            &report_dir.join("held-out"),
+            &held_reports,
+            secs,
+        )?;
     }
     Ok(())
 }

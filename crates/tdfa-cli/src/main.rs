@@ -91,7 +91,8 @@ enum Command {
     /// Reproduce one of the paper's tables on a simulated world: every
     /// variant trained with the same seed and budget (or continued from
     /// `--out`), scored per sequence and on "All" by the same queries;
-    /// report.md and summary.json in `--out` (default target/<name>).
+    /// report.md and summary.json in `<out>/<name>/` (default out
+    /// target/experiments: the two tables share its world and runs).
     /// `ablation` is Table II (plain, -DPR, -DPR-FA, -DPR-FA-TSP, the full
     /// model); `baselines` is Table I (ScanContext, a single-scan model,
     /// the plain sequential variant, the full model).

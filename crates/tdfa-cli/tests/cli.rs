@@ -537,7 +537,9 @@ fn the_experiments_train_and_score_every_variant_of_both_tables() {
             ][..],
         ),
     ] {
-        let out_dir = dir.path().join(name);
+        // Both tables in one folder: the second reuses the world and the
+        // plain and full runs, and each keeps its own report.
+        let out_dir = dir.path().join("tables");
         let out = Command::new(exe)
             .args(["experiment", name, "--world", "tiny", "--epochs", "1"])
             .args(["--steps-per-epoch", "1", "--query-stride", "16", "--model"])
@@ -556,8 +558,9 @@ fn the_experiments_train_and_score_every_variant_of_both_tables() {
             "{name}: {}",
             String::from_utf8_lossy(&out.stderr)
         );
+        let report_dir = out_dir.join(name);
         let summary: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(out_dir.join("summary.json")).expect("summary.json"),
+            &std::fs::read_to_string(report_dir.join("summary.json")).expect("summary.json"),
         )
         .expect("JSON");
         let got: Vec<&str> = summary
@@ -567,19 +570,29 @@ fn the_experiments_train_and_score_every_variant_of_both_tables() {
             .map(|m| m["method"].as_str().expect("method"))
             .collect();
         assert_eq!(got, methods, "{name}");
-        let report = std::fs::read_to_string(out_dir.join("report.md")).expect("report.md");
+        let report = std::fs::read_to_string(report_dir.join("report.md")).expect("report.md");
         assert!(report.starts_with(&format!("# tdfa {name}")), "{report}");
         assert!(report.contains("| 1-2 |"), "per sequence: {report}");
         if name == "baselines" {
             // The held-out world: the same methods, scored again.
             let held: serde_json::Value = serde_json::from_str(
-                &std::fs::read_to_string(out_dir.join("held-out/summary.json"))
+                &std::fs::read_to_string(report_dir.join("held-out/summary.json"))
                     .expect("held-out/summary.json"),
             )
             .expect("JSON");
             assert_eq!(held.as_array().expect("an array").len(), methods.len());
             let stdout = String::from_utf8_lossy(&out.stdout);
             assert!(stdout.contains("on the held-out world"), "{stdout}");
+            // The full model was trained by the ablation, and continued
+            // (no step left to take), not trained again.
+            assert!(
+                stdout.contains("TDFANet (small): 1 steps (0 in this run)"),
+                "{stdout}"
+            );
+            assert!(
+                out_dir.join("ablation/report.md").exists(),
+                "the ablation's report is kept"
+            );
         }
     }
     let out = Command::new(exe)
