@@ -37,7 +37,8 @@ impl GemHead {
 
     /// The descriptors of tokens `[B, n, C]`.
     pub fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
-        // One op: the MLP's output is never whole.
+        // One op: in inference the MLP's output is never whole; in
+        // training it keeps that output, not the hidden layer.
         let gem = gem_of_mlp(tokens, (&self.fc1, &self.fc2), &self.p, self.eps)?;
         let norm = gem.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?;
         Ok(gem.broadcast_div(&norm)?)
