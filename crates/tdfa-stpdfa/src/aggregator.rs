@@ -154,6 +154,51 @@ impl Stpdfa {
             above = Some((a, (h, w)));
         }
         let (a, _) = above.ok_or_else(|| Error::Mismatch("no DFA layer".into()))?;
-        self.head.forward(&a)
+        if !self.cfg.gem_occupied_only {
+            return self.head.forward(&a);
+        }
+        // Each window's GeM over its occupied cells alone.
+        let cells = occupied_cells(first, k)?;
+        let descriptors = cells
+            .iter()
+            .enumerate()
+            .map(|(w, idx)| {
+                let tokens = a.narrow(0, w, 1)?;
+                if idx.is_empty() {
+                    return self.head.forward(&tokens);
+                }
+                let idx = Tensor::from_slice(idx, idx.len(), a.device())?;
+                self.head.forward(&tokens.index_select(&idx, 1)?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Tensor::cat(&descriptors, 0)?)
     }
+}
+
+/// Per window, the cells (row-major `y W + x` of level 0) where any of its
+/// K frames has a nonzero map, from level 0's `[K B, C, H, W]`
+/// (frame-major). A window with no occupied cell gets none, and its GeM
+/// falls back to every cell (a window of K empty scans has nothing to
+/// describe either way).
+fn occupied_cells(level0: &Tensor, k: usize) -> Result<Vec<Vec<u32>>> {
+    let (kb, _, h, w) = level0.dims4()?;
+    let b = kb / k;
+    let any = level0
+        .detach()
+        .abs()?
+        .sum(1)?
+        .reshape((k, b, h * w))?
+        .max(0)?
+        .to_dtype(candle::DType::F32)?
+        .to_vec2::<f32>()?;
+    Ok(any
+        .iter()
+        .map(|row| {
+            row.iter()
+                .enumerate()
+                .filter(|&(_, &v)| v > 0.0)
+                .map(|(i, _)| i as u32)
+                .collect()
+        })
+        .collect())
 }

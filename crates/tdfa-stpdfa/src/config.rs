@@ -27,6 +27,13 @@ pub struct StpdfaConfig {
     pub gem_p: f64,
     /// GeM's clamp.
     pub gem_eps: f64,
+    /// GeM over the occupied cells only: those where any frame of the
+    /// window has a pillar (its aligned map is nonzero). Off, the paper's
+    /// GeM over every cell, where the empty cells (most of a radar's BEV
+    /// map) contribute one common vector that dominates the descriptor.
+    /// Beyond the paper; absent in a config written before it: off.
+    #[serde(default)]
+    pub gem_occupied_only: bool,
     /// LayerNorm epsilon.
     pub ln_eps: f64,
     /// BatchNorm epsilon of the pyramid.
@@ -53,6 +60,7 @@ impl StpdfaConfig {
             descriptor_dim: 256,
             gem_p: 3.0,
             gem_eps: 1e-6,
+            gem_occupied_only: false,
             ln_eps: 1e-5,
             bn_eps: 1e-5,
             bn_momentum: 0.1,

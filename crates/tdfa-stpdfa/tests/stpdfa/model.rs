@@ -503,3 +503,112 @@ fn the_fused_layer_norm_equals_the_composed_ops_in_values_and_gradients() {
         assert!(diffs.iter().all(|&d| d < tol), "{dtype:?}: {diffs:?}");
     }
 }
+
+/// `frames` (`[1, C, h, w]` each) in the top-left corner of an empty
+/// `[1, C, h + dh, w + dw]` map.
+fn padded(frames: &[Tensor], dh: usize, dw: usize) -> Vec<Tensor> {
+    frames
+        .iter()
+        .map(|f| {
+            f.pad_with_zeros(2, 0, dh)
+                .unwrap()
+                .pad_with_zeros(3, 0, dw)
+                .unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn gem_over_the_occupied_cells_ignores_the_empty_ones() {
+    // Without the pyramid and the deformable sampling every op but GeM
+    // works cell by cell, so empty cells added around a window change the
+    // paper's GeM (over every cell) and leave the occupied-only one as it
+    // was.
+    let frames = window(1, 16, 10, 12, 21);
+    let big = padded(&frames, 6, 4);
+    for occupied in [false, true] {
+        let cfg = StpdfaConfig {
+            pyramid: false,
+            deformable: false,
+            gem_occupied_only: occupied,
+            ..StpdfaConfig::tiny()
+        };
+        let (_vars, net) = build(cfg);
+        let small = values(&net.forward(&frames, None).unwrap());
+        let large = values(&net.forward(&big, None).unwrap());
+        let diff = max_diff(&small, &large);
+        if occupied {
+            assert!(diff < 1e-5, "occupied-only GeM moved by {diff}");
+        } else {
+            assert!(diff > 1e-3, "every-cell GeM moved by only {diff}");
+        }
+    }
+}
+
+#[test]
+fn gem_over_the_occupied_cells_is_per_window_and_trains() {
+    let cfg = StpdfaConfig {
+        gem_occupied_only: true,
+        ..StpdfaConfig::tiny()
+    };
+    let (vars, net) = build(cfg);
+    // Window 0 occupies the top half of its maps, window 1 is empty.
+    let mut frames = window(2, 16, 24, 20, 31);
+    let top = Tensor::cat(
+        &[
+            Tensor::ones((1, 1, 12, 20), DType::F32, &Device::Cpu).unwrap(),
+            Tensor::zeros((1, 1, 12, 20), DType::F32, &Device::Cpu).unwrap(),
+        ],
+        2,
+    )
+    .unwrap();
+    let mask = Tensor::cat(
+        &[
+            top,
+            Tensor::zeros((1, 1, 24, 20), DType::F32, &Device::Cpu).unwrap(),
+        ],
+        0,
+    )
+    .unwrap();
+    for f in &mut frames {
+        *f = f.broadcast_mul(&mask).unwrap();
+    }
+    let both = values(&net.forward(&frames, None).unwrap());
+    for w in 0..2 {
+        let one: Vec<Tensor> = frames.iter().map(|f| f.narrow(0, w, 1).unwrap()).collect();
+        let alone = values(&net.forward(&one, None).unwrap());
+        assert!(max_diff(&both[w * 256..(w + 1) * 256], &alone) < 1e-5);
+        // The empty window falls back to every cell: still a unit vector.
+        let n: f64 = alone.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!((n - 1.0).abs() < 1e-5, "window {w}: norm {n}");
+    }
+    // The head's and the layers' variables get a gradient through the
+    // selected cells.
+    let d = net
+        .forward(&frames, Some(&mut ChaCha8Rng::seed_from_u64(2)))
+        .unwrap();
+    let probe = uniform(&[2, 256], -1.0, 1.0, 3, DType::F32);
+    let grads = (&d * &probe)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let data = vars.data().lock().unwrap();
+    for (name, v) in data.iter() {
+        if is_buffer(name) || !(name.starts_with("head") || name.contains("ffn")) {
+            continue;
+        }
+        let g = grads
+            .get(v.as_tensor())
+            .unwrap_or_else(|| panic!("{name}: no gradient"));
+        let max = g
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(max > 0.0, "{name}: zero gradient");
+    }
+}
