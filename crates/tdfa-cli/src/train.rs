@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use tdfa::data::{Dataset, Sequence, TupleConfig};
-use tdfa::{DescribePath, Describer, FitData, ModelConfig, TrainConfig, Trainer};
+use tdfa::{Augment, DescribePath, Describer, FitData, ModelConfig, TrainConfig, Trainer};
 
 /// The dataset's sequences, in manifest order.
 pub(crate) fn load(dataset: &Path) -> Result<(Dataset, Vec<Sequence>)> {
@@ -108,6 +108,18 @@ pub(crate) struct TrainArgs {
     /// negatives (default: random negatives).
     #[arg(long)]
     pub(crate) mine_every: Option<usize>,
+    /// Augmentation (beyond the paper): turn each training window about z
+    /// by a uniform angle in +-this many degrees (0: off).
+    #[arg(long, default_value_t = 0.0)]
+    pub(crate) augment_yaw_deg: f64,
+    /// Augmentation: shift each training window in x and y by uniform
+    /// offsets in +-this many metres (0: off).
+    #[arg(long, default_value_t = 0.0)]
+    pub(crate) augment_shift_m: f64,
+    /// Augmentation: drop each point of a training window with this
+    /// probability (0: off).
+    #[arg(long, default_value_t = 0.0)]
+    pub(crate) augment_drop: f64,
 }
 
 pub(crate) fn train(a: TrainArgs) -> Result<()> {
@@ -118,6 +130,11 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         seed: a.seed,
         tuple: TupleConfig::tiny(),
         mining_every_epochs: a.mine_every,
+        augment: Augment {
+            yaw_deg: a.augment_yaw_deg,
+            shift_m: a.augment_shift_m,
+            drop: a.augment_drop,
+        },
         ..Default::default()
     };
     let model = || model_config(&a.config);

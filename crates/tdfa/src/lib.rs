@@ -57,7 +57,7 @@ pub use tdfa_baselines as baselines;
 pub use tdfa_bev as bev;
 pub use tdfa_retrieval as retrieval;
 pub use tdfa_stpdfa as stpdfa;
-pub use train::{FitData, StepLog, TrainConfig, Trainer};
+pub use train::{Augment, FitData, StepLog, TrainConfig, Trainer};
 
 /// Errors of the facade.
 #[derive(Debug, thiserror::Error)]

@@ -8,7 +8,8 @@ use candle::{DType, Device};
 use candle_nn::VarMap;
 use tdfa_data::{Sequence, SequencePoses, Tuple, TupleConfig, TupleSampler};
 use tdfa_radar::ChaCha8Rng;
-use tdfa_radar::random::{scan_rng, uniform_index};
+use tdfa_radar::random::{scan_rng, uniform, uniform_index, uniform01};
+use tdfa_radar::{RadarScan, RigidTransform};
 use tdfa_retrieval::Report;
 
 use crate::checkpoint::{self, CheckpointMeta, RngState};
@@ -42,6 +43,97 @@ pub struct TrainConfig {
     /// each tuple's negatives are the nearest of `tuple.mining_pool` drawn
     /// candidates. `None`: random negatives.
     pub mining_every_epochs: Option<usize>,
+    /// Random rigid transforms and point dropout of the training windows
+    /// (off by default).
+    pub augment: Augment,
+}
+
+/// Training-time augmentation, beyond the paper (which is silent on it):
+/// each window of a tuple gets its own draw, the same for its K scans,
+/// so that a query and its positives are seen from slightly different
+/// poses, as another lane or another drive would see them. The scans'
+/// points are turned about z and shifted, each point kept with
+/// probability `1 - drop`, and the ego-velocity turned with the points
+/// (so the alignment's trajectory turns with them). All zero: off, and no
+/// draw is made (a run without it is unchanged).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Augment {
+    /// The turn about z, uniform in +-`yaw_deg` degrees.
+    pub yaw_deg: f64,
+    /// The shift in x and in y, each uniform in +-`shift_m` metres.
+    pub shift_m: f64,
+    /// The probability that a point is dropped.
+    pub drop: f64,
+}
+
+impl Augment {
+    /// Whether it changes anything.
+    pub fn is_off(&self) -> bool {
+        self.yaw_deg == 0.0 && self.shift_m == 0.0 && self.drop == 0.0
+    }
+
+    /// Checks the ranges: a turn in [0, 180] degrees, a finite
+    /// non-negative shift, a drop probability in [0, 1).
+    pub fn validate(&self) -> Result<()> {
+        let valid = (0.0..=180.0).contains(&self.yaw_deg)
+            && self.shift_m.is_finite()
+            && self.shift_m >= 0.0
+            && (0.0..1.0).contains(&self.drop);
+        if !valid {
+            return Err(Error::Config(format!(
+                "augmentation needs yaw_deg in [0, 180], shift_m >= 0 and drop in [0, 1): {self:?}"
+            )));
+        }
+        Ok(())
+    }
+
+    /// `window` under one draw from `rng`.
+    pub fn apply(&self, window: &[FrontEnd], rng: &mut ChaCha8Rng) -> Result<Vec<FrontEnd>> {
+        let yaw = uniform(rng, -self.yaw_deg, self.yaw_deg).to_radians();
+        let (tx, ty) = (
+            uniform(rng, -self.shift_m, self.shift_m),
+            uniform(rng, -self.shift_m, self.shift_m),
+        );
+        let (s, c) = yaw.sin_cos();
+        let turn =
+            RigidTransform::new([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], [tx, ty, 0.0])?;
+        window
+            .iter()
+            .map(|front| {
+                let scan = &front.scan;
+                let n = scan.len();
+                let (mut x, mut y, mut z, mut v, mut rcs) = (
+                    Vec::with_capacity(n),
+                    Vec::with_capacity(n),
+                    Vec::with_capacity(n),
+                    Vec::with_capacity(n),
+                    Vec::with_capacity(n),
+                );
+                for i in 0..n {
+                    if self.drop > 0.0 && uniform01(rng) < self.drop {
+                        continue;
+                    }
+                    let p = turn.transform_point([
+                        f64::from(scan.x()[i]),
+                        f64::from(scan.y()[i]),
+                        f64::from(scan.z()[i]),
+                    ]);
+                    x.push(p[0] as f32);
+                    y.push(p[1] as f32);
+                    z.push(p[2] as f32);
+                    v.push(scan.v_r()[i]);
+                    rcs.push(scan.rcs()[i]);
+                }
+                let mut motion = front.motion;
+                motion.velocity_mps = turn.rotate_vector(motion.velocity_mps);
+                Ok(FrontEnd {
+                    scan: RadarScan::new(x, y, z, v, rcs, scan.timestamp_secs())?,
+                    motion,
+                    status: front.status,
+                })
+            })
+            .collect()
+    }
 }
 
 impl Default for TrainConfig {
@@ -55,6 +147,7 @@ impl Default for TrainConfig {
             seed: 0,
             tuple: TupleConfig::default(),
             mining_every_epochs: None,
+            augment: Augment::default(),
         }
     }
 }
@@ -162,6 +255,7 @@ impl Trainer {
                 "training needs steps_per_epoch, lr and lr_decay above zero: {cfg:?}"
             )));
         }
+        cfg.augment.validate()?;
         let vars = VarMap::new();
         let vb = seeded_var_builder(&vars, cfg.seed, DType::F32, &Device::Cpu);
         let net = TdfaNet::new(model_cfg.clone(), vb)?;
@@ -294,7 +388,16 @@ impl Trainer {
             .iter()
             .map(|f| window(&self.fronts, self.model_cfg.frames, *f))
             .collect::<Result<Vec<&[FrontEnd]>>>()?;
-        let d = self.net.describe(&windows, Some(&mut self.rng))?;
+        let d = if self.cfg.augment.is_off() {
+            self.net.describe(&windows, Some(&mut self.rng))?
+        } else {
+            let augment = self.cfg.augment;
+            let turned = windows
+                .iter()
+                .map(|w| augment.apply(w, &mut self.rng))
+                .collect::<Result<Vec<_>>>()?;
+            self.net.describe(&turned, Some(&mut self.rng))?
+        };
         let (p, n) = (tuple.positives.len(), tuple.negatives.len());
         let loss = lazy_quadruplet_loss(
             &d.narrow(0, 0, 1)?,

@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 
 use tdfa::data::{Sequence, TupleConfig};
-use tdfa::{ModelConfig, TrainConfig, Trainer, sequence_from_sim};
+use tdfa::{Augment, ModelConfig, TrainConfig, Trainer, sequence_from_sim};
 
 /// Two traversals of the tiny town (the second after appearance change).
 fn sequences() -> Vec<Sequence> {
@@ -173,6 +173,126 @@ fn hard_negative_mining_changes_training_and_resumes_exactly() {
     let mut resumed = Trainer::resume(dir.path(), "latest", mined, &seqs, &train).unwrap();
     let last = resumed.step().unwrap();
     assert_eq!(last, logs[3]);
+    assert_eq!(
+        resumed.weights_hash().unwrap(),
+        whole.weights_hash().unwrap()
+    );
+}
+
+/// A window of three scans with a marker point at (10, 0, 0) first, a
+/// forward ego-velocity, and `n` other points.
+fn marked_window(n: usize) -> Vec<tdfa::FrontEnd> {
+    (0..3)
+        .map(|k| {
+            let mut x = vec![10.0f32];
+            let mut y = vec![0.0f32];
+            for i in 0..n {
+                x.push(5.0 + (i % 50) as f32);
+                y.push((i / 50) as f32 - 10.0);
+            }
+            let m = x.len();
+            let scan = tdfa::radar::RadarScan::new(
+                x,
+                y,
+                vec![0.5; m],
+                vec![-1.0; m],
+                vec![3.0; m],
+                0.1 * k as f64,
+            )
+            .unwrap();
+            tdfa::FrontEnd {
+                scan,
+                motion: tdfa::align::MotionSample {
+                    velocity_mps: [5.0, 0.0, 0.0],
+                    timestamp_secs: Some(0.1 * k as f64),
+                    yaw_rate_rps: None,
+                },
+                status: tdfa::MotionStatus::Estimated,
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn augmentation_turns_a_window_as_one_and_its_velocity_with_it() {
+    let window = marked_window(400);
+    let turn = Augment {
+        yaw_deg: 30.0,
+        shift_m: 0.0,
+        drop: 0.0,
+    };
+    let mut rng = tdfa::radar::scan_rng(5, 0);
+    let mut angles = Vec::new();
+    for _ in 0..20 {
+        let out = turn.apply(&window, &mut rng).unwrap();
+        let first = &out[0];
+        let (px, py) = (first.scan.x()[0], first.scan.y()[0]);
+        let angle = f64::from(py).atan2(f64::from(px));
+        assert!(angle.abs() <= 30f64.to_radians() + 1e-6, "{angle}");
+        angles.push(angle);
+        for f in &out {
+            // The same draw for every scan, rigid, every point kept.
+            assert_eq!(f.scan.len(), window[0].scan.len());
+            assert!((f.scan.x()[0] - px).abs() < 1e-5 && (f.scan.y()[0] - py).abs() < 1e-5);
+            let [vx, vy, vz] = f.motion.velocity_mps;
+            assert!(
+                (vy.atan2(vx) - angle).abs() < 1e-5,
+                "velocity turned with the points"
+            );
+            assert!(((vx * vx + vy * vy).sqrt() - 5.0).abs() < 1e-9 && vz == 0.0);
+            assert_eq!(f.scan.v_r(), window[0].scan.v_r());
+        }
+        let d = |s: &tdfa::radar::RadarScan, i: usize| {
+            (f64::from(s.x()[i] - s.x()[0])).hypot(f64::from(s.y()[i] - s.y()[0]))
+        };
+        assert!((d(&first.scan, 77) - d(&window[0].scan, 77)).abs() < 1e-4);
+    }
+    // Draws differ from window to window.
+    assert!(angles.windows(2).all(|w| w[0] != w[1]));
+
+    let shift = Augment {
+        yaw_deg: 0.0,
+        shift_m: 2.0,
+        drop: 0.5,
+    };
+    let out = shift.apply(&window, &mut rng).unwrap();
+    let kept: usize = out.iter().map(|f| f.scan.len()).sum();
+    let all = 3 * window[0].scan.len();
+    assert!(
+        (kept as f64 / all as f64 - 0.5).abs() < 0.05,
+        "{kept} of {all} kept"
+    );
+    assert!(Augment { drop: 1.0, ..shift }.validate().is_err());
+    assert!(Augment::default().is_off() && !shift.is_off());
+}
+
+#[test]
+fn an_augmented_run_resumes_to_the_same_weights() {
+    let seqs = sequences();
+    let train = [0, 1];
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = || TrainConfig {
+        augment: Augment {
+            yaw_deg: 10.0,
+            shift_m: 1.0,
+            drop: 0.1,
+        },
+        ..train_cfg()
+    };
+    let mut whole = Trainer::new(small_model(), cfg(), &seqs, &train).unwrap();
+    let logs: Vec<_> = (0..4).map(|_| whole.step().unwrap()).collect();
+    let mut plain = Trainer::new(small_model(), train_cfg(), &seqs, &train).unwrap();
+    let plain_logs: Vec<_> = (0..4).map(|_| plain.step().unwrap()).collect();
+    assert_ne!(logs, plain_logs, "augmentation changes the run");
+    let mut first = Trainer::new(small_model(), cfg(), &seqs, &train).unwrap();
+    for _ in 0..2 {
+        first.step().unwrap();
+    }
+    first.save(dir.path(), "latest", BTreeMap::new()).unwrap();
+    drop(first);
+    let mut resumed = Trainer::resume(dir.path(), "latest", cfg(), &seqs, &train).unwrap();
+    let rest: Vec<_> = (0..2).map(|_| resumed.step().unwrap()).collect();
+    assert_eq!(rest, logs[2..].to_vec());
     assert_eq!(
         resumed.weights_hash().unwrap(),
         whole.weights_hash().unwrap()
