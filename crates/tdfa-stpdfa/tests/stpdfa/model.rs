@@ -40,10 +40,16 @@ fn window(b: usize, c: usize, h: usize, w: usize, seed: u64) -> Vec<Tensor> {
 
 #[test]
 fn every_trainable_variable_gets_a_gradient() {
-    for (pyramid, deformable) in [(true, true), (false, true), (true, false)] {
+    for (pyramid, deformable, occupied) in [
+        (true, true, false),
+        (false, true, false),
+        (true, false, false),
+        (true, true, true),
+    ] {
         let cfg = StpdfaConfig {
             pyramid,
             deformable,
+            gem_occupied_only: occupied,
             ..StpdfaConfig::tiny()
         };
         let (vars, net) = build(cfg);
@@ -546,12 +552,12 @@ fn gem_over_the_occupied_cells_ignores_the_empty_ones() {
 }
 
 #[test]
-fn gem_over_the_occupied_cells_is_per_window_and_trains() {
+fn gem_over_the_occupied_cells_is_per_window() {
     let cfg = StpdfaConfig {
         gem_occupied_only: true,
         ..StpdfaConfig::tiny()
     };
-    let (vars, net) = build(cfg);
+    let (_vars, net) = build(cfg);
     // Window 0 occupies the top half of its maps, window 1 is empty.
     let mut frames = window(2, 16, 24, 20, 31);
     let top = Tensor::cat(
@@ -581,34 +587,5 @@ fn gem_over_the_occupied_cells_is_per_window_and_trains() {
         // The empty window falls back to every cell: still a unit vector.
         let n: f64 = alone.iter().map(|v| v * v).sum::<f64>().sqrt();
         assert!((n - 1.0).abs() < 1e-5, "window {w}: norm {n}");
-    }
-    // The head's and the layers' variables get a gradient through the
-    // selected cells.
-    let d = net
-        .forward(&frames, Some(&mut ChaCha8Rng::seed_from_u64(2)))
-        .unwrap();
-    let probe = uniform(&[2, 256], -1.0, 1.0, 3, DType::F32);
-    let grads = (&d * &probe)
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .backward()
-        .unwrap();
-    let data = vars.data().lock().unwrap();
-    for (name, v) in data.iter() {
-        if is_buffer(name) || !(name.starts_with("head") || name.contains("ffn")) {
-            continue;
-        }
-        let g = grads
-            .get(v.as_tensor())
-            .unwrap_or_else(|| panic!("{name}: no gradient"));
-        let max = g
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(max > 0.0, "{name}: zero gradient");
     }
 }
