@@ -180,6 +180,10 @@ pub(crate) struct EvalArgs {
     /// exact one, to measure the recall it keeps.
     #[arg(long)]
     pub(crate) cached_pyramid: bool,
+    /// Leave the checkpoint's learned whitening off (when it has one), to
+    /// measure what it adds.
+    #[arg(long)]
+    pub(crate) no_whitening: bool,
     /// Evaluate every n-th query of each set (the databases whole).
     #[arg(long, default_value_t = 1)]
     pub(crate) query_stride: usize,
@@ -188,14 +192,25 @@ pub(crate) struct EvalArgs {
 pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
     let (dataset, run, name) = (&a.dataset, &a.run, a.checkpoint.as_str());
     let (ds, seqs) = load(dataset)?;
-    let model = Describer::from_checkpoint(run, name)
+    let mut model = Describer::from_checkpoint(run, name)
         .with_context(|| format!("loading checkpoint `{name}` of {}", run.display()))?;
     let (path, label) = if a.cached_pyramid {
         (DescribePath::CachedPyramid, ", cached pyramid")
     } else {
         (DescribePath::Exact, "")
     };
-    let title = format!("TDFANet ({name}{label}) on {}", dataset.display());
+    let whitening = match (model.net().whitening().is_some(), a.no_whitening) {
+        (false, _) => "",
+        (true, false) => ", whitened",
+        (true, true) => {
+            model.set_whitening(None)?;
+            ", whitening left off"
+        }
+    };
+    let title = format!(
+        "TDFANet ({name}{label}{whitening}) on {}",
+        dataset.display()
+    );
     let plan = tdfa::eval::EvalPlan::new(
         &seqs,
         &ds.manifest().train_only_scenarios,

@@ -10,11 +10,11 @@
 use std::collections::HashSet;
 use std::num::NonZeroUsize;
 
-use faer::{Mat, Side};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::whiten::Principal;
 
 /// A search result: an entry and its squared Euclidean distance.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -179,33 +179,17 @@ impl Projected {
         // Fit on at most 20 000 evenly spaced entries: enough for the leading directions.
         let step = n.div_ceil(20_000).max(1);
         let rows: Vec<usize> = (0..n).step_by(step).collect();
-        let mut mean = vec![0.0f64; dim];
-        for &i in &rows {
-            for (m, v) in mean.iter_mut().zip(&data[i * dim..(i + 1) * dim]) {
-                *m += f64::from(*v);
-            }
-        }
-        for m in &mut mean {
-            *m /= rows.len() as f64;
-        }
-        let centred = Mat::<f64>::from_fn(rows.len(), dim, |r, c| {
-            f64::from(data[rows[r] * dim + c]) - mean[c]
-        });
-        let cov = centred.transpose() * &centred;
-        let evd = cov.self_adjoint_eigen(Side::Lower).ok()?;
-        let u = evd.U();
-        let s = evd.S();
-        let total: f64 = (0..dim).map(|i| s[i].max(0.0)).sum();
-        let kept: f64 = (dim - dims..dim).map(|i| s[i].max(0.0)).sum();
+        let pca = Principal::of_rows(dim, data, &rows)?;
+        let total: f64 = pca.variances.iter().sum();
+        let kept: f64 = pca.variances[..dims].iter().sum();
         let explained = if total > 0.0 { kept / total } else { 1.0 };
-        // Eigenvalues ascend: the last `dims` columns lead.
         let mut basis = vec![0.0f32; dims * dim];
         for r in 0..dims {
-            let col = dim - 1 - r;
             for c in 0..dim {
-                basis[r * dim + c] = u[(c, col)] as f32;
+                basis[r * dim + c] = pca.axes[(c, r)] as f32;
             }
         }
+        let mean = pca.mean;
         let mut out = Self {
             dims,
             mean: mean.iter().map(|&m| m as f32).collect(),

@@ -27,7 +27,9 @@ mod eval;
 mod index;
 mod plot;
 mod store;
+mod whiten;
 
 pub use error::{Error, Result};
 pub use eval::{Evaluation, QueryResult, Report, SetReport, evaluate};
 pub use index::{Backend, DescriptorIndex, Exclude, MIN_EXPLAINED_VARIANCE, Neighbour};
+pub use whiten::Whitening;

@@ -163,7 +163,8 @@ impl Describer {
         let loaded = checkpoint::load(dir, name, &Device::Cpu)?;
         let cfg = loaded.config()?;
         let vb = VarBuilder::from_tensors(loaded.weights, DType::F32, &Device::Cpu);
-        let net = TdfaNet::new(cfg, vb)?;
+        let mut net = TdfaNet::new(cfg, vb)?;
+        net.set_whitening(crate::train::whitening_of(&loaded.state)?)?;
         Ok(Self {
             net,
             meta: loaded.meta,
@@ -173,6 +174,12 @@ impl Describer {
     /// The network.
     pub fn net(&self) -> &TdfaNet {
         &self.net
+    }
+
+    /// Sets or clears the whitening its descriptors get (the checkpoint's,
+    /// when it has one); `None` gives the model's own descriptors.
+    pub fn set_whitening(&mut self, whitening: Option<tdfa_retrieval::Whitening>) -> Result<()> {
+        self.net.set_whitening(whitening)
     }
 
     /// What the checkpoint's sidecar says (step, epoch, metrics).

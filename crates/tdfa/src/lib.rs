@@ -48,7 +48,9 @@ pub use inference::{
     DescribePath, Describer, describe_frames, describe_frames_cached, front_ends, window,
 };
 pub use init::seeded_var_builder;
-pub use model::{FrontEnd, ModelConfig, MotionStatus, TdfaNet, lazy_quadruplet_loss};
+pub use model::{
+    FrontEnd, ModelConfig, MotionStatus, TdfaNet, WhiteningConfig, lazy_quadruplet_loss,
+};
 pub use optim::{Adam, AdamConfig};
 pub use progress::{NoProgress, Progress};
 pub use recognizer::{LoopCandidate, PlaceRecognizer, Recognition, RecognizerConfig};

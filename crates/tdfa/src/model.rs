@@ -11,6 +11,7 @@ use tdfa_bev::{BevConfig, PillarFeatureNet};
 use tdfa_radar::{
     ChaCha8Rng, EgoVelocityConfig, EgoVelocityEstimator, RadarScan, remove_dynamic_points,
 };
+use tdfa_retrieval::Whitening;
 use tdfa_stpdfa::{Stpdfa, StpdfaConfig};
 
 use crate::{Error, Result};
@@ -36,6 +37,32 @@ pub struct ModelConfig {
     /// The aggregator and the head (its `pyramid` and `deformable` are
     /// Table II's TSP and DA).
     pub stpdfa: StpdfaConfig,
+    /// Learned whitening of the descriptors (beyond the paper); absent in
+    /// a config written before it: off.
+    #[serde(default)]
+    pub whitening: WhiteningConfig,
+}
+
+/// Learned whitening ([`tdfa_retrieval::Whitening`]): fitted by the
+/// trainer on the training frames' descriptors after every epoch, kept in
+/// the checkpoint, and applied to every descriptor in evaluation (not in
+/// the training loss). Beyond the paper.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WhiteningConfig {
+    /// Whether the trainer fits it.
+    pub fit: bool,
+    /// The eigenvalues' shrinkage towards the largest (at least 0).
+    pub shrinkage: f64,
+}
+
+impl Default for WhiteningConfig {
+    fn default() -> Self {
+        Self {
+            fit: false,
+            shrinkage: 1e-3,
+        }
+    }
 }
 
 impl ModelConfig {
@@ -49,6 +76,7 @@ impl ModelConfig {
             bev: BevConfig::paper(),
             align: AlignConfig::default(),
             stpdfa: StpdfaConfig::paper(),
+            whitening: WhiteningConfig::default(),
         }
     }
 
@@ -116,6 +144,12 @@ impl ModelConfig {
         self.bev.validate()?;
         self.align.validate()?;
         self.stpdfa.validate()?;
+        if !(self.whitening.shrinkage.is_finite() && self.whitening.shrinkage >= 0.0) {
+            return Err(Error::Config(format!(
+                "`whitening.shrinkage` = {} must be at least 0",
+                self.whitening.shrinkage
+            )));
+        }
         if self.bev.channels != self.stpdfa.channels {
             return Err(Error::Config(format!(
                 "`bev.channels` = {} but `stpdfa.channels` = {}",
@@ -172,6 +206,9 @@ pub struct TdfaNet {
     aligner: Aligner,
     aggregator: Stpdfa,
     device: Device,
+    /// The learned whitening, with its mean `[1, d]` and transposed
+    /// projection `[d, d']` as tensors.
+    whitening: Option<(Whitening, Tensor, Tensor)>,
 }
 
 impl TdfaNet {
@@ -189,7 +226,53 @@ impl TdfaNet {
             aggregator: Stpdfa::new(cfg.stpdfa.clone(), vb.pp("stpdfa"))?,
             device: vb.device().clone(),
             cfg,
+            whitening: None,
         })
+    }
+
+    /// Sets (or with `None` clears) the whitening that evaluation applies
+    /// to every descriptor; it must keep the descriptor's dimension.
+    pub fn set_whitening(&mut self, whitening: Option<Whitening>) -> Result<()> {
+        self.whitening = match whitening {
+            None => None,
+            Some(w) => {
+                let d = self.cfg.stpdfa.descriptor_dim;
+                if w.dim() != d || w.out_dim() != d {
+                    return Err(Error::Model(format!(
+                        "a whitening from {} to {} dimensions for a {d}-d model",
+                        w.dim(),
+                        w.out_dim()
+                    )));
+                }
+                let mean = Tensor::from_slice(w.mean(), (1, d), &self.device)?;
+                let projection =
+                    Tensor::from_slice(w.projection(), (w.out_dim(), d), &self.device)?.t()?;
+                Some((w, mean, projection))
+            }
+        };
+        Ok(())
+    }
+
+    /// The whitening evaluation applies, if any.
+    pub fn whitening(&self) -> Option<&Whitening> {
+        self.whitening.as_ref().map(|(w, _, _)| w)
+    }
+
+    /// Descriptors `[B, d]` whitened and normalised again, when there is a
+    /// whitening and this is evaluation.
+    fn finish(&self, d: Tensor, train: bool) -> Result<Tensor> {
+        match &self.whitening {
+            Some((_, mean, projection)) if !train => {
+                let y = d.broadcast_sub(mean)?.matmul(projection)?;
+                let norm = y
+                    .sqr()?
+                    .sum_keepdim(1)?
+                    .sqrt()?
+                    .clamp(1e-12, f64::INFINITY)?;
+                Ok(y.broadcast_div(&norm)?)
+            }
+            _ => Ok(d),
+        }
     }
 
     /// The model over detached views of `vars` (they share their storage,
@@ -372,7 +455,7 @@ impl TdfaNet {
                 .collect::<Result<Vec<Tensor>>>()?;
             per_level.push(Tensor::cat(&frames, 0)?);
         }
-        Ok(self.aggregator.forward_levels(&per_level, k, None)?)
+        self.finish(self.aggregator.forward_levels(&per_level, k, None)?, false)
     }
 
     /// The second half of [`Self::describe`]: `frames[f]` is frame `f`'s
@@ -403,7 +486,8 @@ impl TdfaNet {
                 *frame = self.aligner.warp(frame, &offsets)?;
             }
         }
-        Ok(self.aggregator.forward(&frames, rng)?)
+        let train = rng.is_some();
+        self.finish(self.aggregator.forward(&frames, rng)?, train)
     }
 }
 

@@ -10,7 +10,7 @@ use tdfa_data::{Sequence, SequencePoses, Tuple, TupleConfig, TupleSampler};
 use tdfa_radar::ChaCha8Rng;
 use tdfa_radar::random::{scan_rng, uniform, uniform_index, uniform01};
 use tdfa_radar::{RadarScan, RigidTransform};
-use tdfa_retrieval::Report;
+use tdfa_retrieval::{Report, Whitening};
 
 use crate::checkpoint::{self, CheckpointMeta, RngState};
 use crate::eval::{EvalPlan, descriptor_report};
@@ -46,6 +46,29 @@ pub struct TrainConfig {
     /// Random rigid transforms and point dropout of the training windows
     /// (off by default).
     pub augment: Augment,
+}
+
+/// The checkpoint state's whitening tensors.
+const WHITENING_MEAN: &str = "whitening.mean";
+const WHITENING_PROJECTION: &str = "whitening.projection";
+
+/// The whitening a checkpoint's state holds, if any.
+pub(crate) fn whitening_of(
+    state: &std::collections::BTreeMap<String, candle::Tensor>,
+) -> Result<Option<Whitening>> {
+    match (state.get(WHITENING_MEAN), state.get(WHITENING_PROJECTION)) {
+        (None, None) => Ok(None),
+        (Some(mean), Some(projection)) => {
+            let mean = mean.flatten_all()?.to_vec1::<f32>()?;
+            let projection = projection.flatten_all()?.to_vec1::<f32>()?;
+            Whitening::from_parts(mean, projection)
+                .map(Some)
+                .map_err(|e| Error::Checkpoint(format!("{e}")))
+        }
+        _ => Err(Error::Checkpoint(
+            "the checkpoint holds half a whitening (its mean or its projection)".into(),
+        )),
+    }
 }
 
 /// Training-time augmentation, beyond the paper (which is silent on it):
@@ -307,6 +330,13 @@ impl Trainer {
         &self.net
     }
 
+    /// The model as validation and mining describe with it: the same
+    /// weights, no gradient graph, and the whitening fitted after the last
+    /// epoch (with `whitening.fit`).
+    pub fn net_for_describing(&self) -> &TdfaNet {
+        &self.frozen
+    }
+
     /// The front end of every scan, per sequence (the static points with
     /// DPR on).
     pub fn front_ends(&self) -> &[Vec<FrontEnd>] {
@@ -331,6 +361,22 @@ impl Trainer {
     /// The learning rate of the next step: `lr * lr_decay^epoch`.
     pub fn lr(&self) -> f64 {
         self.cfg.lr * self.cfg.lr_decay.powi(self.epoch() as i32)
+    }
+
+    /// With `whitening.fit` on, fits the whitening on every training
+    /// frame's descriptor (unwhitened, with the current weights) and sets
+    /// it on the describing model.
+    fn refit_whitening(&mut self) -> Result<()> {
+        if !self.model_cfg.whitening.fit {
+            return Ok(());
+        }
+        self.frozen.set_whitening(None)?;
+        let frames = self.training_frames();
+        let descriptors = describe_frames(&self.frozen, &self.fronts, &frames, 8, &mut NoProgress)?;
+        let dim = self.model_cfg.stpdfa.descriptor_dim;
+        let w = Whitening::fit(dim, &descriptors, dim, self.model_cfg.whitening.shrinkage)
+            .map_err(|e| Error::Model(format!("fitting the whitening: {e}")))?;
+        self.frozen.set_whitening(Some(w))
     }
 
     /// The training frames in the sampler's order.
@@ -436,6 +482,17 @@ impl Trainer {
             mining_epoch: self.mining.as_ref().map(|m| m.epoch),
         };
         let mut state = std::collections::BTreeMap::new();
+        if let Some(w) = self.frozen.whitening() {
+            let d = w.dim();
+            state.insert(
+                WHITENING_MEAN.to_string(),
+                candle::Tensor::from_slice(w.mean(), d, &Device::Cpu)?,
+            );
+            state.insert(
+                WHITENING_PROJECTION.to_string(),
+                candle::Tensor::from_slice(w.projection(), (w.out_dim(), d), &Device::Cpu)?,
+            );
+        }
         if let Some(m) = &self.mining {
             let n = m.descriptors.len() / m.dim.max(1);
             state.insert(
@@ -460,6 +517,7 @@ impl Trainer {
         loaded.restore(&trainer.vars, Some(&mut trainer.adam))?;
         trainer.rng = loaded.meta.rng.restore()?;
         trainer.step = loaded.meta.step;
+        trainer.frozen.set_whitening(whitening_of(&loaded.state)?)?;
         // A run resumed without mining ignores a cache it had.
         let mining = trainer.cfg.mining_every_epochs.is_some();
         if let (true, Some(epoch), Some(t)) =
@@ -528,6 +586,7 @@ impl Trainer {
                 writeln!(log, "{line}").map_err(io)?;
             }
             progress.finish();
+            self.refit_whitening()?;
             let mean = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
             let mut metrics = std::collections::BTreeMap::from([("loss".to_string(), mean)]);
             let recall = if data.validate {

@@ -298,3 +298,50 @@ fn an_augmented_run_resumes_to_the_same_weights() {
         whole.weights_hash().unwrap()
     );
 }
+
+#[test]
+fn a_fitted_whitening_is_kept_in_the_checkpoint_and_whitens_what_the_describer_gives() {
+    let seqs = sequences();
+    let dir = tempfile::tempdir().unwrap();
+    let mut model = small_model();
+    model.whitening.fit = true;
+    let cfg = TrainConfig {
+        steps_per_epoch: 2,
+        ..train_cfg()
+    };
+    let mut trainer = Trainer::new(model, cfg.clone(), &seqs, &[0]).unwrap();
+    let data = tdfa::FitData {
+        sequences: &seqs,
+        train_only_scenarios: &[],
+        validate: false,
+        query_stride: 10,
+    };
+    trainer
+        .fit(1, dir.path(), &data, &mut Vec::new(), &mut tdfa::NoProgress)
+        .unwrap();
+    let fitted = trainer.net_for_describing().whitening().cloned().unwrap();
+    assert_eq!((fitted.dim(), fitted.out_dim()), (256, 256));
+
+    let mut describer = tdfa::Describer::from_checkpoint(dir.path(), "latest").unwrap();
+    assert_eq!(describer.net().whitening(), Some(&fitted));
+    let seq = [&seqs[1]];
+    let whitened = describer
+        .describe_sequences(&seq, &[1], 0, &mut tdfa::NoProgress)
+        .unwrap();
+    describer.set_whitening(None).unwrap();
+    let raw = describer
+        .describe_sequences(&seq, &[1], 0, &mut tdfa::NoProgress)
+        .unwrap();
+    let expected = fitted.apply(&raw).unwrap();
+    let worst = whitened
+        .iter()
+        .zip(&expected)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-4, "whitened descriptors differ by {worst}");
+    assert!(raw.iter().zip(&whitened).any(|(a, b)| (a - b).abs() > 1e-3));
+
+    // A resumed trainer describes with the checkpoint's whitening.
+    let resumed = Trainer::resume(dir.path(), "latest", cfg, &seqs, &[0]).unwrap();
+    assert_eq!(resumed.net_for_describing().whitening(), Some(&fitted));
+}
