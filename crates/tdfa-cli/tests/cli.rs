@@ -75,7 +75,11 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
         String::from_utf8_lossy(&out.stderr)
     );
     let cfg_path = small_config(dir.path());
-    let config = std::fs::read_to_string(&cfg_path).expect("config");
+    // With the learned whitening fitted, so that eval applies it.
+    let config = std::fs::read_to_string(&cfg_path)
+        .expect("config")
+        .replace("fit = false", "fit = true");
+    std::fs::write(&cfg_path, &config).expect("write config");
     let runs = dir.path().join("run");
     let out = run(&[
         &os("train"),
@@ -129,6 +133,29 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
         assert!((0.0..=100.0).contains(&r1));
         assert!(l["queries"].as_u64().expect("queries") > 100);
         assert!(l["left_out"].is_u64() && l["max_f1"].is_f64());
+    }
+    for (flag, title) in [
+        (None, "whitened"),
+        (Some("--no-whitening"), "whitening left off"),
+    ] {
+        let mut args = vec![
+            os("eval"),
+            os("--dataset"),
+            data.clone().into_os_string(),
+            os("--run"),
+            runs.clone().into_os_string(),
+            os("--checkpoint"),
+            os("latest"),
+            os("--query-stride"),
+            os("8"),
+        ];
+        args.extend(flag.map(os));
+        let out = Command::new(exe).args(&args).output().expect("run tdfa");
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success() && text.contains(&format!("latest, {title})")),
+            "{text}"
+        );
     }
 
     // Descriptors of a sequence, a map of it, and the other looked up in it.
