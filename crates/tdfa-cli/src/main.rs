@@ -139,6 +139,12 @@ enum Command {
     ///
     /// Example: tdfa eval --dataset target/demo --run target/run --json
     Eval(train::EvalArgs),
+    /// Fit the learned whitening (beyond the paper) on the training
+    /// frames' descriptors of a trained checkpoint and save the checkpoint
+    /// with it under another name; eval, describe and map then apply it.
+    ///
+    /// Example: tdfa whiten --dataset target/demo --run target/run --checkpoint best
+    Whiten(train::WhitenArgs),
 }
 
 #[derive(Subcommand)]
@@ -210,6 +216,7 @@ fn run(command: Command) -> Result<()> {
     match command {
         Command::Train(a) => train::train(a),
         Command::Eval(a) => train::eval(&a),
+        Command::Whiten(a) => train::whiten(&a),
         Command::EgoVelocity(a) => ego::ego_velocity(&a),
         Command::Describe { source, out } => map::describe(&source, &out),
         Command::Map { command } => match command {

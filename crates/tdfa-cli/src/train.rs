@@ -238,3 +238,56 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
     }
     Ok(())
 }
+
+/// What `tdfa whiten` takes.
+#[derive(clap::Args)]
+pub(crate) struct WhitenArgs {
+    /// The dataset folder the run trained on (its manifest's training
+    /// sequences give the descriptors).
+    #[arg(long)]
+    pub(crate) dataset: PathBuf,
+    /// The run folder with the checkpoint.
+    #[arg(long)]
+    pub(crate) run: PathBuf,
+    /// The checkpoint to whiten: best or latest.
+    #[arg(long, default_value = "best")]
+    pub(crate) checkpoint: String,
+    /// The name to save it under (default: the checkpoint's name with
+    /// `-whitened`), so that the original stays as it was.
+    #[arg(long = "as")]
+    pub(crate) save_as: Option<String>,
+    /// The eigenvalues' shrinkage towards the largest.
+    #[arg(long, default_value_t = 1e-3)]
+    pub(crate) shrinkage: f64,
+}
+
+pub(crate) fn whiten(a: &WhitenArgs) -> Result<()> {
+    let (ds, seqs) = load(&a.dataset)?;
+    let train = training(&ds)?;
+    let name = a.checkpoint.as_str();
+    let save_as = a
+        .save_as
+        .clone()
+        .unwrap_or_else(|| format!("{name}-whitened"));
+    if save_as == name {
+        bail!("--as `{save_as}` would overwrite the checkpoint it whitens");
+    }
+    let meta = tdfa::checkpoint::read_meta(&a.run, name)
+        .with_context(|| format!("reading checkpoint `{name}` of {}", a.run.display()))?;
+    let cfg = TrainConfig {
+        tuple: TupleConfig::tiny(),
+        ..Default::default()
+    };
+    let mut trainer = Trainer::resume(&a.run, name, cfg, &seqs, &train)
+        .with_context(|| format!("loading checkpoint `{name}` of {}", a.run.display()))?;
+    let mut bars = crate::progress::Bars::new("tdfa whiten");
+    trainer.fit_whitening(a.shrinkage, &mut bars)?;
+    let path = trainer.save(&a.run, &save_as, meta.metrics)?;
+    println!(
+        "whitened checkpoint `{name}` (step {}) on {} training frames: {}",
+        meta.step,
+        trainer.training_frame_count(),
+        path.display()
+    );
+    Ok(())
+}

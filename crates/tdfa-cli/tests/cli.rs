@@ -158,6 +158,28 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
         );
     }
 
+    // `tdfa whiten` saves a whitened copy under another name, never over
+    // the original.
+    let whiten = |extra: &[&str]| {
+        Command::new(exe)
+            .args(["whiten", "--checkpoint", "latest", "--dataset"])
+            .arg(&data)
+            .arg("--run")
+            .arg(&runs)
+            .args(extra)
+            .output()
+            .expect("run tdfa")
+    };
+    let out = whiten(&[]);
+    assert!(
+        out.status.success() && runs.join("latest-whitened.json").exists(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = whiten(&["--as", "latest"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("would overwrite"));
+
     // Descriptors of a sequence, a map of it, and the other looked up in it.
     let desc = dir.path().join("1-1.safetensors");
     let ok = |out: &std::process::Output| {

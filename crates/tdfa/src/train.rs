@@ -363,20 +363,34 @@ impl Trainer {
         self.cfg.lr * self.cfg.lr_decay.powi(self.epoch() as i32)
     }
 
-    /// With `whitening.fit` on, fits the whitening on every training
-    /// frame's descriptor (unwhitened, with the current weights) and sets
-    /// it on the describing model.
+    /// With `whitening.fit` on, [`Self::fit_whitening`] with the config's
+    /// shrinkage.
     fn refit_whitening(&mut self) -> Result<()> {
         if !self.model_cfg.whitening.fit {
             return Ok(());
         }
+        self.fit_whitening(self.model_cfg.whitening.shrinkage, &mut NoProgress)
+    }
+
+    /// Fits the whitening on every training frame's descriptor
+    /// (unwhitened, with the current weights) and sets it on the
+    /// describing model, so that validation and [`Self::save`] use it.
+    /// For a run trained without `whitening.fit`, `tdfa whiten` calls it
+    /// once on a resumed checkpoint.
+    pub fn fit_whitening(&mut self, shrinkage: f64, progress: &mut dyn Progress) -> Result<()> {
         self.frozen.set_whitening(None)?;
         let frames = self.training_frames();
-        let descriptors = describe_frames(&self.frozen, &self.fronts, &frames, 8, &mut NoProgress)?;
+        let descriptors = describe_frames(&self.frozen, &self.fronts, &frames, 8, progress)?;
         let dim = self.model_cfg.stpdfa.descriptor_dim;
-        let w = Whitening::fit(dim, &descriptors, dim, self.model_cfg.whitening.shrinkage)
+        let w = Whitening::fit(dim, &descriptors, dim, shrinkage)
             .map_err(|e| Error::Model(format!("fitting the whitening: {e}")))?;
         self.frozen.set_whitening(Some(w))
+    }
+
+    /// How many training frames there are (what mining and the whitening
+    /// describe).
+    pub fn training_frame_count(&self) -> usize {
+        self.sampler.len()
     }
 
     /// The training frames in the sampler's order.
@@ -517,7 +531,11 @@ impl Trainer {
         loaded.restore(&trainer.vars, Some(&mut trainer.adam))?;
         trainer.rng = loaded.meta.rng.restore()?;
         trainer.step = loaded.meta.step;
-        trainer.frozen.set_whitening(whitening_of(&loaded.state)?)?;
+        // A run that goes on without refitting drops a whitening it had:
+        // the weights will move away from it.
+        if trainer.model_cfg.whitening.fit {
+            trainer.frozen.set_whitening(whitening_of(&loaded.state)?)?;
+        }
         // A run resumed without mining ignores a cache it had.
         let mining = trainer.cfg.mining_every_epochs.is_some();
         if let (true, Some(epoch), Some(t)) =
