@@ -75,11 +75,9 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
         String::from_utf8_lossy(&out.stderr)
     );
     let cfg_path = small_config(dir.path());
-    // With the learned whitening fitted, so that eval applies it.
-    let config = std::fs::read_to_string(&cfg_path)
-        .expect("config")
-        .replace("fit = false", "fit = true");
-    std::fs::write(&cfg_path, &config).expect("write config");
+    // `tiny` fits the learned whitening, so eval applies it.
+    let config = std::fs::read_to_string(&cfg_path).expect("config");
+    assert!(config.contains("fit = true"), "{config}");
     let runs = dir.path().join("run");
     let out = run(&[
         &os("train"),

@@ -69,11 +69,14 @@ impl StpdfaConfig {
         }
     }
 
-    /// `tiny`: C = 16, 4 heads, 4 points.
+    /// `tiny`: C = 16, 4 heads, 4 points, and GeM over the occupied
+    /// cells (beyond the paper: measured better on the demo world,
+    /// docs/results.md).
     pub fn tiny() -> Self {
         Self {
             channels: 16,
             heads: 4,
+            gem_occupied_only: true,
             ..Self::paper()
         }
     }

@@ -80,11 +80,18 @@ impl ModelConfig {
         }
     }
 
-    /// DESIGN.md's `tiny` preset, for the CPU demo and the tests.
+    /// DESIGN.md's `tiny` preset, for the CPU demo and the tests, with
+    /// two additions beyond the paper that the demo world measured better
+    /// (docs/results.md): GeM over the occupied cells and the learned
+    /// whitening.
     pub fn tiny() -> Self {
         Self {
             bev: BevConfig::tiny(),
             stpdfa: StpdfaConfig::tiny(),
+            whitening: WhiteningConfig {
+                fit: true,
+                ..WhiteningConfig::default()
+            },
             ..Self::paper()
         }
     }
