@@ -160,18 +160,25 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-/// What `tdfa eval` takes.
+/// A dataset and a checkpoint of a run on it (`tdfa eval`, `tdfa whiten`).
 #[derive(clap::Args)]
-pub(crate) struct EvalArgs {
+pub(crate) struct RunOn {
     /// The dataset folder.
     #[arg(long)]
     pub(crate) dataset: PathBuf,
     /// The run folder with the checkpoint.
     #[arg(long)]
     pub(crate) run: PathBuf,
-    /// The checkpoint: best or latest.
+    /// The checkpoint: best or latest (or a name `tdfa whiten` saved).
     #[arg(long, default_value = "best")]
     pub(crate) checkpoint: String,
+}
+
+/// What `tdfa eval` takes.
+#[derive(clap::Args)]
+pub(crate) struct EvalArgs {
+    #[command(flatten)]
+    pub(crate) on: RunOn,
     /// One JSON object a line instead of a markdown table.
     #[arg(long)]
     pub(crate) json: bool,
@@ -190,7 +197,7 @@ pub(crate) struct EvalArgs {
 }
 
 pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
-    let (dataset, run, name) = (&a.dataset, &a.run, a.checkpoint.as_str());
+    let (dataset, run, name) = (&a.on.dataset, &a.on.run, a.on.checkpoint.as_str());
     let (ds, seqs) = load(dataset)?;
     let mut model = Describer::from_checkpoint(run, name)
         .with_context(|| format!("loading checkpoint `{name}` of {}", run.display()))?;
@@ -242,16 +249,10 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
 /// What `tdfa whiten` takes.
 #[derive(clap::Args)]
 pub(crate) struct WhitenArgs {
-    /// The dataset folder the run trained on (its manifest's training
-    /// sequences give the descriptors).
-    #[arg(long)]
-    pub(crate) dataset: PathBuf,
-    /// The run folder with the checkpoint.
-    #[arg(long)]
-    pub(crate) run: PathBuf,
-    /// The checkpoint to whiten: best or latest.
-    #[arg(long, default_value = "best")]
-    pub(crate) checkpoint: String,
+    /// The dataset is the one the run trained on: its manifest's training
+    /// sequences give the descriptors.
+    #[command(flatten)]
+    pub(crate) on: RunOn,
     /// The name to save it under (default: the checkpoint's name with
     /// `-whitened`), so that the original stays as it was.
     #[arg(long = "as")]
@@ -262,9 +263,9 @@ pub(crate) struct WhitenArgs {
 }
 
 pub(crate) fn whiten(a: &WhitenArgs) -> Result<()> {
-    let (ds, seqs) = load(&a.dataset)?;
+    let (run, name) = (&a.on.run, a.on.checkpoint.as_str());
+    let (ds, seqs) = load(&a.on.dataset)?;
     let train = training(&ds)?;
-    let name = a.checkpoint.as_str();
     let save_as = a
         .save_as
         .clone()
@@ -272,17 +273,17 @@ pub(crate) fn whiten(a: &WhitenArgs) -> Result<()> {
     if save_as == name {
         bail!("--as `{save_as}` would overwrite the checkpoint it whitens");
     }
-    let meta = tdfa::checkpoint::read_meta(&a.run, name)
-        .with_context(|| format!("reading checkpoint `{name}` of {}", a.run.display()))?;
+    let meta = tdfa::checkpoint::read_meta(run, name)
+        .with_context(|| format!("reading checkpoint `{name}` of {}", run.display()))?;
     let cfg = TrainConfig {
         tuple: TupleConfig::tiny(),
         ..Default::default()
     };
-    let mut trainer = Trainer::resume(&a.run, name, cfg, &seqs, &train)
-        .with_context(|| format!("loading checkpoint `{name}` of {}", a.run.display()))?;
+    let mut trainer = Trainer::resume(run, name, cfg, &seqs, &train)
+        .with_context(|| format!("loading checkpoint `{name}` of {}", run.display()))?;
     let mut bars = crate::progress::Bars::new("tdfa whiten");
     trainer.fit_whitening(a.shrinkage, &mut bars)?;
-    let path = trainer.save(&a.run, &save_as, meta.metrics)?;
+    let path = trainer.save(run, &save_as, meta.metrics)?;
     println!(
         "whitened checkpoint `{name}` (step {}) on {} training frames: {}",
         meta.step,
