@@ -30,6 +30,51 @@ const OPTIM: &str = "optim.";
 /// Prefix of the trainer's other state (the mining cache).
 const STATE: &str = "state.";
 
+/// The trainer's state entries of a learned whitening.
+const WHITENING_MEAN: &str = "whitening.mean";
+const WHITENING_PROJECTION: &str = "whitening.projection";
+
+/// Adds `whitening` to a checkpoint's `state` (as `whitening.mean` `[d]`
+/// and `whitening.projection` `[d', d]`).
+pub(crate) fn insert_whitening(
+    state: &mut BTreeMap<String, Tensor>,
+    whitening: &tdfa_retrieval::Whitening,
+) -> Result<()> {
+    let d = whitening.dim();
+    state.insert(
+        WHITENING_MEAN.to_string(),
+        Tensor::from_slice(whitening.mean(), d, &Device::Cpu)?,
+    );
+    state.insert(
+        WHITENING_PROJECTION.to_string(),
+        Tensor::from_slice(
+            whitening.projection(),
+            (whitening.out_dim(), d),
+            &Device::Cpu,
+        )?,
+    );
+    Ok(())
+}
+
+/// The whitening a checkpoint's `state` holds, if any.
+pub(crate) fn whitening_of(
+    state: &BTreeMap<String, Tensor>,
+) -> Result<Option<tdfa_retrieval::Whitening>> {
+    match (state.get(WHITENING_MEAN), state.get(WHITENING_PROJECTION)) {
+        (None, None) => Ok(None),
+        (Some(mean), Some(projection)) => {
+            let mean = mean.flatten_all()?.to_vec1::<f32>()?;
+            let projection = projection.flatten_all()?.to_vec1::<f32>()?;
+            tdfa_retrieval::Whitening::from_parts(mean, projection)
+                .map(Some)
+                .map_err(|e| Error::Checkpoint(format!("{e}")))
+        }
+        _ => Err(Error::Checkpoint(
+            "the checkpoint holds half a whitening (its mean or its projection)".into(),
+        )),
+    }
+}
+
 /// What a checkpoint says besides the tensors.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

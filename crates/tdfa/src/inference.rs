@@ -164,7 +164,7 @@ impl Describer {
         let cfg = loaded.config()?;
         let vb = VarBuilder::from_tensors(loaded.weights, DType::F32, &Device::Cpu);
         let mut net = TdfaNet::new(cfg, vb)?;
-        net.set_whitening(crate::train::whitening_of(&loaded.state)?)?;
+        net.set_whitening(checkpoint::whitening_of(&loaded.state)?)?;
         Ok(Self {
             net,
             meta: loaded.meta,

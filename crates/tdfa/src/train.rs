@@ -48,29 +48,6 @@ pub struct TrainConfig {
     pub augment: Augment,
 }
 
-/// The checkpoint state's whitening tensors.
-const WHITENING_MEAN: &str = "whitening.mean";
-const WHITENING_PROJECTION: &str = "whitening.projection";
-
-/// The whitening a checkpoint's state holds, if any.
-pub(crate) fn whitening_of(
-    state: &std::collections::BTreeMap<String, candle::Tensor>,
-) -> Result<Option<Whitening>> {
-    match (state.get(WHITENING_MEAN), state.get(WHITENING_PROJECTION)) {
-        (None, None) => Ok(None),
-        (Some(mean), Some(projection)) => {
-            let mean = mean.flatten_all()?.to_vec1::<f32>()?;
-            let projection = projection.flatten_all()?.to_vec1::<f32>()?;
-            Whitening::from_parts(mean, projection)
-                .map(Some)
-                .map_err(|e| Error::Checkpoint(format!("{e}")))
-        }
-        _ => Err(Error::Checkpoint(
-            "the checkpoint holds half a whitening (its mean or its projection)".into(),
-        )),
-    }
-}
-
 /// Training-time augmentation, beyond the paper (which is silent on it):
 /// each window of a tuple gets its own draw, the same for its K scans,
 /// so that a query and its positives are seen from slightly different
@@ -497,15 +474,7 @@ impl Trainer {
         };
         let mut state = std::collections::BTreeMap::new();
         if let Some(w) = self.frozen.whitening() {
-            let d = w.dim();
-            state.insert(
-                WHITENING_MEAN.to_string(),
-                candle::Tensor::from_slice(w.mean(), d, &Device::Cpu)?,
-            );
-            state.insert(
-                WHITENING_PROJECTION.to_string(),
-                candle::Tensor::from_slice(w.projection(), (w.out_dim(), d), &Device::Cpu)?,
-            );
+            checkpoint::insert_whitening(&mut state, w)?;
         }
         if let Some(m) = &self.mining {
             let n = m.descriptors.len() / m.dim.max(1);
@@ -534,7 +503,9 @@ impl Trainer {
         // A run that goes on without refitting drops a whitening it had:
         // the weights will move away from it.
         if trainer.model_cfg.whitening.fit {
-            trainer.frozen.set_whitening(whitening_of(&loaded.state)?)?;
+            trainer
+                .frozen
+                .set_whitening(checkpoint::whitening_of(&loaded.state)?)?;
         }
         // A run resumed without mining ignores a cache it had.
         let mining = trainer.cfg.mining_every_epochs.is_some();
