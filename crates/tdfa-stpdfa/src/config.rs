@@ -34,6 +34,19 @@ pub struct StpdfaConfig {
     /// Beyond the paper; absent in a config written before it: off.
     #[serde(default)]
     pub gem_occupied_only: bool,
+    /// A fresh model starts as the aligned sum: each DFA layer's query
+    /// projection as the identity on `F_{t,l}` and zero on the coarser
+    /// output, the attention's value and output projections as the
+    /// identity, its sampling points within half a cell of the query's
+    /// cell. So at the first step the level-0 layer sums the aligned maps
+    /// as the -DPR-FA variant does, and the pyramid and the attention
+    /// grow from there (zero-initialised residual branches, as in
+    /// Fixup or ReZero). Off: the paper's Deformable DETR initialisation
+    /// (a random query projection, points on a ring 1 to `points` cells
+    /// out). Only initialisation: a loaded model is the same either way.
+    /// Beyond the paper; absent in a config written before it: off.
+    #[serde(default)]
+    pub identity_init: bool,
     /// LayerNorm epsilon.
     pub ln_eps: f64,
     /// BatchNorm epsilon of the pyramid.
@@ -61,6 +74,7 @@ impl StpdfaConfig {
             gem_p: 3.0,
             gem_eps: 1e-6,
             gem_occupied_only: false,
+            identity_init: false,
             ln_eps: 1e-5,
             bn_eps: 1e-5,
             bn_momentum: 0.1,
@@ -69,14 +83,15 @@ impl StpdfaConfig {
         }
     }
 
-    /// `tiny`: C = 16, 4 heads, 4 points, and GeM over the occupied
-    /// cells (beyond the paper: measured better on the demo world,
-    /// docs/results.md).
+    /// `tiny`: C = 16, 4 heads, 4 points, GeM over the occupied cells
+    /// and the identity initialisation (both beyond the paper: measured
+    /// better on the demo world, docs/results.md).
     pub fn tiny() -> Self {
         Self {
             channels: 16,
             heads: 4,
             gem_occupied_only: true,
+            identity_init: true,
             ..Self::paper()
         }
     }

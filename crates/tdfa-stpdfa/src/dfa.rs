@@ -1,6 +1,6 @@
 //! Deformable feature aggregation layers (paper eq. 6-9).
 
-use candle::{D, Device, Tensor, Var};
+use candle::{D, Device, Tensor};
 use candle_nn::{Init, Linear, Module, VarBuilder};
 use rand_chacha::ChaCha8Rng;
 
@@ -8,7 +8,10 @@ use crate::config::StpdfaConfig;
 use crate::dropout::dropout_add;
 use crate::error::Result;
 use crate::ffn::ffn_residual;
-use crate::nn::{LayerNorm, apply_linear, linear_part, linear_part_onto, linear_xavier};
+use crate::nn::{
+    LayerNorm, apply_linear, get_initialised, linear_identity, linear_part, linear_part_onto,
+    linear_xavier,
+};
 use crate::op::{OpPath, sample_tokens};
 use crate::softmax::softmax_groups;
 use crate::upsample::upsample_tokens;
@@ -29,16 +32,17 @@ pub struct DeformableAttention {
 }
 
 /// Deformable DETR's initial offsets: head `h` looks along direction
-/// `2 pi h / heads`, scaled to the unit square's edge, point `p` at `p + 1`
-/// times that; `(row, column)` order.
-fn ring(heads: usize, points: usize) -> Vec<f32> {
+/// `2 pi h / heads`, scaled to the unit square's edge, point `p` at `(p +
+/// 1) reach / points` times that (Deformable DETR's `reach` is `points`:
+/// the points 1 to `points` cells out); `(row, column)` order.
+fn ring(heads: usize, points: usize, reach: f64) -> Vec<f32> {
     let mut v = Vec::with_capacity(heads * points * 2);
     for h in 0..heads {
         let theta = std::f64::consts::TAU * h as f64 / heads as f64;
         let (s, c) = theta.sin_cos();
         let m = c.abs().max(s.abs());
         for p in 0..points {
-            let k = (p + 1) as f64 / m;
+            let k = (p + 1) as f64 * reach / points as f64 / m;
             v.push((c * k) as f32);
             v.push((s * k) as f32);
         }
@@ -50,7 +54,9 @@ impl DeformableAttention {
     /// The layer for `channels`, initialised as Deformable DETR: offset and
     /// weight projections with zero weights, the offsets' bias the ring of
     /// directions, the weights' bias zero (uniform attention); Xavier value
-    /// and output projections.
+    /// and output projections. With `identity_init` the value and output
+    /// projections start as the identity and the ring within half a cell,
+    /// so that the layer starts as a sum of the frames' own cells.
     pub fn new(channels: usize, cfg: &StpdfaConfig, vb: VarBuilder<'_>) -> Result<Self> {
         let (heads, points) = (cfg.heads, cfg.points);
         let zero = |out: usize, vb: VarBuilder<'_>| -> Result<(Tensor, Tensor)> {
@@ -59,26 +65,37 @@ impl DeformableAttention {
                 vb.get_with_hints(out, "bias", Init::Const(0.0))?,
             ))
         };
-        let (ow, ob) = zero(heads * points * 2, vb.pp("offsets"))?;
-        // Fresh variables (all zero) get the ring; loaded ones keep theirs.
-        if ob.is_variable()
-            && ob
-                .abs()?
-                .sum_all()?
-                .to_dtype(candle::DType::F64)?
-                .to_scalar::<f64>()?
-                == 0.0
-        {
-            let init = Tensor::from_vec(ring(heads, points), heads * points * 2, ob.device())?
-                .to_dtype(ob.dtype())?;
-            Var::from_tensor(&ob)?.set(&init)?;
-        }
+        let reach = if cfg.identity_init {
+            0.5
+        } else {
+            points as f64
+        };
+        let offsets_vb = vb.pp("offsets");
+        let ow = offsets_vb.get_with_hints(
+            (heads * points * 2, channels),
+            "weight",
+            Init::Const(0.0),
+        )?;
+        // Fresh variables get the ring; loaded ones keep theirs.
+        let ob = get_initialised(
+            &offsets_vb,
+            heads * points * 2,
+            "bias",
+            ring(heads, points, reach),
+        )?;
         let (ww, wb) = zero(heads * points, vb.pp("weights"))?;
+        let projection = |vb: VarBuilder<'_>| {
+            if cfg.identity_init {
+                linear_identity(channels, channels, vb)
+            } else {
+                linear_xavier(channels, channels, vb)
+            }
+        };
         Ok(Self {
-            value_proj: linear_xavier(channels, channels, vb.pp("value_proj"))?,
+            value_proj: projection(vb.pp("value_proj"))?,
             offsets: Linear::new(ow, Some(ob)),
             weights: Linear::new(ww, Some(wb)),
-            output_proj: linear_xavier(channels, channels, vb.pp("output_proj"))?,
+            output_proj: projection(vb.pp("output_proj"))?,
             heads,
             points,
             path: OpPath::Auto,
@@ -161,7 +178,14 @@ impl DfaLayer {
         vb: VarBuilder<'_>,
     ) -> Result<Self> {
         let query_proj = coarser
-            .map(|cc| candle_nn::linear(channels + cc, channels, vb.pp("query_proj")))
+            .map(|cc| {
+                let vb = vb.pp("query_proj");
+                if cfg.identity_init {
+                    linear_identity(channels + cc, channels, vb)
+                } else {
+                    Ok(candle_nn::linear(channels + cc, channels, vb)?)
+                }
+            })
             .transpose()?;
         let attention = if cfg.deformable {
             Some((

@@ -157,17 +157,20 @@ fn the_loss_reaches_every_variable_of_the_model() {
             .map(|(_, v)| v.clone())
             .collect()
     };
-    // One step first: Deformable DETR's zero-weight offsets pass no
-    // gradient back until they have moved (see tdfa-stpdfa's test).
+    // Steps first: Deformable DETR's zero-weight offsets pass no gradient
+    // back until they have moved, and the identity initialisation's zero
+    // blocks open one pyramid level a step (see tdfa-stpdfa's test).
     let params = ParamsAdamW {
-        lr: 1e-2,
+        lr: 1e-3,
         weight_decay: 0.0,
         ..Default::default()
     };
     let mut opt = AdamW::new(trainable, params).unwrap();
-    let first = loss();
-    assert!(first.to_scalar::<f32>().unwrap() > 0.0);
-    opt.backward_step(&first).unwrap();
+    for _ in 0..4 {
+        let l = loss();
+        assert!(l.to_scalar::<f32>().unwrap() > 0.0);
+        opt.backward_step(&l).unwrap();
+    }
     let grads = loss().backward().unwrap();
     let data = vars.data().lock().unwrap();
     let mut missing = Vec::new();

@@ -40,16 +40,18 @@ fn window(b: usize, c: usize, h: usize, w: usize, seed: u64) -> Vec<Tensor> {
 
 #[test]
 fn every_trainable_variable_gets_a_gradient() {
-    for (pyramid, deformable, occupied) in [
-        (true, true, false),
-        (false, true, false),
-        (true, false, false),
-        (true, true, true),
+    for (pyramid, deformable, occupied, identity) in [
+        (true, true, false, false),
+        (false, true, false, false),
+        (true, false, false, false),
+        (true, true, true, false),
+        (true, true, true, true),
     ] {
         let cfg = StpdfaConfig {
             pyramid,
             deformable,
             gem_occupied_only: occupied,
+            identity_init: identity,
             ..StpdfaConfig::tiny()
         };
         let (vars, net) = build(cfg);
@@ -65,9 +67,15 @@ fn every_trainable_variable_gets_a_gradient() {
         // At Deformable DETR's initialisation the offset and weight
         // projections have zero weights, so nothing flows back through them
         // to the query projections yet; one Adam step makes them non-zero.
+        // With the identity initialisation the coarser levels' outputs
+        // enter through zero blocks, one level further each step: three
+        // steps reach level 3, a fourth what lies behind its zero offset
+        // and weight projections.
         let trainable = trainable(&vars);
         let mut opt = AdamW::new(trainable, ParamsAdamW::default()).unwrap();
-        opt.backward_step(&loss()).unwrap();
+        for _ in 0..if identity { 4 } else { 1 } {
+            opt.backward_step(&loss()).unwrap();
+        }
         let grads = loss().backward().unwrap();
         let data = vars.data().lock().unwrap();
         let mut trainable = 0;
@@ -588,4 +596,71 @@ fn gem_over_the_occupied_cells_is_per_window() {
         let n: f64 = alone.iter().map(|v| v * v).sum::<f64>().sqrt();
         assert!((n - 1.0).abs() < 1e-5, "window {w}: norm {n}");
     }
+}
+
+/// Sets the variable `name` of `vars` to `f(its value)`.
+fn set_var(vars: &VarMap, name: &str, f: impl Fn(&Tensor) -> Tensor) {
+    let data = vars.data().lock().unwrap();
+    let var = data.get(name).unwrap_or_else(|| panic!("no {name}"));
+    var.set(&f(var.as_tensor())).unwrap();
+}
+
+#[test]
+fn the_identity_initialisation_starts_as_the_aligned_sum() {
+    // A fresh full model with `identity_init`, its sampling points moved
+    // onto the query's own cell, is the variant without the pyramid and
+    // the attention (the aligned maps summed) on the same variables: the
+    // coarser levels start disconnected and the attention as the sum.
+    let frames = window(2, 16, 24, 20, 41);
+    let cfg = StpdfaConfig {
+        identity_init: true,
+        ..StpdfaConfig::tiny()
+    };
+    let (vars, full) = build(cfg.clone());
+    let fresh = values(&full.forward(&frames, None).unwrap());
+    set_var(&vars, "dfa0.attention.offsets.bias", |t| {
+        t.zeros_like().unwrap()
+    });
+    let at_the_cell = values(&full.forward(&frames, None).unwrap());
+    let summed = Stpdfa::new(
+        StpdfaConfig {
+            pyramid: false,
+            deformable: false,
+            ..cfg.clone()
+        },
+        VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let sum = values(&summed.forward(&frames, None).unwrap());
+    let d = max_diff(&at_the_cell, &sum);
+    assert!(d < 1e-5, "identity start against the sum: {d}");
+    // Within half a cell of it, the fresh model is near the sum too...
+    let near = max_diff(&fresh, &sum);
+    assert!(near > 0.0 && near < 0.1, "fresh against the sum: {near}");
+    // ...and whatever the pyramid's weights, the same.
+    let pyramid: Vec<String> = vars
+        .data()
+        .lock()
+        .unwrap()
+        .keys()
+        .filter(|k| k.starts_with("pyramid.") && !is_buffer(k))
+        .cloned()
+        .collect();
+    assert!(pyramid.len() > 10, "{pyramid:?}");
+    for name in &pyramid {
+        set_var(&vars, name, |t| (t + 0.5).unwrap());
+    }
+    let moved = values(&full.forward(&frames, None).unwrap());
+    assert_eq!(moved, at_the_cell);
+    // The paper's initialisation has neither property.
+    let (paper_vars, paper) = build(StpdfaConfig {
+        identity_init: false,
+        ..cfg
+    });
+    let before = values(&paper.forward(&frames, None).unwrap());
+    for name in &pyramid {
+        set_var(&paper_vars, name, |t| (t + 0.5).unwrap());
+    }
+    let after = values(&paper.forward(&frames, None).unwrap());
+    assert!(max_diff(&before, &after) > 1e-3);
 }
