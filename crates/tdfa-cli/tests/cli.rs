@@ -700,3 +700,55 @@ fn a_bench_case_prints_its_median_and_peak_memory() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown case `juggling`"));
 }
+
+/// The facade issue's check, gated: `TDFA_GATED_DEMO=1 cargo test
+/// --release -p tdfa-cli --test cli gated` runs the README's `tdfa demo`
+/// (the `demo` world, `tiny` with its default training) and asserts that
+/// TDFANet's All Recall@1 is above ScanContext's on the same queries.
+/// About 4 minutes on 2 cores alone (docs/results.md). `TDFA_GATED_DEMO_OUT`
+/// names the output folder to keep (a temporary one otherwise).
+#[test]
+fn gated_tdfanet_beats_scancontext_in_the_demo() {
+    if std::env::var_os("TDFA_GATED_DEMO").is_none() {
+        eprintln!("skipped: set TDFA_GATED_DEMO=1 to run the demo and compare with ScanContext");
+        return;
+    }
+    let tmp = tempfile::tempdir().expect("temp dir");
+    let out_dir =
+        std::env::var_os("TDFA_GATED_DEMO_OUT").map_or_else(|| tmp.path().join("demo"), Into::into);
+    let out = Command::new(env!("CARGO_BIN_EXE_tdfa"))
+        .arg("demo")
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .expect("run tdfa demo");
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out_dir.join("summary.json")).expect("summary.json"),
+    )
+    .expect("JSON");
+    let recall_of = |method: &str| {
+        let m = summary
+            .as_array()
+            .expect("an array")
+            .iter()
+            .find(|m| m["method"] == method)
+            .unwrap_or_else(|| panic!("no {method} in {summary}"));
+        (
+            m["recall"]["1"].as_f64().expect("recall"),
+            m["queries"].as_u64().expect("queries"),
+        )
+    };
+    let (tdfanet, queries) = recall_of("TDFANet (tiny)");
+    let (scancontext, sc_queries) = recall_of("ScanContext");
+    assert_eq!(queries, sc_queries, "the same queries");
+    assert!(
+        tdfanet > scancontext,
+        "TDFANet {tdfanet} against ScanContext {scancontext} All Recall@1\n{stdout}"
+    );
+}
