@@ -9,7 +9,7 @@ use crate::dropout::dropout_add;
 use crate::error::Result;
 use crate::ffn::ffn_residual;
 use crate::nn::{
-    LayerNorm, apply_linear, get_initialised, linear_identity, linear_part, linear_part_onto,
+    LayerNorm, apply_linear, init_if_fresh, linear_identity, linear_part, linear_part_onto,
     linear_xavier,
 };
 use crate::op::{OpPath, sample_tokens};
@@ -70,19 +70,9 @@ impl DeformableAttention {
         } else {
             points as f64
         };
-        let offsets_vb = vb.pp("offsets");
-        let ow = offsets_vb.get_with_hints(
-            (heads * points * 2, channels),
-            "weight",
-            Init::Const(0.0),
-        )?;
+        let (ow, ob) = zero(heads * points * 2, vb.pp("offsets"))?;
         // Fresh variables get the ring; loaded ones keep theirs.
-        let ob = get_initialised(
-            &offsets_vb,
-            heads * points * 2,
-            "bias",
-            ring(heads, points, reach),
-        )?;
+        init_if_fresh(&ob, ring(heads, points, reach))?;
         let (ww, wb) = zero(heads * points, vb.pp("weights"))?;
         let projection = |vb: VarBuilder<'_>| {
             if cfg.identity_init {

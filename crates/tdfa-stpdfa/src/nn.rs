@@ -76,16 +76,10 @@ pub fn linear_xavier(inp: usize, out: usize, vb: VarBuilder<'_>) -> Result<Linea
     Ok(Linear::new(w, Some(b)))
 }
 
-/// The variable `name` of `shape` in `vb`, starting as `init` (row-major)
-/// where `vb` creates it: created as zeros, then set. A stored value
-/// (a loaded model) is kept, as is anything that is not a variable.
-pub(crate) fn get_initialised<S: Into<candle::Shape>>(
-    vb: &VarBuilder<'_>,
-    shape: S,
-    name: &str,
-    init: Vec<f32>,
-) -> Result<Tensor> {
-    let t = vb.get_with_hints(shape, name, Init::Const(0.0))?;
+/// Sets `t` to `init` (row-major) where it is a fresh variable, created
+/// as zeros; a stored value (a loaded model), or anything that is not a
+/// variable, is kept.
+pub(crate) fn init_if_fresh(t: &Tensor, init: Vec<f32>) -> Result<()> {
     let fresh = t.is_variable()
         && t.abs()?
             .sum_all()?
@@ -94,20 +88,21 @@ pub(crate) fn get_initialised<S: Into<candle::Shape>>(
             == 0.0;
     if fresh {
         let v = Tensor::from_vec(init, t.shape(), t.device())?.to_dtype(t.dtype())?;
-        candle::Var::from_tensor(&t)?.set(&v)?;
+        candle::Var::from_tensor(t)?.set(&v)?;
     }
-    Ok(t)
+    Ok(())
 }
 
 /// A linear layer from `inp` to `out` whose weight starts as the identity
 /// on the input's first `out` columns and zero elsewhere, its bias zero
-/// (fresh variables only, [`get_initialised`]).
+/// (fresh variables only, [`init_if_fresh`]).
 pub(crate) fn linear_identity(inp: usize, out: usize, vb: VarBuilder<'_>) -> Result<Linear> {
     let mut eye = vec![0f32; out * inp];
     for i in 0..out.min(inp) {
         eye[i * inp + i] = 1.0;
     }
-    let w = get_initialised(&vb, (out, inp), "weight", eye)?;
+    let w = vb.get_with_hints((out, inp), "weight", Init::Const(0.0))?;
+    init_if_fresh(&w, eye)?;
     let b = vb.get_with_hints(out, "bias", Init::Const(0.0))?;
     Ok(Linear::new(w, Some(b)))
 }

@@ -81,8 +81,9 @@ impl ModelConfig {
     }
 
     /// DESIGN.md's `tiny` preset, for the CPU demo and the tests, with
-    /// two additions beyond the paper that the demo world measured better
-    /// (docs/results.md): GeM over the occupied cells and the learned
+    /// three additions beyond the paper that the demo world measured
+    /// better (docs/results.md): GeM over the occupied cells and the
+    /// identity initialisation (`StpdfaConfig::tiny`), and the learned
     /// whitening.
     pub fn tiny() -> Self {
         Self {
