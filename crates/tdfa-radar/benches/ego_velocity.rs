@@ -4,19 +4,46 @@
 //!
 //! Before timing it prints the median error over the benchmark's scans, so
 //! that speed is never quoted without the accuracy it came with.
+//!
+//! `one_scan/angle_noise` is the refit corrected for angle noise, on
+//! scans whose angles carry it (1 deg azimuth, 2 deg elevation, the scene
+//! centred 5 deg above the boresight); the plain refit's accuracy on those
+//! scans is printed beside it.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::hint::black_box;
 use tdfa_radar::synthetic::{SyntheticScanConfig, synthetic_scan};
-use tdfa_radar::{EgoVelocityConfig, EgoVelocityEstimator, RadarScan, RefitMethod, scan_rng};
+use tdfa_radar::{
+    AngleNoise, EgoVelocityConfig, EgoVelocityEstimator, RadarScan, RefitMethod, scan_rng,
+};
 
 const SCANS: usize = 256;
 
+/// The angle noise of [`noisy_angles`] scans.
+const AZIMUTH_NOISE_DEG: f64 = 1.0;
+const ELEVATION_NOISE_DEG: f64 = 2.0;
+
 fn scans() -> (Vec<RadarScan>, Vec<[f64; 3]>) {
+    scans_with(|cfg| cfg)
+}
+
+fn noisy_angles(cfg: SyntheticScanConfig) -> SyntheticScanConfig {
+    SyntheticScanConfig {
+        elevation_centre_rad: 5f64.to_radians(),
+        elevation_half_fov_rad: 10f64.to_radians(),
+        azimuth_noise_rad: AZIMUTH_NOISE_DEG.to_radians(),
+        elevation_noise_rad: ELEVATION_NOISE_DEG.to_radians(),
+        ..cfg
+    }
+}
+
+fn scans_with(
+    adapt: impl Fn(SyntheticScanConfig) -> SyntheticScanConfig,
+) -> (Vec<RadarScan>, Vec<[f64; 3]>) {
     (0..SCANS)
         .map(|i| {
             let t = i as f64;
-            let cfg = SyntheticScanConfig {
+            let cfg = adapt(SyntheticScanConfig {
                 points: 500,
                 dynamic_fraction: 0.3,
                 ego_velocity: [
@@ -25,7 +52,7 @@ fn scans() -> (Vec<RadarScan>, Vec<[f64; 3]>) {
                     0.2 * (t).sin(),
                 ],
                 ..Default::default()
-            };
+            });
             let s = synthetic_scan(&cfg, &mut scan_rng(2024, i));
             (s.scan, s.ego_velocity)
         })
@@ -93,7 +120,40 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    let (noisy, noisy_truth) = scans_with(noisy_angles);
+    let corrected = EgoVelocityEstimator::new(EgoVelocityConfig {
+        angle_noise: Some(AngleNoise {
+            azimuth_rad: AZIMUTH_NOISE_DEG.to_radians(),
+            elevation_rad: ELEVATION_NOISE_DEG.to_radians(),
+            snr: None,
+            doppler_mps: 0.05,
+        }),
+        ..Default::default()
+    })
+    .expect("valid config");
     let est = EgoVelocityEstimator::new(EgoVelocityConfig::default()).expect("valid config");
+    report_accuracy("qr, noisy angles", &est, &noisy, &noisy_truth);
+    report_accuracy(
+        "angle_noise, noisy angles",
+        &corrected,
+        &noisy,
+        &noisy_truth,
+    );
+    group.throughput(Throughput::Elements(1));
+    group.bench_function(BenchmarkId::new("one_scan", "angle_noise"), |b| {
+        let mut i = 0;
+        b.iter(|| {
+            i = (i + 1) % SCANS;
+            black_box(corrected.estimate(black_box(&noisy[i]), &mut scan_rng(7, i)))
+        })
+    });
+    group.bench_function(BenchmarkId::new("one_scan", "qr_noisy_angles"), |b| {
+        let mut i = 0;
+        b.iter(|| {
+            i = (i + 1) % SCANS;
+            black_box(est.estimate(black_box(&noisy[i]), &mut scan_rng(7, i)))
+        })
+    });
     group.throughput(Throughput::Elements(SCANS as u64));
     for threads in [1, 2] {
         let pool = rayon::ThreadPoolBuilder::new()

@@ -16,7 +16,8 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::linalg::{
-    M3, V3, cross3, dot3, inverse_small, lstsq_qr, mat_vec3, solve_small, sym_eigen3,
+    M3, V3, cross3, dot3, inverse_small, is_positive_definite, lstsq_qr, mat_vec3, solve_small,
+    sym_eigen3,
 };
 use crate::random::{scan_rng, uniform_index};
 use crate::scan::{RadarScan, usable_range};
@@ -30,6 +31,54 @@ pub enum RefitMethod {
     /// The paper's normal equations `(P^T P)^-1 P^T v` (eq. 3): a little
     /// faster, squares the condition number.
     NormalEquations,
+}
+
+/// Standard deviations of a radar's angle errors, for the refit's
+/// errors-in-variables correction ([`EgoVelocityConfig::angle_noise`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AngleNoise {
+    /// Of the azimuth, about the radar's z axis (radians).
+    pub azimuth_rad: f64,
+    /// Of the elevation, from the radar's x-y plane (radians).
+    pub elevation_rad: f64,
+    /// How the two scale from point to point; `None`: the same for all.
+    pub snr: Option<SnrScaling>,
+    /// The range-rate noise (m/s) that the refit's weights assume besides
+    /// what the angle noise adds: a point weighs `1 / (sigma_d^2 +
+    /// (v . du/daz)^2 sigma_az^2 + (v . du/del)^2 sigma_el^2)`.
+    pub doppler_mps: f64,
+}
+
+/// Angle noise that falls with the signal-to-noise ratio, as an array's
+/// angle estimate does (standard deviation ~ `1 / sqrt(SNR)`): a point's
+/// noise is [`AngleNoise`]'s times `10^(-(snr - reference_snr_db) / 20)`,
+/// clamped to `factor_range`, with its SNR from the radar equation,
+/// `snr = rcs + snr_at_1m_db - 40 log10(range / 1 m)` (the scan's RCS in
+/// dBsm).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SnrScaling {
+    /// The SNR (dB) of a 0 dBsm point at 1 m.
+    pub snr_at_1m_db: f64,
+    /// The SNR (dB) at which [`AngleNoise`]'s standard deviations hold.
+    pub reference_snr_db: f64,
+    /// The smallest and largest factor.
+    pub factor_range: [f64; 2],
+}
+
+impl AngleNoise {
+    /// The factor on the standard deviations of a point with this RCS
+    /// (dBsm) at this range (m): 1 without SNR scaling.
+    pub fn factor(&self, rcs_dbsm: f64, range_m: f64) -> f64 {
+        match self.snr {
+            None => 1.0,
+            Some(s) => {
+                let snr = rcs_dbsm + s.snr_at_1m_db - 40.0 * range_m.max(1e-3).log10();
+                10f64
+                    .powf(-(snr - s.reference_snr_db) / 20.0)
+                    .clamp(s.factor_range[0], s.factor_range[1])
+            }
+        }
+    }
 }
 
 /// Settings of the ego-velocity estimator. `Default` gives DESIGN.md's values.
@@ -85,6 +134,31 @@ pub struct EgoVelocityConfig {
     /// current inliers and re-selects them with the refined velocity,
     /// stopping early when the set no longer changes.
     pub refine_passes: usize,
+    /// The radar's angle noise, when known: the refit then corrects the
+    /// bias that noisy directions give least squares. An elevation error
+    /// `e` moves a direction's x and z parts together (by `-sin(el) e` and
+    /// `cos(el) e`), so the fitted `vz` picks up about
+    /// `vx sigma_el^2 mean(sin el cos el) / var(sin el)`: on the simulated
+    /// streets, where most of the scene lies above the radar, +0.035 m/s
+    /// (median) at 10 m/s. The corrected refit solves
+    /// `(P^T P - sum_i J_i Sigma J_i^T) v = -P^T v_d`, with `J_i` the
+    /// direction's derivatives by azimuth and elevation (bias-compensated
+    /// least squares, by the normal equations whatever
+    /// [`Self::refit`] says). Where the expected noise is more than half
+    /// the scatter in some direction, the correction is not trusted and
+    /// the plain refit is kept ([`EgoVelocity::angle_noise_compensated`]
+    /// says which). With it, the refit passes also select inliers with a
+    /// threshold widened by each point's angle-induced Doppler error and
+    /// weigh the points by their SNR ([`AngleNoise::snr`]).
+    ///
+    /// The noise has to be the sensor's: told 1 and 2 deg for every point
+    /// of the simulated streets, whose noise is 0.3-3x that by SNR,
+    /// the 3D share within 0.1 m/s fell from 76.1 % to 63.4 %; told the
+    /// simulator's own model it rose to 90.1 %. On aiMotive's two radars,
+    /// whose front-back disagreement is lateral noise rather than this
+    /// bias, 0.3 deg of azimuth noise made 47 of 50 frames agree within
+    /// 0.3 m/s instead of 48. `None` (the default): the plain refit.
+    pub angle_noise: Option<AngleNoise>,
 }
 
 impl Default for EgoVelocityConfig {
@@ -104,6 +178,7 @@ impl Default for EgoVelocityConfig {
             planar_snap_angle_rad: 15f64.to_radians(),
             refit: RefitMethod::Qr,
             refine_passes: 4,
+            angle_noise: None,
         }
     }
 }
@@ -162,6 +237,32 @@ impl EgoVelocityConfig {
         if !(0.0..=std::f64::consts::FRAC_PI_2).contains(&self.planar_snap_angle_rad) {
             return bad("planar_snap_angle_rad", "must be in [0, pi/2]");
         }
+        if let Some(n) = self.angle_noise {
+            let ok = |v: f64| (0.0..0.5).contains(&v);
+            if !(ok(n.azimuth_rad) && ok(n.elevation_rad)) {
+                return bad(
+                    "angle_noise",
+                    "each standard deviation must be in [0, 0.5) rad",
+                );
+            }
+            if !(n.doppler_mps.is_finite() && n.doppler_mps > 0.0) {
+                return bad("angle_noise.doppler_mps", "must be finite and positive");
+            }
+            if let Some(snr) = n.snr {
+                let [lo, hi] = snr.factor_range;
+                if !(snr.snr_at_1m_db.is_finite()
+                    && snr.reference_snr_db.is_finite()
+                    && lo > 0.0
+                    && lo <= hi
+                    && hi.is_finite())
+                {
+                    return bad(
+                        "angle_noise.snr",
+                        "needs finite SNRs and 0 < factor_range[0] <= factor_range[1]",
+                    );
+                }
+            }
+        }
         Ok(())
     }
 
@@ -212,7 +313,8 @@ pub struct EgoVelocity {
     /// The radar's velocity in its own frame (m/s).
     pub velocity: [f64; 3],
     /// Its covariance `sigma^2 (P^T P)^-1` over the refit's inliers (m^2/s^2);
-    /// zero along an unobservable axis.
+    /// zero along an unobservable axis. With the angle-noise correction,
+    /// `sigma^2 N^-1 P^T P N^-1` for the corrected `N`.
     pub covariance: [[f64; 3]; 3],
     /// Indices into the scan of the points consistent with `velocity`
     /// (residual under the threshold): the static points.
@@ -230,6 +332,10 @@ pub struct EgoVelocity {
     pub condition_number: f64,
     /// Which components are determined.
     pub observability: Observability,
+    /// Whether the refit corrected for [`EgoVelocityConfig::angle_noise`]
+    /// (false when none is configured, or when the noise was too large
+    /// against the inliers' scatter to trust the correction).
+    pub angle_noise_compensated: bool,
     /// Points that were finite and not at zero range.
     pub valid_points: usize,
     /// Points skipped as non-finite or at zero range.
@@ -268,10 +374,21 @@ struct Prepared {
     d: Vec<f32>,
     /// `sum u u^T` over the usable points.
     scatter: M3,
+    /// Each point's angle variances `(sigma_az^2, sigma_el^2)`, with the
+    /// configured angle noise; empty without.
+    angle_var: Vec<[f64; 2]>,
+    /// Each point's SNR factor on those variances (1 without SNR scaling).
+    angle_factor2: Vec<f64>,
+    /// Each point's direction derivatives by azimuth and by elevation.
+    angle_dirs: Vec<(V3, V3)>,
+    /// The angle variances at factor 1.
+    angle_base_var: [f64; 2],
+    /// The range-rate variance the weights assume (0 without angle noise).
+    doppler_var: f64,
 }
 
 impl Prepared {
-    fn new(scan: &RadarScan) -> Self {
+    fn new(scan: &RadarScan, noise: Option<AngleNoise>) -> Self {
         let (xs, ys, zs, vs, rcs) = (scan.x(), scan.y(), scan.z(), scan.v_r(), scan.rcs());
         let n = scan.len();
         let mut index = Vec::with_capacity(n);
@@ -282,6 +399,10 @@ impl Prepared {
             Vec::with_capacity(n),
         ];
         let mut d = Vec::with_capacity(n);
+        let with_noise = if noise.is_some() { n } else { 0 };
+        let mut angle_var = Vec::with_capacity(with_noise);
+        let mut angle_factor2 = Vec::with_capacity(with_noise);
+        let mut angle_dirs = Vec::with_capacity(with_noise);
         for i in 0..n {
             // The crate's one usability test, which also gives the range.
             let Ok(r) = usable_range(xs[i], ys[i], zs[i], vs[i], rcs[i]) else {
@@ -298,6 +419,15 @@ impl Prepared {
             }
             u64.push(dir);
             d.push(vs[i]);
+            if let Some(noise) = noise {
+                let f2 = noise.factor(f64::from(rcs[i]), r).powi(2);
+                angle_factor2.push(f2);
+                angle_dirs.push(angle_derivatives(dir));
+                angle_var.push([
+                    f2 * noise.azimuth_rad.powi(2),
+                    f2 * noise.elevation_rad.powi(2),
+                ]);
+            }
         }
         let mut scatter = [[0.0; 3]; 3];
         for dir in &u64 {
@@ -313,7 +443,47 @@ impl Prepared {
             u64,
             d,
             scatter,
+            angle_var,
+            angle_factor2,
+            angle_dirs,
+            angle_base_var: noise.map_or([0.0; 2], |n| {
+                [n.azimuth_rad.powi(2), n.elevation_rad.powi(2)]
+            }),
+            doppler_var: noise.map_or(0.0, |n| n.doppler_mps.powi(2)),
         }
+    }
+
+    /// The range-rate variance of usable point `j` at velocity `v`: the
+    /// Doppler noise's and what the angle noise adds
+    /// (`(v . du/daz)^2 sigma_az^2 + (v . du/del)^2 sigma_el^2`). Needs
+    /// the angle noise.
+    #[inline]
+    fn angle_spread(&self, j: usize, v: V3) -> f64 {
+        let (by_az, by_el) = self.angle_dirs[j];
+        let [va, ve] = self.angle_var[j];
+        va * dot3(v, by_az).powi(2) + ve * dot3(v, by_el).powi(2)
+    }
+
+    /// The refit's weights on `set` at velocity `v`: each point's inverse
+    /// range-rate variance `1 / (sigma_d^2 + f_j^2 s)`, with `f_j` its SNR
+    /// factor and `s` the angle part at factor 1 averaged over the set. The
+    /// point's own direction stays out of its weight: a weight that falls
+    /// with the measured elevation is correlated with the elevation's error
+    /// and biases the corrected fit (measured on synthetic scans at 10 m/s:
+    /// -0.041 m/s in vz with per-point spreads, against +0.068 uncorrected).
+    fn weights(&self, set: &[usize], v: V3) -> Vec<f64> {
+        let [va, ve] = self.angle_base_var;
+        let mean = set
+            .iter()
+            .map(|&j| {
+                let (by_az, by_el) = self.angle_dirs[j];
+                va * dot3(v, by_az).powi(2) + ve * dot3(v, by_el).powi(2)
+            })
+            .sum::<f64>()
+            / set.len().max(1) as f64;
+        set.iter()
+            .map(|&j| 1.0 / (self.doppler_var + self.angle_factor2[j] * mean))
+            .collect()
     }
 
     fn len(&self) -> usize {
@@ -336,6 +506,39 @@ impl Prepared {
         let t = threshold as f32;
         select(&self.columns(), &self.d, v.map(|c| c as f32), t * t)
     }
+
+    /// Usable points whose residual under `v` is below the threshold
+    /// widened by three standard deviations of the Doppler error that the
+    /// angle noise gives at `v`: `t_j^2 = t^2 + 9 ((v . du/daz)^2
+    /// sigma_az^2 + (v . du/del)^2 sigma_el^2)`. A fixed threshold keeps the
+    /// points whose angle errors happened to be small, and the corrected
+    /// refit, which expects all of them, then over-corrects (measured on
+    /// synthetic scans at 10 m/s, 1 and 2 deg: a vz bias of -0.10 m/s
+    /// instead of +0.07 uncorrected and 0.00 without the cut).
+    fn inliers_with_angle_noise(&self, v: V3, threshold: f64) -> Vec<usize> {
+        (0..self.len())
+            .filter(|&j| {
+                let r = f64::from(self.d[j]) + dot3(self.u64[j], v);
+                r * r < threshold * threshold + 9.0 * self.angle_spread(j, v)
+            })
+            .collect()
+    }
+}
+
+/// A unit direction's derivatives by azimuth and by elevation,
+/// `(-sin az cos el, cos az cos el, 0)` and `(-cos az sin el, -sin az sin
+/// el, cos el)`, from its components (the elevation one is zero straight
+/// up or down, where the azimuth is undefined).
+#[inline]
+fn angle_derivatives(u: V3) -> (V3, V3) {
+    let h = (u[0] * u[0] + u[1] * u[1]).sqrt();
+    let by_az = [-u[1], u[0], 0.0];
+    let by_el = if h > 1e-12 {
+        [-u[0] * u[2] / h, -u[1] * u[2] / h, h]
+    } else {
+        [0.0; 3]
+    };
+    (by_az, by_el)
 }
 
 /// The subspace in which the velocity is fitted: `axes[..dim]`.
@@ -668,7 +871,7 @@ impl EgoVelocityEstimator {
     #[inline(always)]
     fn estimate_impl(&self, scan: &RadarScan, rng: &mut ChaCha8Rng) -> Result<EgoVelocity> {
         let cfg = &self.config;
-        let prep = Prepared::new(scan);
+        let prep = Prepared::new(scan, cfg.angle_noise);
         let valid = prep.len();
         let ignored = scan.len() - valid;
         let required = cfg.required_inliers(valid);
@@ -715,34 +918,51 @@ impl EgoVelocityEstimator {
         // Intermediate passes solve the normal equations (a 3 x 3 system);
         // the configured method solves the final one.
         let thr = cfg.inlier_threshold_mps;
-        let mut set = prep.inliers(hyp.velocity, thr);
+        let select = |v: V3| match cfg.angle_noise {
+            Some(_) => prep.inliers_with_angle_noise(v, thr),
+            None => prep.inliers(v, thr),
+        };
+        let mut set = select(hyp.velocity);
         let mut passes = 0;
-        let fit_on = |set: &[usize]| -> Result<(V3, M3, Basis, Moments)> {
-            let moments = moments_of(&prep, set);
+        // With angle noise, each pass weighs the points by their variance at
+        // the previous pass's velocity.
+        let fit_on = |set: &[usize], at: V3| -> Result<(V3, M3, Basis, Moments, bool)> {
+            let moments = moments_of(&prep, set, cfg.angle_noise.map(|_| at));
             let fit_basis = Basis::from_scatter(&moments.scatter, set.len(), cfg)?;
             let fit = if fit_basis.dim == 3 {
                 refit_normal::<3>(&moments, &fit_basis)
             } else {
                 refit_normal::<2>(&moments, &fit_basis)
             };
-            let (velocity, normal_inverse) = fit.ok_or(Error::Degenerate {
+            let (velocity, unscaled_cov, compensated) = fit.ok_or(Error::Degenerate {
                 points: set.len(),
                 rank: fit_basis.dim - 1,
                 eigen_ratio: 0.0,
                 noise_gain: f64::INFINITY,
             })?;
-            Ok((velocity, normal_inverse, fit_basis, moments))
+            Ok((velocity, unscaled_cov, fit_basis, moments, compensated))
         };
-        let (mut velocity, normal_inverse, fit_basis, final_moments, mut selected) = loop {
+        let mut at = hyp.velocity;
+        let (mut velocity, unscaled_cov, fit_basis, final_moments, compensated, mut selected) = loop {
             passes += 1;
-            let (velocity, normal_inverse, fit_basis, moments) = fit_on(&set)?;
-            let next = prep.inliers(velocity, thr);
+            let (velocity, unscaled_cov, fit_basis, moments, compensated) = fit_on(&set, at)?;
+            let next = select(velocity);
             if next == set || passes >= cfg.refine_passes || next.len() < required {
-                break (velocity, normal_inverse, fit_basis, moments, next);
+                break (
+                    velocity,
+                    unscaled_cov,
+                    fit_basis,
+                    moments,
+                    compensated,
+                    next,
+                );
             }
             set = next;
+            at = velocity;
         };
-        if cfg.refit == RefitMethod::Qr && selected.len() >= required {
+        // The weighted, corrected refit is defined on the normal equations;
+        // QR would undo it.
+        if cfg.refit == RefitMethod::Qr && cfg.angle_noise.is_none() && selected.len() >= required {
             let qr = if fit_basis.dim == 3 {
                 refit_qr::<3>(&prep, &set, &fit_basis)
             } else {
@@ -753,27 +973,45 @@ impl EgoVelocityEstimator {
             // normal-equation solution then.
             if let Some(v) = qr {
                 velocity = v;
-                selected = prep.inliers(velocity, thr);
+                selected = select(velocity);
             }
         }
         if selected.len() < required {
             return Err(no_consensus(selected.len(), hyp.iterations));
         }
-        let mut rss = 0.0;
-        for &j in &selected {
+        let weights = match cfg.angle_noise {
+            Some(_) => prep.weights(&selected, at),
+            None => Vec::new(),
+        };
+        let (mut rss, mut weighted_rss) = (0.0, 0.0);
+        for (k, &j) in selected.iter().enumerate() {
             let r = residual(&prep, j, velocity);
             rss += r * r;
+            if let Some(w) = weights.get(k) {
+                weighted_rss += w * r * r;
+            }
         }
         let final_scatter = if selected == set {
             final_moments.scatter
         } else {
-            moments_of(&prep, &selected).scatter
+            moments_of(&prep, &selected, None).scatter
         };
         let inliers: Vec<usize> = selected.iter().map(|&j| prep.index[j] as usize).collect();
         let m = inliers.len();
         let dof = fit_basis.dim;
-        let sigma2 = if m > dof { rss / (m - dof) as f64 } else { 0.0 };
-        let covariance = scale3(&normal_inverse, sigma2);
+        // Weighted, the unscaled covariance is in units of the assumed
+        // variances and the factor is the reduced chi-square.
+        let fit_rss = if cfg.angle_noise.is_some() {
+            weighted_rss
+        } else {
+            rss
+        };
+        let sigma2 = if m > dof {
+            fit_rss / (m - dof) as f64
+        } else {
+            0.0
+        };
+        let covariance = scale3(&unscaled_cov, sigma2);
         let condition_number = match sym_eigen3(&final_scatter) {
             Some((vals, _)) if vals[0] > 0.0 => (vals[2] / vals[0]).sqrt(),
             _ => f64::INFINITY,
@@ -788,6 +1026,7 @@ impl EgoVelocityEstimator {
             rejected_samples: hyp.rejected,
             condition_number,
             observability: fit_basis.observability(),
+            angle_noise_compensated: compensated,
             valid_points: valid,
             ignored_points: ignored,
         })
@@ -807,20 +1046,40 @@ impl EgoVelocityEstimator {
 
 /// Sums over a set of usable points that the refit needs: the direction
 /// scatter `S = sum u u^T` (= `P^T P` of eq. 3) and `g = -sum u v_r`
-/// (= `-P^T v_d`), in one pass.
+/// (= `-P^T v_d`), in one pass; with angle noise also their weighted
+/// versions and the weighted expected noise scatter `C = sum w J Sigma J^T`.
 #[derive(Debug, Clone, Copy)]
 struct Moments {
     scatter: M3,
     g: V3,
+    /// `None` without angle noise.
+    weighted: Option<Weighted>,
 }
 
+/// The weighted sums of [`Moments`].
+#[derive(Debug, Clone, Copy)]
+struct Weighted {
+    scatter: M3,
+    g: V3,
+    angle: M3,
+}
+
+/// The moments of `set`; with `weights_at`, also the weighted ones, each
+/// point weighing its inverse range-rate variance at that velocity.
 #[inline(always)]
-fn moments_of(prep: &Prepared, set: &[usize]) -> Moments {
+fn moments_of(prep: &Prepared, set: &[usize], weights_at: Option<V3>) -> Moments {
     let mut m = Moments {
         scatter: [[0.0; 3]; 3],
         g: [0.0; 3],
+        weighted: None,
     };
-    for &j in set {
+    let mut w = Weighted {
+        scatter: [[0.0; 3]; 3],
+        g: [0.0; 3],
+        angle: [[0.0; 3]; 3],
+    };
+    let weights = weights_at.map_or_else(Vec::new, |v| prep.weights(set, v));
+    for (i, &j) in set.iter().enumerate() {
         let u = prep.u64[j];
         let d = f64::from(prep.d[j]);
         for k in 0..3 {
@@ -829,11 +1088,27 @@ fn moments_of(prep: &Prepared, set: &[usize]) -> Moments {
                 m.scatter[k][l] += u[k] * u[l];
             }
         }
+        if let Some(&wj) = weights.get(i) {
+            let (by_az, by_el) = prep.angle_dirs[j];
+            let [va, ve] = prep.angle_var[j];
+            for k in 0..3 {
+                w.g[k] -= wj * u[k] * d;
+                for l in k..3 {
+                    w.scatter[k][l] += wj * u[k] * u[l];
+                    w.angle[k][l] += wj * (va * by_az[k] * by_az[l] + ve * by_el[k] * by_el[l]);
+                }
+            }
+        }
     }
     for k in 0..3 {
         for l in 0..k {
             m.scatter[k][l] = m.scatter[l][k];
+            w.scatter[k][l] = w.scatter[l][k];
+            w.angle[k][l] = w.angle[l][k];
         }
+    }
+    if weights_at.is_some() {
+        m.weighted = Some(w);
     }
     m
 }
@@ -847,39 +1122,82 @@ fn scale3(m: &M3, s: f64) -> M3 {
     m.map(|row| row.map(|v| v * s))
 }
 
-/// The normal equations on a set, in the basis: `A^T A = B^T S B` and
-/// `A^T b = B^T g`, since `A = P B`.
-fn normal_system<const D: usize>(moments: &Moments, basis: &Basis) -> ([[f64; D]; D], [f64; D]) {
-    let mut normal = [[0.0; D]; D];
-    let mut atb = [0.0; D];
+/// `B^T M B` for a symmetric `M` in the radar frame.
+fn in_basis<const D: usize>(m: &M3, basis: &Basis) -> [[f64; D]; D] {
+    let mut out = [[0.0; D]; D];
     for k in 0..D {
-        let sa = mat_vec3(&moments.scatter, basis.axes[k]);
-        atb[k] = dot3(basis.axes[k], moments.g);
+        let mk = mat_vec3(m, basis.axes[k]);
         for l in 0..D {
-            normal[l][k] = dot3(basis.axes[l], sa);
+            out[l][k] = dot3(basis.axes[l], mk);
         }
     }
-    (normal, atb)
+    out
 }
 
-/// Least squares by the normal equations; the velocity in the radar frame
-/// and `B (A^T A)^-1 B^T`, the unscaled covariance in the radar frame.
-fn refit_normal<const D: usize>(moments: &Moments, basis: &Basis) -> Option<(V3, M3)> {
-    let (normal, atb) = normal_system::<D>(moments, basis);
+/// Least squares by the normal equations (eq. 3: `A^T A = B^T S B` and
+/// `A^T b = B^T g`, since `A = P B`); with angle noise weighted, and
+/// corrected for it where the correction can be trusted. Returns the
+/// velocity in the radar frame, its unscaled covariance in the radar frame
+/// (`B (A^T A)^-1 B^T`, or the sandwich `N^-1 A^T A N^-1` with the
+/// corrected `N`) and whether it was corrected.
+fn refit_normal<const D: usize>(moments: &Moments, basis: &Basis) -> Option<(V3, M3, bool)> {
+    let (scatter, g) = match &moments.weighted {
+        Some(w) => (&w.scatter, w.g),
+        None => (&moments.scatter, moments.g),
+    };
+    let normal = in_basis::<D>(scatter, basis);
+    let mut atb = [0.0; D];
+    for (k, v) in atb.iter_mut().enumerate() {
+        *v = dot3(basis.axes[k], g);
+    }
+    let corrected = moments.weighted.and_then(|w| {
+        let noise = in_basis::<D>(&w.angle, basis);
+        let minus = |f: f64| {
+            let mut m = normal;
+            for (row, nrow) in m.iter_mut().zip(&noise) {
+                for (v, n) in row.iter_mut().zip(nrow) {
+                    *v -= f * n;
+                }
+            }
+            m
+        };
+        // Trusted only while the noise is under half the scatter in every
+        // direction: S - 2C positive definite.
+        is_positive_definite(minus(2.0)).then(|| minus(1.0))
+    });
+    let (system, compensated) = match corrected {
+        Some(m) => (m, true),
+        None => (normal, false),
+    };
     // eq. (3): v_e = -(P^T P)^-1 P^T v_d
-    let (w, _) = solve_small(normal, atb)?;
-    let inv = inverse_small(normal)?;
+    let (w, _) = solve_small(system, atb)?;
+    let inv = inverse_small(system)?;
+    let inner = if compensated {
+        let mut s = [[0.0; D]; D];
+        for (a, row) in s.iter_mut().enumerate() {
+            for (b, v) in row.iter_mut().enumerate() {
+                for k in 0..D {
+                    for l in 0..D {
+                        *v += inv[a][k] * normal[k][l] * inv[l][b];
+                    }
+                }
+            }
+        }
+        s
+    } else {
+        inv
+    };
     let mut cov = [[0.0; 3]; 3];
     for (a, row) in cov.iter_mut().enumerate() {
         for (b, v) in row.iter_mut().enumerate() {
             for k in 0..D {
                 for l in 0..D {
-                    *v += basis.axes[k][a] * inv[k][l] * basis.axes[l][b];
+                    *v += basis.axes[k][a] * inner[k][l] * basis.axes[l][b];
                 }
             }
         }
     }
-    Some((basis.velocity(w), cov))
+    Some((basis.velocity(w), cov, compensated))
 }
 
 /// Least squares on `set` in the basis by QR (faer).
@@ -920,6 +1238,62 @@ mod tests {
             other => panic!("{other:?}"),
         }
         assert!(EgoVelocityConfig::default().validate().is_ok());
+        let noise = AngleNoise {
+            azimuth_rad: 0.01,
+            elevation_rad: 0.02,
+            snr: None,
+            doppler_mps: 0.05,
+        };
+        let with = |n: AngleNoise| EgoVelocityConfig {
+            angle_noise: Some(n),
+            ..Default::default()
+        };
+        assert!(with(noise).validate().is_ok());
+        let key = |cfg: EgoVelocityConfig| match cfg.validate() {
+            Err(Error::InvalidConfig { key, .. }) => key,
+            other => panic!("{other:?}"),
+        };
+        let bad_angle = AngleNoise {
+            elevation_rad: -0.1,
+            ..noise
+        };
+        assert_eq!(key(with(bad_angle)), "angle_noise");
+        let bad_doppler = AngleNoise {
+            doppler_mps: 0.0,
+            ..noise
+        };
+        assert_eq!(key(with(bad_doppler)), "angle_noise.doppler_mps");
+        let bad_range = AngleNoise {
+            snr: Some(SnrScaling {
+                snr_at_1m_db: 70.0,
+                reference_snr_db: 10.0,
+                factor_range: [3.0, 0.3],
+            }),
+            ..noise
+        };
+        assert_eq!(key(with(bad_range)), "angle_noise.snr");
+    }
+
+    #[test]
+    fn the_snr_factor_follows_the_radar_equation() {
+        let noise = AngleNoise {
+            azimuth_rad: 0.01,
+            elevation_rad: 0.02,
+            snr: Some(SnrScaling {
+                snr_at_1m_db: 80.0,
+                reference_snr_db: 10.0,
+                factor_range: [0.3, 3.0],
+            }),
+            doppler_mps: 0.05,
+        };
+        // 4 dBsm at 100 m: 4 + 80 - 80 = 4 dB, 6 dB under the reference:
+        // 10^(6/20) times the noise.
+        assert!((noise.factor(4.0, 100.0) - 10f64.powf(0.3)).abs() < 1e-12);
+        // 0 dBsm there: 10 dB under, sqrt(10), clamped to 3.
+        assert_eq!(noise.factor(0.0, 100.0), 3.0);
+        // 20 dB over the reference: a tenth, clamped to 0.3.
+        assert_eq!(noise.factor(30.0, 10.0), 0.3);
+        assert_eq!(AngleNoise { snr: None, ..noise }.factor(30.0, 10.0), 1.0);
     }
 
     #[test]

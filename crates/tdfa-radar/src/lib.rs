@@ -44,7 +44,10 @@ mod scan;
 pub mod synthetic;
 
 pub use dpr::{Dpr, DynamicSplit, remove_dynamic_points};
-pub use ego::{EgoVelocity, EgoVelocityConfig, EgoVelocityEstimator, Observability, RefitMethod};
+pub use ego::{
+    AngleNoise, EgoVelocity, EgoVelocityConfig, EgoVelocityEstimator, Observability, RefitMethod,
+    SnrScaling,
+};
 pub use error::{Error, Result};
 pub use frame::{BodyVelocity, RigidTransform, body_velocity_from_radar, radar_velocity_from_body};
 pub use random::scan_rng;

@@ -102,6 +102,30 @@ pub(crate) fn inverse_small<const D: usize>(a: [[f64; D]; D]) -> Option<[[f64; D
     Some(inv)
 }
 
+/// Whether a small symmetric matrix is positive definite (a Cholesky
+/// factorisation that meets no non-positive pivot).
+pub(crate) fn is_positive_definite<const D: usize>(a: [[f64; D]; D]) -> bool {
+    let mut l = [[0.0; D]; D];
+    for j in 0..D {
+        let mut d = a[j][j];
+        for k in 0..j {
+            d -= l[j][k] * l[j][k];
+        }
+        if !(d > 0.0 && d.is_finite()) {
+            return false;
+        }
+        l[j][j] = d.sqrt();
+        for i in j + 1..D {
+            let mut s = a[i][j];
+            for k in 0..j {
+                s -= l[i][k] * l[j][k];
+            }
+            l[i][j] = s / l[j][j];
+        }
+    }
+    true
+}
+
 /// Eigenvalues (ascending) and unit eigenvectors (`vectors[k]` belongs to
 /// `values[k]`) of a symmetric 3 x 3 matrix, by cyclic Jacobi rotations.
 /// Written out because it runs several times a scan, where a general
@@ -233,6 +257,19 @@ mod tests {
             assert!((got[k] - x[k]).abs() < 1e-12);
         }
         assert!((det - 18.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn positive_definiteness_by_cholesky() {
+        assert!(is_positive_definite([[2.0, 1.0], [1.0, 2.0]]));
+        assert!(!is_positive_definite([[1.0, 2.0], [2.0, 1.0]]));
+        assert!(!is_positive_definite([[1.0, 0.0], [0.0, 0.0]]));
+        assert!(!is_positive_definite([[f64::NAN, 0.0], [0.0, 1.0]]));
+        assert!(is_positive_definite([
+            [4.0, 1.0, 0.5],
+            [1.0, 3.0, 0.2],
+            [0.5, 0.2, 2.0]
+        ]));
     }
 
     #[test]

@@ -4,7 +4,8 @@
 //!
 //! Static points are spread over the field of view; dynamic points belong to
 //! a few moving objects, each a small cluster of directions at one range with
-//! its own velocity. Every range rate gets Gaussian noise.
+//! its own velocity. Every range rate gets Gaussian noise, and the reported
+//! angles optionally too.
 
 use rand_chacha::ChaCha8Rng;
 
@@ -27,6 +28,14 @@ pub struct SyntheticScanConfig {
     pub azimuth_half_fov_rad: f64,
     /// Half field of view in elevation (radians).
     pub elevation_half_fov_rad: f64,
+    /// Elevation of the field of view's centre (radians): a radar mounted
+    /// low sees most of a street scene above it.
+    pub elevation_centre_rad: f64,
+    /// Standard deviation of the reported azimuth's error (radians); the
+    /// range rate stays that of the true direction.
+    pub azimuth_noise_rad: f64,
+    /// Standard deviation of the reported elevation's error (radians).
+    pub elevation_noise_rad: f64,
     /// Nearest and farthest range (m).
     pub range_m: [f64; 2],
     /// Moving objects the dynamic points are spread over.
@@ -46,6 +55,9 @@ impl Default for SyntheticScanConfig {
             doppler_noise_mps: 0.05,
             azimuth_half_fov_rad: 56f64.to_radians(),
             elevation_half_fov_rad: 15f64.to_radians(),
+            elevation_centre_rad: 0.0,
+            azimuth_noise_rad: 0.0,
+            elevation_noise_rad: 0.0,
             range_m: [2.0, 70.0],
             moving_objects: 5,
             max_object_speed_mps: 15.0,
@@ -74,6 +86,7 @@ fn direction(az: f64, el: f64) -> [f64; 3] {
 /// Draws a scan; the same generator state gives the same scan.
 pub fn synthetic_scan(cfg: &SyntheticScanConfig, rng: &mut ChaCha8Rng) -> SyntheticScan {
     let (az_max, el_max) = (cfg.azimuth_half_fov_rad, cfg.elevation_half_fov_rad);
+    let el_centre = cfg.elevation_centre_rad;
     let n_dynamic = ((cfg.points as f64) * cfg.dynamic_fraction.clamp(0.0, 1.0)).round() as usize;
     let n_objects = cfg.moving_objects.max(1);
     // Each object: a centre direction, a range, an angular size and a
@@ -84,7 +97,7 @@ pub fn synthetic_scan(cfg: &SyntheticScanConfig, rng: &mut ChaCha8Rng) -> Synthe
             let heading = uniform(rng, -std::f64::consts::PI, std::f64::consts::PI);
             (
                 uniform(rng, -az_max, az_max),
-                uniform(rng, -el_max, el_max) * 0.5,
+                el_centre + uniform(rng, -el_max, el_max) * 0.5,
                 uniform(rng, cfg.range_m[0], cfg.range_m[1]),
                 [speed * heading.cos(), speed * heading.sin(), 0.0],
             )
@@ -100,22 +113,35 @@ pub fn synthetic_scan(cfg: &SyntheticScanConfig, rng: &mut ChaCha8Rng) -> Synthe
             let (az0, el0, r0, v_obj) = objects[uniform_index(rng, n_objects)];
             let spread = 3f64.to_radians();
             let az = (az0 + uniform(rng, -spread, spread)).clamp(-az_max, az_max);
-            let el = (el0 + uniform(rng, -spread, spread)).clamp(-el_max, el_max);
+            let el =
+                (el0 + uniform(rng, -spread, spread)).clamp(el_centre - el_max, el_centre + el_max);
             let v_rel = [v_obj[0] - v_e[0], v_obj[1] - v_e[1], v_obj[2] - v_e[2]];
-            (direction(az, el), r0 + uniform(rng, -1.5, 1.5), v_rel)
+            ((az, el), r0 + uniform(rng, -1.5, 1.5), v_rel)
         } else {
             let az = uniform(rng, -az_max, az_max);
-            let el = uniform(rng, -el_max, el_max);
+            let el = el_centre + uniform(rng, -el_max, el_max);
             let range = uniform(rng, cfg.range_m[0], cfg.range_m[1]);
-            (direction(az, el), range, v_e.map(|v| -v))
+            ((az, el), range, v_e.map(|v| -v))
         };
+        let ((az, el), u) = (u, direction(u.0, u.1));
         let range = range.max(cfg.range_m[0].max(0.1));
         // eq. (1): the range rate is the relative velocity along the ray.
         let v_r = dot3(u, v_rel) + cfg.doppler_noise_mps * gaussian(rng);
+        // The angles are reported with their errors (drawn only when there
+        // are any, so that noise-free configurations keep their scans).
+        let mut noisy = |sigma: f64| {
+            if sigma > 0.0 {
+                sigma * gaussian(rng)
+            } else {
+                0.0
+            }
+        };
+        let (d_az, d_el) = (noisy(cfg.azimuth_noise_rad), noisy(cfg.elevation_noise_rad));
+        let reported = direction(az + d_az, el + d_el);
         scan.push(RadarPoint {
-            x: (range * u[0]) as f32,
-            y: (range * u[1]) as f32,
-            z: (range * u[2]) as f32,
+            x: (range * reported[0]) as f32,
+            y: (range * reported[1]) as f32,
+            z: (range * reported[2]) as f32,
             v_r: v_r as f32,
             rcs: uniform(rng, -10.0, 20.0) as f32,
         });

@@ -176,6 +176,28 @@ impl Default for WorldConfig {
     }
 }
 
+/// The angle noise's factor at the SNRs far below and far above
+/// [`SensorConfig::angle_noise_snr_db`].
+pub const ANGLE_NOISE_FACTOR_RANGE: [f64; 2] = [0.3, 3.0];
+
+impl SensorConfig {
+    /// This sensor's angle noise as tdfa-radar's estimator takes it
+    /// ([`tdfa_radar::EgoVelocityConfig::angle_noise`]): the SNR of a point
+    /// follows from its reported RCS and range as the sensor model draws it.
+    pub fn angle_noise(&self) -> tdfa_radar::AngleNoise {
+        tdfa_radar::AngleNoise {
+            azimuth_rad: self.azimuth_noise_rad,
+            elevation_rad: self.elevation_noise_rad,
+            snr: Some(tdfa_radar::SnrScaling {
+                snr_at_1m_db: 40.0 * self.reference_range_m.log10(),
+                reference_snr_db: self.angle_noise_snr_db,
+                factor_range: ANGLE_NOISE_FACTOR_RANGE,
+            }),
+            doppler_mps: self.doppler_noise_mps,
+        }
+    }
+}
+
 impl Default for SensorConfig {
     fn default() -> Self {
         Self {

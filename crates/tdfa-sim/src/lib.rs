@@ -36,8 +36,8 @@ use tdfa_radar::RadarScan;
 use tdfa_radar::random::scan_rng;
 
 pub use config::{
-    Direction, DrivingConfig, ScenarioSpec, SensorConfig, SimConfig, TrafficConfig, TraversalSpec,
-    WorldConfig,
+    ANGLE_NOISE_FACTOR_RANGE, Direction, DrivingConfig, ScenarioSpec, SensorConfig, SimConfig,
+    TrafficConfig, TraversalSpec, WorldConfig,
 };
 pub use world::World;
 

@@ -8,7 +8,7 @@ use tdfa_radar::random::{gaussian, uniform, uniform_index};
 use tdfa_radar::{RadarPoint, RadarScan};
 
 use crate::Label;
-use crate::config::SensorConfig;
+use crate::config::{ANGLE_NOISE_FACTOR_RANGE, SensorConfig};
 use crate::motion::{EgoState, Mover};
 use crate::world::Scatterer;
 
@@ -274,7 +274,7 @@ pub(crate) fn scan(
             c.rcs_db + c.incidence_db + 40.0 * (cfg.reference_range_m / c.range.max(0.5)).log10();
         let f = 10f64
             .powf(-(snr_db - cfg.angle_noise_snr_db) / 20.0)
-            .clamp(0.3, 3.0);
+            .clamp(ANGLE_NOISE_FACTOR_RANGE[0], ANGLE_NOISE_FACTOR_RANGE[1]);
         let r = c.range + cfg.range_noise_m * gaussian(rng);
         let az = c.az + f * cfg.azimuth_noise_rad * gaussian(rng);
         let el = c.el + f * cfg.elevation_noise_rad * gaussian(rng);

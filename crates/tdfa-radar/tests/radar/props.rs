@@ -1,5 +1,8 @@
 use proptest::prelude::*;
-use tdfa_radar::{Error, RadarPoint, RadarScan, scan_rng};
+use tdfa_radar::{
+    AngleNoise, EgoVelocityConfig, EgoVelocityEstimator, Error, RadarPoint, RadarScan, SnrScaling,
+    scan_rng,
+};
 
 use crate::{check_invariants, estimator};
 
@@ -46,8 +49,51 @@ fn check(scan: &RadarScan, seed: u64) -> Result<(), TestCaseError> {
     Ok(())
 }
 
+/// With the angle-noise correction (SNR-scaled), the estimator also
+/// returns Ok or a typed error, and each inlier's residual is under the
+/// widened threshold's bound `sqrt(t^2 + 9 f_max^2 |v|^2 (sigma_az^2 +
+/// sigma_el^2))` (each direction derivative has at most unit length).
+fn check_with_angle_noise(scan: &RadarScan, seed: u64) -> Result<(), TestCaseError> {
+    let noise = AngleNoise {
+        azimuth_rad: 1f64.to_radians(),
+        elevation_rad: 2f64.to_radians(),
+        snr: Some(SnrScaling {
+            snr_at_1m_db: 70.0,
+            reference_snr_db: 10.0,
+            factor_range: [0.3, 3.0],
+        }),
+        doppler_mps: 0.05,
+    };
+    let est = EgoVelocityEstimator::new(EgoVelocityConfig {
+        angle_noise: Some(noise),
+        ..Default::default()
+    })
+    .expect("valid config");
+    match est.estimate(scan, &mut scan_rng(seed, 0)) {
+        Ok(e) => {
+            prop_assert!(e.velocity.iter().all(|v| v.is_finite()));
+            prop_assert!(e.covariance.iter().flatten().all(|v| v.is_finite()));
+            let v2: f64 = e.velocity.iter().map(|v| v * v).sum();
+            let spread = 9.0 * 9.0 * v2 * (noise.azimuth_rad.powi(2) + noise.elevation_rad.powi(2));
+            let bound = (0.15f64.powi(2) + spread).sqrt() + 1e-4;
+            for &i in &e.inliers {
+                let r = crate::residual(scan, i, e.velocity);
+                prop_assert!(r < bound, "inlier {i}: residual {r} over {bound}");
+            }
+        }
+        Err(Error::TooFewPoints { .. } | Error::NoConsensus { .. } | Error::Degenerate { .. }) => {}
+        Err(other) => prop_assert!(false, "unexpected error {other:?}"),
+    }
+    Ok(())
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(256))]
+
+    #[test]
+    fn the_angle_noise_correction_never_panics(scan in structured_scan(), seed in any::<u64>()) {
+        check_with_angle_noise(&scan, seed)?;
+    }
 
     #[test]
     fn estimator_never_panics_on_arbitrary_finite_scans(

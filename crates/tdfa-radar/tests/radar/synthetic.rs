@@ -1,6 +1,7 @@
 use tdfa_radar::synthetic::{SyntheticScanConfig, synthetic_scan};
 use tdfa_radar::{
-    DynamicSplit, EgoVelocityConfig, EgoVelocityEstimator, Observability, RefitMethod, scan_rng,
+    AngleNoise, DynamicSplit, EgoVelocityConfig, EgoVelocityEstimator, Observability, RefitMethod,
+    scan_rng,
 };
 
 use crate::{check_invariants, estimator, norm_diff};
@@ -248,4 +249,63 @@ fn radar_mounted_sideways_falls_back_to_its_own_plane() {
     };
     assert!(unobservable_axis[1].abs() > 0.999, "{unobservable_axis:?}");
     assert!(norm_diff(got.velocity, [6.0, 0.0, -1.0]) < 0.05, "{got:?}");
+}
+
+/// Angle noise biases plain least squares where the scene is not centred on
+/// the radar's boresight; the corrected refit removes the bias and reports
+/// a covariance that matches its errors.
+#[test]
+fn the_angle_noise_correction_removes_the_vertical_bias() {
+    let deg = f64::to_radians;
+    let scan_cfg = SyntheticScanConfig {
+        points: 300,
+        dynamic_fraction: 0.3,
+        ego_velocity: [10.0, 0.0, 0.0],
+        // Most of a street scene lies above a radar mounted low.
+        elevation_centre_rad: deg(5.0),
+        elevation_half_fov_rad: deg(10.0),
+        azimuth_noise_rad: deg(1.0),
+        elevation_noise_rad: deg(2.0),
+        ..Default::default()
+    };
+    let noise = AngleNoise {
+        azimuth_rad: deg(1.0),
+        elevation_rad: deg(2.0),
+        snr: None,
+        doppler_mps: 0.05,
+    };
+    let corrected = EgoVelocityEstimator::new(EgoVelocityConfig {
+        angle_noise: Some(noise),
+        ..Default::default()
+    })
+    .unwrap();
+    // Mean vz error, mean normalised squared vz error, share within
+    // 0.1 m/s in 3D.
+    let run = |est: &EgoVelocityEstimator, compensated: bool| {
+        let (mut dz, mut nse, mut good) = (0.0, 0.0, 0);
+        let seeds = 200;
+        for seed in 0..seeds {
+            let truth = synthetic_scan(&scan_cfg, &mut scan_rng(seed, 7));
+            let got = est.estimate(&truth.scan, &mut scan_rng(seed, 0)).unwrap();
+            assert_eq!(got.angle_noise_compensated, compensated);
+            assert_eq!(got.observability, Observability::Full);
+            let d = got.velocity[2] - truth.ego_velocity[2];
+            dz += d;
+            nse += d * d / got.covariance[2][2];
+            good += usize::from(norm_diff(got.velocity, truth.ego_velocity) < 0.1);
+        }
+        let n = seeds as f64;
+        (dz / n, nse / n, good as f64 / n)
+    };
+    let (plain_dz, plain_nse, plain_good) = run(&estimator(), false);
+    let (dz, nse, good) = run(&corrected, true);
+    eprintln!(
+        "vz bias {plain_dz:.4} -> {dz:.4} m/s, normalised squared error {plain_nse:.2} -> {nse:.2}, within 0.1 m/s {plain_good:.3} -> {good:.3}"
+    );
+    // Measured: bias 0.068 -> -0.013, NSE 5.80 -> 1.45, share 0.530 -> 0.675.
+    assert!(plain_dz > 0.04, "the plain fit should show the bias");
+    assert!(dz.abs() < 0.03, "corrected bias {dz}");
+    assert!(plain_nse > 3.0);
+    assert!((0.7..2.0).contains(&nse), "corrected NSE {nse}");
+    assert!(good > plain_good + 0.1, "{plain_good} -> {good}");
 }

@@ -1,7 +1,7 @@
 //! Integration tests of tdfa-sim: determinism, and that the simulated radar
 //! looks like radar.
 
-use tdfa_radar::EgoVelocityEstimator;
+use tdfa_radar::{EgoVelocityConfig, EgoVelocityEstimator};
 use tdfa_sim::{Label, SimConfig, SimSequence, simulate};
 
 fn stats(seqs: &[SimSequence]) -> (Vec<usize>, [usize; 4]) {
@@ -100,31 +100,47 @@ fn simulated_radar_looks_like_radar_on_the_demo_preset() {
     // at least 95 % of the scans in the horizontal components. The vertical
     // one rests on the few degrees of elevation that street scenes span, and
     // at 10 m/s the angle noise (1 deg azimuth, 2 deg elevation at 10 dB
-    // SNR) feeds it an errors-in-variables error: in 3D the share is lower
-    // (76 % measured), asserted at 70 % so that a regression shows.
-    let est = EgoVelocityEstimator::new(Default::default()).unwrap();
-    let (mut good_h, mut good_3d, mut failed, mut n) = (0, 0, 0, 0);
-    for s in &seqs {
-        let results = est.estimate_batch(&s.scans, 1);
-        for (r, truth) in results.iter().zip(&s.ego_velocity) {
-            n += 1;
-            match r {
-                Ok(e) => {
-                    let d: Vec<f64> = (0..3).map(|k| e.velocity[k] - truth[k]).collect();
-                    let h = (d[0] * d[0] + d[1] * d[1]).sqrt();
-                    good_h += usize::from(h < 0.1);
-                    good_3d += usize::from((h * h + d[2] * d[2]).sqrt() < 0.1);
+    // SNR, up to 3x more on weak points) feeds it an errors-in-variables
+    // error: in 3D the share is lower (76 % measured), asserted at 70 % so
+    // that a regression shows. Told the sensor's angle noise
+    // (`SensorConfig::angle_noise`), the estimator weighs and corrects for
+    // it: 90 % measured in 3D, asserted at 85 %, with the vz bias (median
+    // +0.035 m/s plain) under 0.02.
+    let share = |config: EgoVelocityConfig| {
+        let est = EgoVelocityEstimator::new(config).unwrap();
+        let (mut good_h, mut good_3d, mut failed, mut n) = (0, 0, 0, 0);
+        let mut dz = Vec::new();
+        for s in &seqs {
+            let results = est.estimate_batch(&s.scans, 1);
+            for (r, truth) in results.iter().zip(&s.ego_velocity) {
+                n += 1;
+                match r {
+                    Ok(e) => {
+                        let d: Vec<f64> = (0..3).map(|k| e.velocity[k] - truth[k]).collect();
+                        let h = (d[0] * d[0] + d[1] * d[1]).sqrt();
+                        good_h += usize::from(h < 0.1);
+                        good_3d += usize::from((h * h + d[2] * d[2]).sqrt() < 0.1);
+                        dz.push(d[2]);
+                    }
+                    Err(_) => failed += 1,
                 }
-                Err(_) => failed += 1,
             }
         }
-    }
-    let pct = |k: usize| 100.0 * k as f64 / n as f64;
+        dz.sort_by(f64::total_cmp);
+        let pct = |k: usize| 100.0 * k as f64 / n as f64;
+        (pct(good_h), pct(good_3d), dz[dz.len() / 2], failed, n)
+    };
+    let (plain_h, plain_3d, plain_dz, failed, n) = share(EgoVelocityConfig::default());
+    let (corr_h, corr_3d, corr_dz, corr_failed, _) = share(EgoVelocityConfig {
+        angle_noise: Some(cfg.sensor.angle_noise()),
+        ..Default::default()
+    });
     eprintln!(
-        "ego-velocity within 0.1 m/s on {:.1} % of {n} demo scans horizontally, {:.1} % in 3D; {failed} estimates failed",
-        pct(good_h),
-        pct(good_3d)
+        "ego-velocity within 0.1 m/s on {n} demo scans: plain {plain_h:.1} % horizontally, {plain_3d:.1} % in 3D, median vz error {plain_dz:+.3}, {failed} failed; with the angle noise {corr_h:.1} %, {corr_3d:.1} %, {corr_dz:+.3}, {corr_failed} failed"
     );
-    assert!(pct(good_h) >= 95.0);
-    assert!(pct(good_3d) >= 70.0);
+    assert!(plain_h >= 95.0);
+    assert!(plain_3d >= 70.0);
+    assert!(corr_h >= 95.0);
+    assert!(corr_3d >= 85.0);
+    assert!(corr_dz.abs() < 0.02, "median vz error {corr_dz}");
 }
