@@ -6,7 +6,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use tdfa::data::Dataset;
 use tdfa::data::formats::{aimotive, vod};
-use tdfa::radar::{EgoVelocityEstimator, Error as RadarError, Observability, RadarScan, scan_rng};
+use tdfa::radar::{
+    AngleNoise, EgoVelocityConfig, EgoVelocityEstimator, Error as RadarError, Observability,
+    RadarScan, scan_rng,
+};
 
 /// What `tdfa ego-velocity` takes.
 #[derive(clap::Args)]
@@ -25,12 +28,53 @@ pub(crate) struct EgoArgs {
     #[arg(long)]
     pub(crate) sequence: Option<String>,
     /// One JSON object a line: file, timestamp, vx, vy, vz, points,
-    /// inliers, status.
+    /// inliers, status, angle_noise_compensated.
     #[arg(long)]
     pub(crate) json: bool,
     /// Seed of RANSAC (per scan).
     #[arg(long, default_value_t = 0)]
     pub(crate) seed: u64,
+    /// The radar's azimuth and elevation noise in degrees, `AZ,EL`: the
+    /// refit then corrects for it (`EgoVelocityConfig::angle_noise`, the
+    /// same for every point). Give the sensor's own figures: a wrong
+    /// noise makes the estimate worse (docs/ARCHITECTURE.md, tdfa-radar).
+    #[arg(long, value_name = "AZ,EL")]
+    pub(crate) angle_noise_deg: Option<String>,
+    /// With --angle-noise-deg: the Doppler noise (m/s) the refit's weights
+    /// assume besides the angle part.
+    #[arg(long, default_value_t = 0.05)]
+    pub(crate) doppler_noise: f64,
+}
+
+/// The estimator's configuration from the flags.
+fn config(a: &EgoArgs) -> Result<EgoVelocityConfig> {
+    let angle_noise = match &a.angle_noise_deg {
+        None => None,
+        Some(text) => {
+            let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+            let [az, el] = parts[..] else {
+                bail!("--angle-noise-deg takes AZ,EL in degrees, got `{text}`");
+            };
+            let deg = |v: &str| -> Result<f64> {
+                v.parse::<f64>()
+                    .map(f64::to_radians)
+                    .with_context(|| format!("--angle-noise-deg: `{v}` is not a number"))
+            };
+            Some(AngleNoise {
+                azimuth_rad: deg(az)?,
+                elevation_rad: deg(el)?,
+                snr: None,
+                doppler_mps: a.doppler_noise,
+            })
+        }
+    };
+    let cfg = EgoVelocityConfig {
+        angle_noise,
+        ..Default::default()
+    };
+    cfg.validate()
+        .context("the flags give an invalid estimator configuration")?;
+    Ok(cfg)
 }
 
 /// One scan's line.
@@ -41,6 +85,8 @@ struct Row {
     points: usize,
     inliers: usize,
     status: String,
+    /// Whether the refit corrected for the angle noise.
+    angle_noise_compensated: bool,
 }
 
 fn estimate(
@@ -50,13 +96,19 @@ fn estimate(
     seed: u64,
     k: usize,
 ) -> Row {
-    let (velocity, inliers, status) = match est.estimate(scan, &mut scan_rng(seed, k)) {
+    let (velocity, inliers, status, compensated) = match est.estimate(scan, &mut scan_rng(seed, k))
+    {
         Ok(e) => {
             let status = match e.observability {
                 Observability::Full => "ok",
                 Observability::Planar { .. } => "planar",
             };
-            (Some(e.velocity), e.inliers.len(), status.to_string())
+            (
+                Some(e.velocity),
+                e.inliers.len(),
+                status.to_string(),
+                e.angle_noise_compensated,
+            )
         }
         Err(e) => {
             let status = match e {
@@ -65,7 +117,7 @@ fn estimate(
                 RadarError::Degenerate { .. } => "degenerate",
                 _ => "failed",
             };
-            (None, 0, status.to_string())
+            (None, 0, status.to_string(), false)
         }
     };
     Row {
@@ -75,6 +127,7 @@ fn estimate(
         points: scan.len(),
         inliers,
         status,
+        angle_noise_compensated: compensated,
     }
 }
 
@@ -91,7 +144,7 @@ fn read(format: &str, path: &Path) -> Result<RadarScan> {
 }
 
 pub(crate) fn ego_velocity(a: &EgoArgs) -> Result<()> {
-    let est = EgoVelocityEstimator::new(Default::default())?;
+    let est = EgoVelocityEstimator::new(config(a)?)?;
     let mut rows = Vec::new();
     match (&a.dataset, a.files.is_empty()) {
         (Some(_), false) => bail!("give radar files or --dataset, not both"),
@@ -131,6 +184,7 @@ pub(crate) fn ego_velocity(a: &EgoArgs) -> Result<()> {
                 "points": r.points,
                 "inliers": r.inliers,
                 "status": r.status,
+                "angle_noise_compensated": r.angle_noise_compensated,
             });
             crate::emit(line)?;
         } else {

@@ -487,6 +487,44 @@ fn ego_velocity_prints_a_json_line_per_scan_and_bad_files_are_one_line_errors() 
         assert!(vx > 0.5 && vx < 25.0, "{l}");
         assert!(l["inliers"].as_u64() <= l["points"].as_u64());
         assert!(l["timestamp"].is_f64() && l["file"].as_str().expect("file").starts_with("1-1/"));
+        assert_eq!(l["angle_noise_compensated"], false);
+    }
+
+    // With the sensor's angle noise the refit corrects for it; a malformed
+    // flag is a one-line error.
+    let out = Command::new(exe)
+        .args(["ego-velocity", "--json", "--sequence", "1-1"])
+        .args(["--angle-noise-deg", "1,2", "--dataset"])
+        .arg(&data)
+        .output()
+        .expect("run tdfa");
+    assert!(out.status.success());
+    let corrected: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .collect();
+    assert_eq!(corrected.len(), lines.len());
+    let compensated = corrected
+        .iter()
+        .filter(|l| l["angle_noise_compensated"] == true)
+        .count();
+    assert!(compensated * 10 > corrected.len() * 9, "{compensated}");
+    for bad in ["1", "1,x", "1,100"] {
+        let out = Command::new(exe)
+            .args([
+                "ego-velocity",
+                "--sequence",
+                "1-1",
+                "--angle-noise-deg",
+                bad,
+            ])
+            .arg("--dataset")
+            .arg(&data)
+            .output()
+            .expect("run tdfa");
+        assert!(!out.status.success(), "{bad}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("angle"), "{bad}: {err}");
     }
 
     // A real View-of-Delft scan when the shared data is there.
