@@ -44,8 +44,10 @@ pub struct AngleNoise {
     /// How the two scale from point to point; `None`: the same for all.
     pub snr: Option<SnrScaling>,
     /// The range-rate noise (m/s) that the refit's weights assume besides
-    /// what the angle noise adds: a point weighs `1 / (sigma_d^2 +
-    /// (v . du/daz)^2 sigma_az^2 + (v . du/del)^2 sigma_el^2)`.
+    /// what the angle noise adds: a point weighs `1 / (sigma_d^2 + f^2 s)`,
+    /// with `f` its SNR factor and `s` the angle noise's Doppler variance
+    /// at factor 1, `(v . du/daz)^2 sigma_az^2 + (v . du/del)^2
+    /// sigma_el^2`, averaged over the inliers.
     pub doppler_mps: f64,
 }
 
@@ -144,12 +146,13 @@ pub struct EgoVelocityConfig {
     /// `(P^T P - sum_i J_i Sigma J_i^T) v = -P^T v_d`, with `J_i` the
     /// direction's derivatives by azimuth and elevation (bias-compensated
     /// least squares, by the normal equations whatever
-    /// [`Self::refit`] says). Where the expected noise is more than half
-    /// the scatter in some direction, the correction is not trusted and
-    /// the plain refit is kept ([`EgoVelocity::angle_noise_compensated`]
-    /// says which). With it, the refit passes also select inliers with a
-    /// threshold widened by each point's angle-induced Doppler error and
-    /// weigh the points by their SNR ([`AngleNoise::snr`]).
+    /// [`Self::refit`] says). With it, the refit passes also select
+    /// inliers with a threshold widened by each point's angle-induced
+    /// Doppler error and weigh the points by their SNR
+    /// ([`AngleNoise::snr`], [`AngleNoise::doppler_mps`]). Where the
+    /// expected noise is more than half the scatter in some direction, the
+    /// correction is not trusted: the weighted refit is solved without it
+    /// ([`EgoVelocity::angle_noise_compensated`] says which).
     ///
     /// The noise has to be the sensor's: told 1 and 2 deg for every point
     /// of the simulated streets, whose noise is 0.3-3x that by SNR,
@@ -513,8 +516,8 @@ impl Prepared {
     /// sigma_az^2 + (v . du/del)^2 sigma_el^2)`. A fixed threshold keeps the
     /// points whose angle errors happened to be small, and the corrected
     /// refit, which expects all of them, then over-corrects (measured on
-    /// synthetic scans at 10 m/s, 1 and 2 deg: a vz bias of -0.10 m/s
-    /// instead of +0.07 uncorrected and 0.00 without the cut).
+    /// synthetic scans at 10 m/s, 1 and 2 deg, before the weights: a vz
+    /// bias of -0.10 m/s against +0.07 uncorrected and 0.00 with no cut).
     fn inliers_with_angle_noise(&self, v: V3, threshold: f64) -> Vec<usize> {
         (0..self.len())
             .filter(|&j| {
@@ -916,7 +919,8 @@ impl EgoVelocityEstimator {
         // bias (measured: the mean normalised squared error was 1.4, the
         // reported variance 40 % too small; it is 0.99 with the passes).
         // Intermediate passes solve the normal equations (a 3 x 3 system);
-        // the configured method solves the final one.
+        // the configured method solves the final one (with angle noise, the
+        // normal equations throughout).
         let thr = cfg.inlier_threshold_mps;
         let select = |v: V3| match cfg.angle_noise {
             Some(_) => prep.inliers_with_angle_noise(v, thr),

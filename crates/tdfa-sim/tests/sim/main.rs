@@ -1,7 +1,8 @@
 //! Integration tests of tdfa-sim: determinism, and that the simulated radar
 //! looks like radar.
 
-use tdfa_radar::{EgoVelocityConfig, EgoVelocityEstimator};
+use tdfa_radar::random::gaussian;
+use tdfa_radar::{EgoVelocityConfig, EgoVelocityEstimator, scan_rng};
 use tdfa_sim::{Label, SimConfig, SimSequence, simulate};
 
 fn stats(seqs: &[SimSequence]) -> (Vec<usize>, [usize; 4]) {
@@ -106,10 +107,16 @@ fn simulated_radar_looks_like_radar_on_the_demo_preset() {
     // (`SensorConfig::angle_noise`), the estimator weighs and corrects for
     // it: 90 % measured in 3D, asserted at 85 %, with the vz bias (median
     // +0.035 m/s plain) under 0.02.
+    // Beside the observed share, the share that each estimate's own
+    // covariance predicts (64 seeded Gaussian draws a scan): an estimator
+    // whose errors match its covariance can do no better than the scans'
+    // information allows.
     let share = |config: EgoVelocityConfig| {
         let est = EgoVelocityEstimator::new(config).unwrap();
         let (mut good_h, mut good_3d, mut failed, mut n) = (0, 0, 0, 0);
         let mut dz = Vec::new();
+        let mut predicted = 0.0;
+        let mut rng = scan_rng(5, 5);
         for s in &seqs {
             let results = est.estimate_batch(&s.scans, 1);
             for (r, truth) in results.iter().zip(&s.ego_velocity) {
@@ -121,6 +128,7 @@ fn simulated_radar_looks_like_radar_on_the_demo_preset() {
                         good_h += usize::from(h < 0.1);
                         good_3d += usize::from((h * h + d[2] * d[2]).sqrt() < 0.1);
                         dz.push(d[2]);
+                        predicted += predicted_share(&e.covariance, 0.1, &mut rng);
                     }
                     Err(_) => failed += 1,
                 }
@@ -128,19 +136,58 @@ fn simulated_radar_looks_like_radar_on_the_demo_preset() {
         }
         dz.sort_by(f64::total_cmp);
         let pct = |k: usize| 100.0 * k as f64 / n as f64;
-        (pct(good_h), pct(good_3d), dz[dz.len() / 2], failed, n)
+        let predicted = 100.0 * predicted / (n - failed) as f64;
+        (
+            pct(good_h),
+            pct(good_3d),
+            dz[dz.len() / 2],
+            predicted,
+            failed,
+            n,
+        )
     };
-    let (plain_h, plain_3d, plain_dz, failed, n) = share(EgoVelocityConfig::default());
-    let (corr_h, corr_3d, corr_dz, corr_failed, _) = share(EgoVelocityConfig {
+    let (plain_h, plain_3d, plain_dz, plain_pred, failed, n) = share(EgoVelocityConfig::default());
+    let (corr_h, corr_3d, corr_dz, corr_pred, corr_failed, _) = share(EgoVelocityConfig {
         angle_noise: Some(cfg.sensor.angle_noise()),
         ..Default::default()
     });
     eprintln!(
-        "ego-velocity within 0.1 m/s on {n} demo scans: plain {plain_h:.1} % horizontally, {plain_3d:.1} % in 3D, median vz error {plain_dz:+.3}, {failed} failed; with the angle noise {corr_h:.1} %, {corr_3d:.1} %, {corr_dz:+.3}, {corr_failed} failed"
+        "ego-velocity within 0.1 m/s on {n} demo scans: plain {plain_h:.1} % horizontally, {plain_3d:.1} % in 3D (its covariances predict {plain_pred:.1} %), median vz error {plain_dz:+.3}, {failed} failed; with the angle noise {corr_h:.1} %, {corr_3d:.1} % ({corr_pred:.1} %), {corr_dz:+.3}, {corr_failed} failed"
+    );
+    // Measured: the plain covariances predict 94.3 % against 76.1 % seen;
+    // the corrected ones 92.0 % against 90.1 %.
+    assert!(
+        (corr_pred - corr_3d).abs() < 5.0,
+        "corrected: {corr_3d} seen, {corr_pred} predicted"
     );
     assert!(plain_h >= 95.0);
     assert!(plain_3d >= 70.0);
     assert!(corr_h >= 95.0);
     assert!(corr_3d >= 85.0);
     assert!(corr_dz.abs() < 0.02, "median vz error {corr_dz}");
+}
+
+/// The probability that a zero-mean Gaussian error of covariance `c` is
+/// shorter than `r`, by 64 draws through its Cholesky factor.
+fn predicted_share(c: &[[f64; 3]; 3], r: f64, rng: &mut tdfa_radar::ChaCha8Rng) -> f64 {
+    let mut l = [[0.0f64; 3]; 3];
+    for j in 0..3 {
+        let d = c[j][j] - (0..j).map(|k| l[j][k] * l[j][k]).sum::<f64>();
+        l[j][j] = d.max(0.0).sqrt();
+        for i in j + 1..3 {
+            let s = c[i][j] - (0..j).map(|k| l[i][k] * l[j][k]).sum::<f64>();
+            l[i][j] = if l[j][j] > 0.0 { s / l[j][j] } else { 0.0 };
+        }
+    }
+    let draws = 64;
+    let inside = (0..draws)
+        .filter(|_| {
+            let z = [gaussian(rng), gaussian(rng), gaussian(rng)];
+            let x: Vec<f64> = (0..3)
+                .map(|i| (0..=i).map(|k| l[i][k] * z[k]).sum::<f64>())
+                .collect();
+            x.iter().map(|v| v * v).sum::<f64>() < r * r
+        })
+        .count();
+    inside as f64 / draws as f64
 }
