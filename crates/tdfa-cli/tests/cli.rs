@@ -509,24 +509,6 @@ fn ego_velocity_prints_a_json_line_per_scan_and_bad_files_are_one_line_errors() 
         .filter(|l| l["angle_noise_compensated"] == true)
         .count();
     assert!(compensated * 10 > corrected.len() * 9, "{compensated}");
-    for bad in ["1", "1,x", "1,100"] {
-        let out = Command::new(exe)
-            .args([
-                "ego-velocity",
-                "--sequence",
-                "1-1",
-                "--angle-noise-deg",
-                bad,
-            ])
-            .arg("--dataset")
-            .arg(&data)
-            .output()
-            .expect("run tdfa");
-        assert!(!out.status.success(), "{bad}");
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains("angle"), "{bad}: {err}");
-    }
-
     // A real View-of-Delft scan when the shared data is there.
     // `../shared/data/real` beside the repository, or `$TDFA_REAL_DATA`.
     let real = std::env::var_os("TDFA_REAL_DATA").map_or_else(
@@ -572,9 +554,21 @@ fn ego_velocity_prints_a_json_line_per_scan_and_bad_files_are_one_line_errors() 
         assert_eq!(line["vz"].as_f64(), Some(0.0), "{line}");
     }
 
-    // A missing file, a file of the wrong format, an unknown format.
+    // A missing file, a file of the wrong format, an unknown format, a
+    // malformed or out-of-range angle noise.
     let short = dir.path().join("short.bin");
     std::fs::write(&short, [0u8; 30]).expect("write");
+    let data = data.to_str().expect("utf-8");
+    let noise = |v| {
+        vec![
+            "--sequence",
+            "1-1",
+            "--dataset",
+            data,
+            "--angle-noise-deg",
+            v,
+        ]
+    };
     for (args, says) in [
         (vec!["--format", "vod", "missing.bin"], "missing.bin"),
         (
@@ -583,6 +577,9 @@ fn ego_velocity_prints_a_json_line_per_scan_and_bad_files_are_one_line_errors() 
         ),
         (vec!["--format", "kitti", "x.bin"], "unknown format"),
         (vec![], "give radar files"),
+        (noise("1"), "angle"),
+        (noise("1,x"), "angle"),
+        (noise("1,100"), "angle"),
     ] {
         let out = Command::new(exe)
             .arg("ego-velocity")

@@ -93,24 +93,33 @@ fn report_accuracy(
 }
 
 fn bench(c: &mut Criterion) {
+    let plain = || EgoVelocityEstimator::new(EgoVelocityConfig::default());
+    let corrected = EgoVelocityEstimator::new(EgoVelocityConfig {
+        angle_noise: Some(AngleNoise {
+            azimuth_rad: AZIMUTH_NOISE_DEG.to_radians(),
+            elevation_rad: ELEVATION_NOISE_DEG.to_radians(),
+            snr: None,
+            doppler_mps: 0.05,
+        }),
+        ..Default::default()
+    });
+    let normal = EgoVelocityEstimator::new(EgoVelocityConfig {
+        refit: RefitMethod::NormalEquations,
+        ..Default::default()
+    });
     let (scans, truth) = scans();
+    let (noisy, noisy_truth) = scans_with(noisy_angles);
+    // Each variant with the scans it is timed on.
     let variants = [
-        (
-            "qr",
-            EgoVelocityEstimator::new(EgoVelocityConfig::default()),
-        ),
-        (
-            "normal_equations",
-            EgoVelocityEstimator::new(EgoVelocityConfig {
-                refit: RefitMethod::NormalEquations,
-                ..Default::default()
-            }),
-        ),
+        ("qr", plain(), &scans, &truth),
+        ("normal_equations", normal, &scans, &truth),
+        ("angle_noise", corrected, &noisy, &noisy_truth),
+        ("qr_noisy_angles", plain(), &noisy, &noisy_truth),
     ];
     let mut group = c.benchmark_group("ego_velocity");
-    for (name, est) in &variants {
+    for (name, est, scans, truth) in &variants {
         let est = est.as_ref().expect("valid config");
-        report_accuracy(name, est, &scans, &truth);
+        report_accuracy(name, est, scans, truth);
         group.throughput(Throughput::Elements(1));
         group.bench_function(BenchmarkId::new("one_scan", name), |b| {
             let mut i = 0;
@@ -120,40 +129,7 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
-    let (noisy, noisy_truth) = scans_with(noisy_angles);
-    let corrected = EgoVelocityEstimator::new(EgoVelocityConfig {
-        angle_noise: Some(AngleNoise {
-            azimuth_rad: AZIMUTH_NOISE_DEG.to_radians(),
-            elevation_rad: ELEVATION_NOISE_DEG.to_radians(),
-            snr: None,
-            doppler_mps: 0.05,
-        }),
-        ..Default::default()
-    })
-    .expect("valid config");
-    let est = EgoVelocityEstimator::new(EgoVelocityConfig::default()).expect("valid config");
-    report_accuracy("qr, noisy angles", &est, &noisy, &noisy_truth);
-    report_accuracy(
-        "angle_noise, noisy angles",
-        &corrected,
-        &noisy,
-        &noisy_truth,
-    );
-    group.throughput(Throughput::Elements(1));
-    group.bench_function(BenchmarkId::new("one_scan", "angle_noise"), |b| {
-        let mut i = 0;
-        b.iter(|| {
-            i = (i + 1) % SCANS;
-            black_box(corrected.estimate(black_box(&noisy[i]), &mut scan_rng(7, i)))
-        })
-    });
-    group.bench_function(BenchmarkId::new("one_scan", "qr_noisy_angles"), |b| {
-        let mut i = 0;
-        b.iter(|| {
-            i = (i + 1) % SCANS;
-            black_box(est.estimate(black_box(&noisy[i]), &mut scan_rng(7, i)))
-        })
-    });
+    let est = plain().expect("valid config");
     group.throughput(Throughput::Elements(SCANS as u64));
     for threads in [1, 2] {
         let pool = rayon::ThreadPoolBuilder::new()

@@ -142,7 +142,7 @@ pub struct EgoVelocityConfig {
     /// `cos(el) e`), so the fitted `vz` picks up about
     /// `vx sigma_el^2 mean(sin el cos el) / var(sin el)`: on the simulated
     /// streets, where most of the scene lies above the radar, +0.035 m/s
-    /// (median) at 10 m/s. The corrected refit solves
+    /// (median over the demo scans). The corrected refit solves
     /// `(P^T P - sum_i J_i Sigma J_i^T) v = -P^T v_d`, with `J_i` the
     /// direction's derivatives by azimuth and elevation (bias-compensated
     /// least squares, by the normal equations whatever
@@ -377,14 +377,13 @@ struct Prepared {
     d: Vec<f32>,
     /// `sum u u^T` over the usable points.
     scatter: M3,
-    /// Each point's angle variances `(sigma_az^2, sigma_el^2)`, with the
-    /// configured angle noise; empty without.
-    angle_var: Vec<[f64; 2]>,
-    /// Each point's SNR factor on those variances (1 without SNR scaling).
+    /// With angle noise (empty without): each point's squared SNR factor on
+    /// the angle variances (1 without SNR scaling).
     angle_factor2: Vec<f64>,
-    /// Each point's direction derivatives by azimuth and by elevation.
+    /// With angle noise: each point's direction derivatives by azimuth and
+    /// by elevation.
     angle_dirs: Vec<(V3, V3)>,
-    /// The angle variances at factor 1.
+    /// The angle variances `(sigma_az^2, sigma_el^2)` at factor 1.
     angle_base_var: [f64; 2],
     /// The range-rate variance the weights assume (0 without angle noise).
     doppler_var: f64,
@@ -403,7 +402,6 @@ impl Prepared {
         ];
         let mut d = Vec::with_capacity(n);
         let with_noise = if noise.is_some() { n } else { 0 };
-        let mut angle_var = Vec::with_capacity(with_noise);
         let mut angle_factor2 = Vec::with_capacity(with_noise);
         let mut angle_dirs = Vec::with_capacity(with_noise);
         for i in 0..n {
@@ -423,13 +421,8 @@ impl Prepared {
             u64.push(dir);
             d.push(vs[i]);
             if let Some(noise) = noise {
-                let f2 = noise.factor(f64::from(rcs[i]), r).powi(2);
-                angle_factor2.push(f2);
+                angle_factor2.push(noise.factor(f64::from(rcs[i]), r).powi(2));
                 angle_dirs.push(angle_derivatives(dir));
-                angle_var.push([
-                    f2 * noise.azimuth_rad.powi(2),
-                    f2 * noise.elevation_rad.powi(2),
-                ]);
             }
         }
         let mut scatter = [[0.0; 3]; 3];
@@ -446,7 +439,6 @@ impl Prepared {
             u64,
             d,
             scatter,
-            angle_var,
             angle_factor2,
             angle_dirs,
             angle_base_var: noise.map_or([0.0; 2], |n| {
@@ -456,15 +448,20 @@ impl Prepared {
         }
     }
 
-    /// The range-rate variance of usable point `j` at velocity `v`: the
-    /// Doppler noise's and what the angle noise adds
-    /// (`(v . du/daz)^2 sigma_az^2 + (v . du/del)^2 sigma_el^2`). Needs
-    /// the angle noise.
+    /// The range-rate variance that the angle noise gives usable point `j`
+    /// at velocity `v` at SNR factor 1: `(v . du/daz)^2 sigma_az^2 +
+    /// (v . du/del)^2 sigma_el^2`. Needs the angle noise.
+    #[inline]
+    fn unit_angle_spread(&self, j: usize, v: V3) -> f64 {
+        let (by_az, by_el) = self.angle_dirs[j];
+        let [va, ve] = self.angle_base_var;
+        va * dot3(v, by_az).powi(2) + ve * dot3(v, by_el).powi(2)
+    }
+
+    /// [`Self::unit_angle_spread`] at the point's own SNR factor.
     #[inline]
     fn angle_spread(&self, j: usize, v: V3) -> f64 {
-        let (by_az, by_el) = self.angle_dirs[j];
-        let [va, ve] = self.angle_var[j];
-        va * dot3(v, by_az).powi(2) + ve * dot3(v, by_el).powi(2)
+        self.angle_factor2[j] * self.unit_angle_spread(j, v)
     }
 
     /// The refit's weights on `set` at velocity `v`: each point's inverse
@@ -475,13 +472,9 @@ impl Prepared {
     /// and biases the corrected fit (measured on synthetic scans at 10 m/s:
     /// -0.041 m/s in vz with per-point spreads, against +0.068 uncorrected).
     fn weights(&self, set: &[usize], v: V3) -> Vec<f64> {
-        let [va, ve] = self.angle_base_var;
         let mean = set
             .iter()
-            .map(|&j| {
-                let (by_az, by_el) = self.angle_dirs[j];
-                va * dot3(v, by_az).powi(2) + ve * dot3(v, by_el).powi(2)
-            })
+            .map(|&j| self.unit_angle_spread(j, v))
             .sum::<f64>()
             / set.len().max(1) as f64;
         set.iter()
@@ -983,6 +976,7 @@ impl EgoVelocityEstimator {
         if selected.len() < required {
             return Err(no_consensus(selected.len(), hyp.iterations));
         }
+        // Empty without angle noise.
         let weights = match cfg.angle_noise {
             Some(_) => prep.weights(&selected, at),
             None => Vec::new(),
@@ -1005,10 +999,10 @@ impl EgoVelocityEstimator {
         let dof = fit_basis.dim;
         // Weighted, the unscaled covariance is in units of the assumed
         // variances and the factor is the reduced chi-square.
-        let fit_rss = if cfg.angle_noise.is_some() {
-            weighted_rss
-        } else {
+        let fit_rss = if weights.is_empty() {
             rss
+        } else {
+            weighted_rss
         };
         let sigma2 = if m > dof {
             fit_rss / (m - dof) as f64
@@ -1094,7 +1088,7 @@ fn moments_of(prep: &Prepared, set: &[usize], weights_at: Option<V3>) -> Moments
         }
         if let Some(&wj) = weights.get(i) {
             let (by_az, by_el) = prep.angle_dirs[j];
-            let [va, ve] = prep.angle_var[j];
+            let [va, ve] = prep.angle_base_var.map(|b| b * prep.angle_factor2[j]);
             for k in 0..3 {
                 w.g[k] -= wj * u[k] * d;
                 for l in k..3 {

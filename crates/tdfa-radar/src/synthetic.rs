@@ -109,7 +109,7 @@ pub fn synthetic_scan(cfg: &SyntheticScanConfig, rng: &mut ChaCha8Rng) -> Synthe
     let v_e = cfg.ego_velocity;
     for i in 0..cfg.points {
         let dynamic = i < n_dynamic;
-        let (u, range, v_rel) = if dynamic {
+        let ((az, el), range, v_rel) = if dynamic {
             let (az0, el0, r0, v_obj) = objects[uniform_index(rng, n_objects)];
             let spread = 3f64.to_radians();
             let az = (az0 + uniform(rng, -spread, spread)).clamp(-az_max, az_max);
@@ -123,7 +123,7 @@ pub fn synthetic_scan(cfg: &SyntheticScanConfig, rng: &mut ChaCha8Rng) -> Synthe
             let range = uniform(rng, cfg.range_m[0], cfg.range_m[1]);
             ((az, el), range, v_e.map(|v| -v))
         };
-        let ((az, el), u) = (u, direction(u.0, u.1));
+        let u = direction(az, el);
         let range = range.max(cfg.range_m[0].max(0.1));
         // eq. (1): the range rate is the relative velocity along the ray.
         let v_r = dot3(u, v_rel) + cfg.doppler_noise_mps * gaussian(rng);
