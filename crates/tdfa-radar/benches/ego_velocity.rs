@@ -9,12 +9,18 @@
 //! scans whose angles carry it (1 deg azimuth, 2 deg elevation, the scene
 //! centred 5 deg above the boresight); the plain refit's accuracy on those
 //! scans is printed beside it.
+//!
+//! `track/*` is the sequence filter on the corrected estimates of 256
+//! noisy-angle scans 0.1 s apart (a smooth speed profile): one online
+//! filter step, and the offline smoother over all 256. Their RMS error
+//! against each scan's own is printed first.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::hint::black_box;
 use tdfa_radar::synthetic::{SyntheticScanConfig, synthetic_scan};
 use tdfa_radar::{
-    AngleNoise, EgoVelocityConfig, EgoVelocityEstimator, RadarScan, RefitMethod, scan_rng,
+    AngleNoise, EgoVelocity, EgoVelocityConfig, EgoVelocityEstimator, EgoVelocityFilter, RadarScan,
+    RefitMethod, TrackConfig, scan_rng, smooth_ego_velocities,
 };
 
 const SCANS: usize = 256;
@@ -141,6 +147,74 @@ fn bench(c: &mut Criterion) {
             |b| b.iter(|| pool.install(|| black_box(est.estimate_batch(black_box(&scans), 7)))),
         );
     }
+    group.finish();
+    bench_track(c, &variants[2].1.as_ref().expect("valid config").clone());
+}
+
+/// The filter and the smoother over a sequence of corrected estimates.
+fn bench_track(c: &mut Criterion, est: &EgoVelocityEstimator) {
+    let (estimates, truth): (Vec<(f64, EgoVelocity)>, Vec<[f64; 3]>) = (0..SCANS)
+        .map(|i| {
+            let t = 0.1 * i as f64;
+            let v = [8.0 + 3.0 * (0.3 * t).sin(), 0.3 * (0.2 * t).cos(), 0.0];
+            let cfg = noisy_angles(SyntheticScanConfig {
+                ego_velocity: v,
+                timestamp_secs: t,
+                ..Default::default()
+            });
+            let s = synthetic_scan(&cfg, &mut scan_rng(2025, i));
+            let e = est
+                .estimate(&s.scan, &mut scan_rng(7, i))
+                .expect("an estimate");
+            ((t, e), v)
+        })
+        .unzip();
+    let config = TrackConfig::default();
+    let smooth = || {
+        smooth_ego_velocities(&config, estimates.iter().map(|(t, e)| (*t, Some(e))))
+            .expect("increasing times")
+    };
+    let rms = |v: &mut dyn Iterator<Item = [f64; 3]>| {
+        let s: f64 = v
+            .zip(&truth)
+            .map(|(a, b)| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>())
+            .sum();
+        (s / SCANS as f64).sqrt()
+    };
+    let mut filter = EgoVelocityFilter::new(config).expect("valid config");
+    let filtered = rms(&mut estimates.iter().map(|(t, e)| {
+        filter
+            .update(*t, Some(e))
+            .expect("increasing times")
+            .expect("tracked")
+            .velocity
+    }));
+    let track = smooth();
+    eprintln!(
+        "track: RMS 3D error per scan {:.4}, filtered {filtered:.4}, smoothed {:.4} m/s over {SCANS} scans; {:?}",
+        rms(&mut estimates.iter().map(|(_, e)| e.velocity)),
+        rms(&mut track.steps.iter().map(|s| s.expect("tracked").velocity)),
+        track.counts
+    );
+    let mut group = c.benchmark_group("track");
+    group.throughput(Throughput::Elements(1));
+    group.bench_function("filter_step", |b| {
+        let mut filter = EgoVelocityFilter::new(config).expect("valid config");
+        let (mut i, mut t0) = (0, 0.0);
+        b.iter(|| {
+            // Times must increase: each pass over the sequence goes on
+            // from where the last ended.
+            if i == SCANS {
+                i = 0;
+                t0 += 0.1 * SCANS as f64;
+            }
+            let (t, e) = &estimates[i];
+            i += 1;
+            black_box(filter.update(t0 + t, Some(black_box(e))))
+        })
+    });
+    group.throughput(Throughput::Elements(SCANS as u64));
+    group.bench_function("smooth_256", |b| b.iter(|| black_box(smooth())));
     group.finish();
 }
 

@@ -82,6 +82,18 @@ pub enum Error {
         reason: String,
     },
 
+    /// A step of a track whose time is not finite or not after the
+    /// previous step's.
+    #[error(
+        "track step at {timestamp_secs} s: times must be finite and increasing (previous step {previous_secs:?} s)"
+    )]
+    Timestamp {
+        /// The step's time.
+        timestamp_secs: f64,
+        /// The previous step's time, if any.
+        previous_secs: Option<f64>,
+    },
+
     /// A rigid transform whose rotation part is not a rotation.
     #[error("not a rotation matrix: {reason}")]
     InvalidRotation {

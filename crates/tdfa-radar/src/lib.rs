@@ -12,6 +12,9 @@
 //!   runs many scans with rayon, equal to the sequential calls.
 //! - [`DynamicSplit`] and [`remove_dynamic_points`]: static and dynamic points
 //!   by the estimate.
+//! - [`EgoVelocityFilter`] and [`smooth_ego_velocities`]: the ego-velocity
+//!   over a sequence of scans, a Kalman filter online and a
+//!   Rauch-Tung-Striebel smoother offline, with gating and restarts counted.
 //! - [`RigidTransform`], [`body_velocity_from_radar`]: the radar's velocity in
 //!   the body frame, with the lever arm of a yaw rate.
 //! - [`synthetic`]: scans with a known ego-velocity, for tests and benchmarks;
@@ -42,6 +45,7 @@ mod linalg;
 pub mod random;
 mod scan;
 pub mod synthetic;
+mod track;
 
 pub use dpr::{Dpr, DynamicSplit, remove_dynamic_points};
 pub use ego::{
@@ -52,6 +56,10 @@ pub use error::{Error, Result};
 pub use frame::{BodyVelocity, RigidTransform, body_velocity_from_radar, radar_velocity_from_body};
 pub use random::scan_rng;
 pub use scan::{MIN_RANGE_M, PointDefect, PointLabel, RadarPoint, RadarScan, SanitizeReport};
+pub use track::{
+    EgoVelocityFilter, SmoothedTrack, StartReason, TrackConfig, TrackCounts, TrackEvent,
+    TrackedVelocity, smooth_ego_velocities,
+};
 
 /// The generator type every seeded function takes.
 pub use rand_chacha::ChaCha8Rng;

@@ -46,6 +46,39 @@ pub(crate) fn mat_mul3(a: &M3, b: &M3) -> M3 {
     c
 }
 
+/// `a + b`.
+pub(crate) fn add3(a: &M3, b: &M3) -> M3 {
+    let mut c = *a;
+    for (row, brow) in c.iter_mut().zip(b) {
+        for (v, w) in row.iter_mut().zip(brow) {
+            *v += w;
+        }
+    }
+    c
+}
+
+/// `a - b`.
+pub(crate) fn sub3(a: &M3, b: &M3) -> M3 {
+    let mut c = *a;
+    for (row, brow) in c.iter_mut().zip(b) {
+        for (v, w) in row.iter_mut().zip(brow) {
+            *v -= w;
+        }
+    }
+    c
+}
+
+/// `(m + m^T) / 2`.
+pub(crate) fn symmetric(m: &M3) -> M3 {
+    let mut s = *m;
+    for i in 0..3 {
+        for j in 0..3 {
+            s[i][j] = 0.5 * (m[i][j] + m[j][i]);
+        }
+    }
+    s
+}
+
 /// Solves `a x = b` for a small fixed size by Gaussian elimination with
 /// partial pivoting; returns `x` and `|det a|`, or `None` when a pivot is
 /// exactly zero or the result is not finite.

@@ -6,6 +6,7 @@ mod bad_input;
 mod props;
 mod real_data;
 mod synthetic;
+mod track;
 mod truth;
 
 use std::path::PathBuf;
