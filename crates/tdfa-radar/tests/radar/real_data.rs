@@ -2,7 +2,10 @@
 //! long-range radars), read by tdfa-data's readers (a dev-dependency).
 
 use anyhow::{Context, Result};
-use tdfa_radar::{DynamicSplit, Observability, RigidTransform, scan_rng};
+use tdfa_radar::{
+    DynamicSplit, EgoVelocity, EgoVelocityFilter, Observability, RigidTransform, TrackConfig,
+    TrackedVelocity, body_velocity_from_radar, scan_rng, smooth_ego_velocities,
+};
 
 use tdfa_data::formats::{aimotive, vod};
 
@@ -80,6 +83,9 @@ fn body_from_sensor(
     Ok(RigidTransform::from_matrix4(m)?)
 }
 
+/// A frame's time with the front and the back radar's estimates.
+type Timed = (f64, EgoVelocity, EgoVelocity);
+
 #[test]
 fn aimotive_front_and_back_radars_agree_in_the_body_frame() -> Result<()> {
     let Some(dir) = crate::real_data_dir("aimotive-highway-night") else {
@@ -103,15 +109,20 @@ fn aimotive_front_and_back_radars_agree_in_the_body_frame() -> Result<()> {
     assert_eq!(frames.len(), 50);
     let est = estimator();
     let mut diffs = Vec::new();
+    let mut estimates: Vec<Timed> = Vec::new();
     for (k, name) in frames.iter().enumerate() {
         let id = name.trim_start_matches("F_LRR_C_");
+        let id = id.trim_end_matches(".json");
+        let t = aimotive::read_frame_timestamp(
+            &dir.join(format!("dynamic/box/3d_body/frame_{id}.json")),
+        )?;
         let front = aimotive::read_radar_frame_with(
             &dir.join("sensor/radar/F_LRR_C").join(name),
             0.0,
             flat,
         )?;
         let back = aimotive::read_radar_frame_with(
-            &dir.join(format!("sensor/radar/B_LRR_C/B_LRR_C_{id}")),
+            &dir.join(format!("sensor/radar/B_LRR_C/B_LRR_C_{id}.json")),
             0.0,
             flat,
         )?;
@@ -138,6 +149,7 @@ fn aimotive_front_and_back_radars_agree_in_the_body_frame() -> Result<()> {
         );
         assert!(fb[0] > 25.0, "{name}: front {fb:?}");
         diffs.push([fb[0] - bb[0], fb[1] - bb[1]]);
+        estimates.push((t, f, b));
     }
     let norm = |d: [f64; 2]| (d[0] * d[0] + d[1] * d[1]).sqrt();
     let mut sorted: Vec<f64> = diffs.iter().map(|&d| norm(d)).collect();
@@ -146,7 +158,10 @@ fn aimotive_front_and_back_radars_agree_in_the_body_frame() -> Result<()> {
     // The mean front-back difference is a constant offset, not per-frame
     // noise: in vy it is what a yaw rate of about 0.02 rad/s (the radars
     // are 4.9 m apart; the sample has no IMU) or a 0.2 deg azimuth
-    // calibration error would give at 30 m/s.
+    // calibration error would give at 30 m/s. The other road users' boxes
+    // put the road's radius at about 15 km (0.002 rad/s), which leaves the
+    // calibration. Per scan, 2 of the 50 frames are off by more than 0.3;
+    // over the sequence (below) none is.
     let mean = [0, 1].map(|c| diffs.iter().map(|d| d[c]).sum::<f64>() / diffs.len() as f64);
     let worst_centred = diffs
         .iter()
@@ -165,5 +180,70 @@ fn aimotive_front_and_back_radars_agree_in_the_body_frame() -> Result<()> {
     assert!(within >= 48, "only {within} of 50 frames within 0.3 m/s");
     assert!(sorted[49] < 0.4, "max {}", sorted[49]);
     assert!(worst_centred < 0.3, "per-frame spread {worst_centred}");
+
+    // Over the sequence (15 Hz), each radar's estimates filtered (online)
+    // and smoothed (offline) on their own, with the acceleration's spread
+    // given in the body frame (TrackConfig's road-vehicle default): the
+    // per-frame noise averages out, the constant offset stays.
+    let config = |tf: &RigidTransform| TrackConfig {
+        body_from_radar: *tf,
+        ..Default::default()
+    };
+    fn front_of(e: &Timed) -> &EgoVelocity {
+        &e.1
+    }
+    fn back_of(e: &Timed) -> &EgoVelocity {
+        &e.2
+    }
+    let pick: [fn(&Timed) -> &EgoVelocity; 2] = [front_of, back_of];
+    let mut filtered = Vec::new();
+    for (k, tf) in [&front_tf, &back_tf].into_iter().enumerate() {
+        let mut filter = EgoVelocityFilter::new(config(tf))?;
+        let mut steps = Vec::new();
+        for e in &estimates {
+            steps.push(filter.update(e.0, Some(pick[k](e)))?);
+        }
+        filtered.push(steps);
+    }
+    let smoothed = [&front_tf, &back_tf]
+        .into_iter()
+        .enumerate()
+        .map(|(k, tf)| {
+            let track = smooth_ego_velocities(
+                &config(tf),
+                estimates.iter().map(|e| (e.0, Some(pick[k](e)))),
+            )?;
+            // One track, every later estimate fused: no gap, no jump.
+            assert_eq!(track.counts.started, 1, "{:?}", track.counts);
+            assert_eq!(track.counts.fused, 49, "{:?}", track.counts);
+            Ok(track.steps)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let agreement = |front: &[Option<TrackedVelocity>], back: &[Option<TrackedVelocity>]| {
+        let mut d: Vec<f64> = front
+            .iter()
+            .zip(back)
+            .map(|(f, b)| {
+                let (f, b) = (f.expect("tracked"), b.expect("tracked"));
+                let fb = body_velocity_from_radar(&front_tf, f.velocity, None);
+                let bb = body_velocity_from_radar(&back_tf, b.velocity, None);
+                (fb[0] - bb[0]).hypot(fb[1] - bb[1])
+            })
+            .collect();
+        d.sort_by(f64::total_cmp);
+        let within = d.iter().filter(|&&v| v < 0.3).count();
+        (d[25], d[49], within)
+    };
+    let (f_median, f_max, f_within) = agreement(&filtered[0], &filtered[1]);
+    let (s_median, s_max, s_within) = agreement(&smoothed[0], &smoothed[1]);
+    eprintln!(
+        "aiMotive over the sequence: filtered median {f_median:.3}, max {f_max:.3} m/s, {f_within} of 50 within 0.3; smoothed {s_median:.3}, {s_max:.3}, {s_within} of 50"
+    );
+    // Measured: filtered 0.103, 0.290, 50 of 50; smoothed 0.086, 0.266, 50
+    // of 50. With 2 m/s^2 of lateral acceleration in the model instead of
+    // 1, 48 and 49 of 50; with 0.5, 50 and 50 (max 0.257, 0.216).
+    assert_eq!(s_within, 50, "smoothed: max {s_max}");
+    assert!(f_within >= 49, "filtered: {f_within} of 50, max {f_max}");
+    assert!(s_median < sorted[25], "smoothed median {s_median}");
     Ok(())
 }

@@ -2,7 +2,10 @@
 //! looks like radar.
 
 use tdfa_radar::random::gaussian;
-use tdfa_radar::{EgoVelocityConfig, EgoVelocityEstimator, scan_rng};
+use tdfa_radar::{
+    EgoVelocityConfig, EgoVelocityEstimator, EgoVelocityFilter, TrackConfig, scan_rng,
+    smooth_ego_velocities,
+};
 use tdfa_sim::{Label, SimConfig, SimSequence, simulate};
 
 fn stats(seqs: &[SimSequence]) -> (Vec<usize>, [usize; 4]) {
@@ -113,47 +116,70 @@ fn simulated_radar_looks_like_radar_on_the_demo_preset() {
     // information allows.
     let share = |config: EgoVelocityConfig| {
         let est = EgoVelocityEstimator::new(config).unwrap();
-        let (mut good_h, mut good_3d, mut failed, mut n) = (0, 0, 0, 0);
+        let mut per_scan = Share::default();
+        let (mut filtered, mut smoothed) = (Share::default(), Share::default());
         let mut dz = Vec::new();
         let mut predicted = 0.0;
         let mut rng = scan_rng(5, 5);
         for s in &seqs {
             let results = est.estimate_batch(&s.scans, 1);
-            for (r, truth) in results.iter().zip(&s.ego_velocity) {
-                n += 1;
-                match r {
-                    Ok(e) => {
-                        let d: Vec<f64> = (0..3).map(|k| e.velocity[k] - truth[k]).collect();
-                        let h = (d[0] * d[0] + d[1] * d[1]).sqrt();
-                        good_h += usize::from(h < 0.1);
-                        good_3d += usize::from((h * h + d[2] * d[2]).sqrt() < 0.1);
-                        dz.push(d[2]);
-                        predicted += predicted_share(&e.covariance, 0.1, &mut rng);
-                    }
-                    Err(_) => failed += 1,
+            let mut filter = EgoVelocityFilter::new(TrackConfig::default()).unwrap();
+            let track = smooth_ego_velocities(
+                &TrackConfig::default(),
+                s.scans
+                    .iter()
+                    .zip(&results)
+                    .map(|(scan, r)| (scan.timestamp_secs(), r.as_ref().ok())),
+            )
+            .unwrap();
+            for (k, (r, truth)) in results.iter().zip(&s.ego_velocity).enumerate() {
+                let e = r.as_ref().ok();
+                per_scan.add(e.map(|e| e.velocity), truth);
+                let f = filter.update(s.scans[k].timestamp_secs(), e).unwrap();
+                filtered.add(f.map(|f| f.velocity), truth);
+                smoothed.add(track.steps[k].map(|f| f.velocity), truth);
+                if let Some(e) = e {
+                    dz.push(e.velocity[2] - truth[2]);
+                    predicted += predicted_share(&e.covariance, 0.1, &mut rng);
                 }
             }
+            // Every scan tracked; few estimates outside the gate (the plain
+
+            // tracks: 3 restarts and 28 rejections over the 12 sequences).
+            let c = track.counts;
+            assert_eq!(c.untracked, 0, "{}: {c:?}", s.name);
+            assert!(c.rejected + c.started <= 10, "{}: {c:?}", s.name);
         }
         dz.sort_by(f64::total_cmp);
-        let pct = |k: usize| 100.0 * k as f64 / n as f64;
-        let predicted = 100.0 * predicted / (n - failed) as f64;
-        (
-            pct(good_h),
-            pct(good_3d),
-            dz[dz.len() / 2],
-            predicted,
-            failed,
-            n,
-        )
+        let predicted = 100.0 * predicted / (per_scan.n - per_scan.failed) as f64;
+        (per_scan, dz[dz.len() / 2], predicted, filtered, smoothed)
     };
-    let (plain_h, plain_3d, plain_dz, plain_pred, failed, n) = share(EgoVelocityConfig::default());
-    let (corr_h, corr_3d, corr_dz, corr_pred, corr_failed, _) = share(EgoVelocityConfig {
+    let (plain, plain_dz, plain_pred, plain_f, plain_s) = share(EgoVelocityConfig::default());
+    let (corr, corr_dz, corr_pred, corr_f, corr_s) = share(EgoVelocityConfig {
         angle_noise: Some(cfg.sensor.angle_noise()),
         ..Default::default()
     });
+    let n = plain.n;
+    let (failed, corr_failed) = (plain.failed, corr.failed);
+    let [plain_h, plain_3d] = plain.pct();
+    let [corr_h, corr_3d] = corr.pct();
     eprintln!(
         "ego-velocity within 0.1 m/s on {n} demo scans: plain {plain_h:.1} % horizontally, {plain_3d:.1} % in 3D (its covariances predict {plain_pred:.1} %), median vz error {plain_dz:+.3}, {failed} failed; with the angle noise {corr_h:.1} %, {corr_3d:.1} % ({corr_pred:.1} %), {corr_dz:+.3}, {corr_failed} failed"
     );
+    let [[pf_h, pf_3d], [ps_h, ps_3d]] = [plain_f.pct(), plain_s.pct()];
+    let [[cf_h, cf_3d], [cs_h, cs_3d]] = [corr_f.pct(), corr_s.pct()];
+    eprintln!(
+        "over each sequence (TrackConfig::default()): plain filtered {pf_h:.1} % / {pf_3d:.1} % in 3D, smoothed {ps_h:.1} / {ps_3d:.1}; corrected filtered {cf_h:.1} / {cf_3d:.1}, smoothed {cs_h:.1} / {cs_3d:.1}"
+    );
+    // Over the sequence, the filter adds what one scan lacks: consecutive
+    // scans 0.1 s apart see almost the same velocity, and a road vehicle's
+    // vertical velocity changes slowly (0.3 m/s^2 in the default model).
+    // Measured: corrected 99.5 % filtered and 100.0 % smoothed in 3D; plain
+    // 91.6 and 95.5 (its vz bias stays).
+    assert!(cf_h >= 99.0 && cs_h >= 99.0);
+    assert!(cf_3d >= 97.0, "filtered 3D {cf_3d}");
+    assert!(cs_3d >= 98.0, "smoothed 3D {cs_3d}");
+    assert!(ps_3d > plain_3d + 10.0, "plain smoothed {ps_3d}");
     // Measured: the plain covariances predict 94.3 % against 76.1 % seen;
     // the corrected ones 92.0 % against 90.1 %.
     assert!(
@@ -165,6 +191,34 @@ fn simulated_radar_looks_like_radar_on_the_demo_preset() {
     assert!(corr_h >= 95.0);
     assert!(corr_3d >= 85.0);
     assert!(corr_dz.abs() < 0.02, "median vz error {corr_dz}");
+}
+
+/// How many scans' velocities are within 0.1 m/s of the truth.
+#[derive(Debug, Default)]
+struct Share {
+    n: usize,
+    failed: usize,
+    good_h: usize,
+    good_3d: usize,
+}
+
+impl Share {
+    fn add(&mut self, v: Option<[f64; 3]>, truth: &[f64; 3]) {
+        self.n += 1;
+        let Some(v) = v else {
+            self.failed += 1;
+            return;
+        };
+        let d: Vec<f64> = (0..3).map(|k| v[k] - truth[k]).collect();
+        let h = d[0].hypot(d[1]);
+        self.good_h += usize::from(h < 0.1);
+        self.good_3d += usize::from(h.hypot(d[2]) < 0.1);
+    }
+
+    /// Horizontally and in 3D, per cent of all scans.
+    fn pct(&self) -> [f64; 2] {
+        [self.good_h, self.good_3d].map(|k| 100.0 * k as f64 / self.n as f64)
+    }
 }
 
 /// The probability that a zero-mean Gaussian error of covariance `c` is
