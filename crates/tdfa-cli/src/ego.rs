@@ -7,8 +7,9 @@ use anyhow::{Context, Result, bail};
 use tdfa::data::Dataset;
 use tdfa::data::formats::{aimotive, vod};
 use tdfa::radar::{
-    AngleNoise, EgoVelocityConfig, EgoVelocityEstimator, Error as RadarError, Observability,
-    RadarScan, scan_rng,
+    AngleNoise, EgoVelocity, EgoVelocityConfig, EgoVelocityEstimator, Error as RadarError,
+    Observability, RadarScan, StartReason, TrackConfig, TrackEvent, TrackedVelocity, scan_rng,
+    smooth_ego_velocities,
 };
 
 /// What `tdfa ego-velocity` takes.
@@ -44,6 +45,13 @@ pub(crate) struct EgoArgs {
     /// assume besides the angle part.
     #[arg(long, default_value_t = 0.05)]
     pub(crate) doppler_noise: f64,
+    /// With --dataset: also smooth each sequence's estimates over time
+    /// (tdfa-radar's Kalman filter and RTS smoother with
+    /// `TrackConfig::default()`, a forward-looking radar on a road
+    /// vehicle); the lines gain the smoothed velocity and what the filter
+    /// did with the scan, and each sequence's counts go to stderr.
+    #[arg(long)]
+    pub(crate) smooth: bool,
 }
 
 /// The estimator's configuration from the flags.
@@ -87,6 +95,8 @@ struct Row {
     status: String,
     /// Whether the refit corrected for the angle noise.
     angle_noise_compensated: bool,
+    /// With --smooth: the smoothed velocity.
+    track: Option<TrackedVelocity>,
 }
 
 fn estimate(
@@ -95,9 +105,9 @@ fn estimate(
     scan: &RadarScan,
     seed: u64,
     k: usize,
-) -> Row {
-    let (velocity, inliers, status, compensated) = match est.estimate(scan, &mut scan_rng(seed, k))
-    {
+) -> (Row, Option<EgoVelocity>) {
+    let result = est.estimate(scan, &mut scan_rng(seed, k));
+    let (velocity, inliers, status, compensated) = match &result {
         Ok(e) => {
             let status = match e.observability {
                 Observability::Full => "ok",
@@ -120,7 +130,7 @@ fn estimate(
             (None, 0, status.to_string(), false)
         }
     };
-    Row {
+    let row = Row {
         file,
         timestamp: scan.timestamp_secs(),
         velocity,
@@ -128,6 +138,20 @@ fn estimate(
         inliers,
         status,
         angle_noise_compensated: compensated,
+        track: None,
+    };
+    (row, result.ok())
+}
+
+/// The name of what the filter did with a scan, for the output lines.
+fn event_name(e: TrackEvent) -> &'static str {
+    match e {
+        TrackEvent::Started(StartReason::First) => "started",
+        TrackEvent::Started(StartReason::Gap { .. }) => "restarted_after_gap",
+        TrackEvent::Started(StartReason::Rejections { .. }) => "restarted_after_rejections",
+        TrackEvent::Fused { .. } => "fused",
+        TrackEvent::Rejected { .. } => "rejected",
+        TrackEvent::Predicted => "predicted",
     }
 }
 
@@ -150,9 +174,14 @@ pub(crate) fn ego_velocity(a: &EgoArgs) -> Result<()> {
         (Some(_), false) => bail!("give radar files or --dataset, not both"),
         (None, true) => bail!("give radar files (with --format) or --dataset DIR"),
         (None, false) => {
+            if a.smooth {
+                bail!(
+                    "--smooth needs timed sequences: give --dataset DIR (`cargo xtask convert` makes one from a recording)"
+                );
+            }
             for (k, path) in a.files.iter().enumerate() {
                 let scan = read(&a.format, path)?;
-                rows.push(estimate(&est, path.display().to_string(), &scan, a.seed, k));
+                rows.push(estimate(&est, path.display().to_string(), &scan, a.seed, k).0);
             }
         }
         (Some(dir), true) => {
@@ -168,8 +197,32 @@ pub(crate) fn ego_velocity(a: &EgoArgs) -> Result<()> {
             };
             for name in names {
                 let seq = ds.read_sequence(&name)?;
+                let first = rows.len();
+                let mut estimates = Vec::with_capacity(seq.scans.len());
                 for (k, scan) in seq.scans.iter().enumerate() {
-                    rows.push(estimate(&est, format!("{name}/{k}"), scan, a.seed, k));
+                    let (row, e) = estimate(&est, format!("{name}/{k}"), scan, a.seed, k);
+                    rows.push(row);
+                    estimates.push((scan.timestamp_secs(), e));
+                }
+                if a.smooth {
+                    let track = smooth_ego_velocities(
+                        &TrackConfig::default(),
+                        estimates.iter().map(|(t, e)| (*t, e.as_ref())),
+                    )
+                    .with_context(|| format!("smoothing sequence {name}"))?;
+                    for (row, step) in rows[first..].iter_mut().zip(track.steps) {
+                        row.track = step;
+                    }
+                    let c = track.counts;
+                    eprintln!(
+                        "{name}: smoothed {} scans: {} fused, {} tracks started, {} estimates outside the gate, {} predicted without an estimate, {} untracked",
+                        estimates.len(),
+                        c.fused,
+                        c.started,
+                        c.rejected,
+                        c.predicted,
+                        c.untracked
+                    );
                 }
             }
         }
@@ -177,7 +230,7 @@ pub(crate) fn ego_velocity(a: &EgoArgs) -> Result<()> {
     for r in &rows {
         let [vx, vy, vz] = r.velocity.map_or([None; 3], |v| v.map(Some));
         if a.json {
-            let line = serde_json::json!({
+            let mut line = serde_json::json!({
                 "file": r.file,
                 "timestamp": r.timestamp.is_finite().then_some(r.timestamp),
                 "vx": vx, "vy": vy, "vz": vz,
@@ -186,11 +239,33 @@ pub(crate) fn ego_velocity(a: &EgoArgs) -> Result<()> {
                 "status": r.status,
                 "angle_noise_compensated": r.angle_noise_compensated,
             });
+            if a.smooth {
+                line["smoothed"] = r.track.map_or(serde_json::Value::Null, |t| {
+                    let [vx, vy, vz] = t.velocity;
+                    let std = [0, 1, 2].map(|k| t.covariance[k][k].sqrt());
+                    serde_json::json!({
+                        "vx": vx, "vy": vy, "vz": vz,
+                        "std": std,
+                        "event": event_name(t.event),
+                    })
+                });
+            }
             crate::emit(line)?;
         } else {
             let v = |c: Option<f64>| c.map_or("-".to_string(), |c| format!("{c:.3}"));
+            let smoothed = match (a.smooth, r.track) {
+                (false, _) => String::new(),
+                (true, None) => "; smoothed: untracked".to_string(),
+                (true, Some(t)) => format!(
+                    "; smoothed [{:.3}, {:.3}, {:.3}] m/s, {}",
+                    t.velocity[0],
+                    t.velocity[1],
+                    t.velocity[2],
+                    event_name(t.event)
+                ),
+            };
             crate::emit(format_args!(
-                "{}: v = [{}, {}, {}] m/s, {} of {} points inliers, {}",
+                "{}: v = [{}, {}, {}] m/s, {} of {} points inliers, {}{smoothed}",
                 r.file,
                 v(vx),
                 v(vy),

@@ -509,6 +509,56 @@ fn ego_velocity_prints_a_json_line_per_scan_and_bad_files_are_one_line_errors() 
         .filter(|l| l["angle_noise_compensated"] == true)
         .count();
     assert!(compensated * 10 > corrected.len() * 9, "{compensated}");
+
+    // Smoothed over the sequence, the velocities are nearer the simulator's
+    // ground truth than each scan's own.
+    let out = Command::new(exe)
+        .args(["ego-velocity", "--json", "--sequence", "1-1"])
+        .args(["--angle-noise-deg", "1,2", "--smooth", "--dataset"])
+        .arg(&data)
+        .output()
+        .expect("run tdfa");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("1-1: smoothed"), "{stderr}");
+    let smoothed: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .collect();
+    assert_eq!(smoothed.len(), lines.len());
+    let truth = tdfa::data::Dataset::open(&data)
+        .and_then(|d| d.read_sequence("1-1"))
+        .expect("read 1-1")
+        .ego_velocity
+        .expect("the simulator writes the ground truth");
+    let (mut raw, mut track, mut n) = (0.0, 0.0, 0);
+    for (l, t) in smoothed.iter().zip(&truth) {
+        let s = &l["smoothed"];
+        let event = s["event"].as_str().expect("every scan is tracked");
+        assert!(
+            ["started", "fused", "rejected", "predicted"].contains(&event),
+            "{l}"
+        );
+        assert_eq!(s["std"].as_array().map(Vec::len), Some(3), "{l}");
+        let err = |o: &serde_json::Value| {
+            let v = ["vx", "vy", "vz"].map(|k| o[k].as_f64());
+            v.iter()
+                .zip(t)
+                .map(|(a, b)| a.map(|a| (a - b).powi(2)))
+                .sum::<Option<f64>>()
+        };
+        if let (Some(r), Some(s)) = (err(l), err(s)) {
+            raw += r;
+            track += s;
+            n += 1;
+        }
+    }
+    let (raw, track) = ((raw / n as f64).sqrt(), (track / n as f64).sqrt());
+    assert!(n * 10 > smoothed.len() * 9, "{n} scans estimated");
+    assert!(
+        track < 0.8 * raw,
+        "RMS error smoothed {track}, per scan {raw}"
+    );
     // A real View-of-Delft scan when the shared data is there.
     // `../shared/data/real` beside the repository, or `$TDFA_REAL_DATA`.
     let real = std::env::var_os("TDFA_REAL_DATA").map_or_else(
@@ -580,6 +630,10 @@ fn ego_velocity_prints_a_json_line_per_scan_and_bad_files_are_one_line_errors() 
         (noise("1"), "angle"),
         (noise("1,x"), "angle"),
         (noise("1,100"), "angle"),
+        (
+            vec!["--smooth", "--format", "vod", "x.bin"],
+            "--smooth needs timed sequences",
+        ),
     ] {
         let out = Command::new(exe)
             .arg("ego-velocity")
