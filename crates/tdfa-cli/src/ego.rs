@@ -215,7 +215,7 @@ pub(crate) fn ego_velocity(a: &EgoArgs) -> Result<()> {
                     }
                     let c = track.counts;
                     eprintln!(
-                        "{name}: smoothed {} scans: {} fused, {} tracks started, {} estimates outside the gate, {} predicted without an estimate, {} untracked",
+                        "{name}: smoothed {} scans: fused {}, tracks started {}, outside the gate {}, predicted without an estimate {}, untracked {}",
                         estimates.len(),
                         c.fused,
                         c.started,
