@@ -172,7 +172,9 @@ pub struct TrackedVelocity {
     pub timestamp_secs: f64,
     /// The radar's velocity in its own frame (m/s).
     pub velocity: [f64; 3],
-    /// Its covariance (m^2/s^2).
+    /// Its covariance (m^2/s^2). A component that no estimate of the track
+    /// observed (vz of a planar radar) stays at the prior's zero with a
+    /// variance of [`TrackConfig::initial_std_mps`] squared and growing.
     pub covariance: [[f64; 3]; 3],
     /// What the step did with the scan's estimate.
     pub event: TrackEvent,
