@@ -49,8 +49,9 @@ pub struct TrackConfig {
     /// restarts from the next one: the velocity changed more than the model
     /// allows (a collision, a wrong extrinsic, a long run of bad scans).
     pub restart_after_rejections: usize,
-    /// A longer gap between two scans (seconds) ends the track; the next
-    /// estimate starts a new one.
+    /// A track that has fused no estimate for longer than this (seconds),
+    /// whether the scans in between had none or were rejected, ends; the
+    /// next estimate starts a new one.
     pub max_gap_secs: f64,
     /// Prior standard deviation (m/s) of a component that the first
     /// estimate of a track does not observe (vz of a planar radar).
@@ -134,7 +135,7 @@ pub enum StartReason {
     First,
     /// The previous track ended at a gap of this many seconds.
     Gap {
-        /// Seconds since the track's last step.
+        /// Seconds since the previous track's last fused estimate.
         secs: f64,
     },
     /// The previous track had this many estimates in a row outside the gate.
@@ -200,6 +201,8 @@ pub struct TrackCounts {
 #[derive(Debug, Clone, Copy)]
 struct State {
     t: f64,
+    /// The time of the last estimate fused (or started from).
+    measured_t: f64,
     x: V3,
     p: M3,
     rejections: usize,
@@ -229,7 +232,7 @@ pub struct EgoVelocityFilter {
     state: Option<State>,
     /// The previous step's time, tracked or not.
     last_step_secs: Option<f64>,
-    /// The last step of a track that a gap ended.
+    /// The last fused estimate of a track that a gap ended.
     ended_secs: Option<f64>,
     counts: TrackCounts,
 }
@@ -282,8 +285,8 @@ impl EgoVelocityFilter {
         let measurement = estimate.map(|e| Measurement::new(e, self.config.measurement_floor_mps));
         // Predict, or end the track at a gap.
         let prior = match self.state {
-            Some(s) if t - s.t > self.config.max_gap_secs => {
-                self.ended_secs = Some(s.t);
+            Some(s) if t - s.measured_t > self.config.max_gap_secs => {
+                self.ended_secs = Some(s.measured_t);
                 None
             }
             Some(s) => {
@@ -342,6 +345,7 @@ impl EgoVelocityFilter {
         self.counts.fused += 1;
         let s = State {
             t,
+            measured_t: t,
             x: fused.x,
             p: fused.p,
             rejections: 0,
@@ -360,6 +364,7 @@ impl EgoVelocityFilter {
         let (x, p) = m.as_state(self.config.initial_std_mps.powi(2));
         let s = State {
             t,
+            measured_t: t,
             x,
             p,
             rejections: 0,

@@ -260,6 +260,22 @@ fn a_gap_ends_the_track_and_missing_estimates_are_predicted() {
 }
 
 #[test]
+fn a_track_does_not_coast_past_the_gap() {
+    // One estimate, then scans without one: predicted for max_gap_secs,
+    // then the track ends.
+    let e = full([5.0, 0.0, 0.0]);
+    let mut f = filter();
+    assert!(f.update(0.0, Some(&e)).unwrap().is_some());
+    let outputs: Vec<bool> = (1..=15)
+        .map(|k| f.update(0.1 * k as f64 + 1e-9, None).unwrap().is_some())
+        .collect();
+    assert_eq!(outputs.iter().filter(|&&o| o).count(), 9, "{outputs:?}");
+    assert!(outputs[..9].iter().all(|&o| o) && outputs[9..].iter().all(|&o| !o));
+    let c = f.counts();
+    assert_eq!((c.predicted, c.untracked), (9, 6), "{c:?}");
+}
+
+#[test]
 fn times_must_be_finite_and_increasing() {
     let e = full([5.0, 0.0, 0.0]);
     let mut f = filter();
