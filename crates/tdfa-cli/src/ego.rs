@@ -46,12 +46,39 @@ pub(crate) struct EgoArgs {
     #[arg(long, default_value_t = 0.05)]
     pub(crate) doppler_noise: f64,
     /// With --dataset: also smooth each sequence's estimates over time
-    /// (tdfa-radar's Kalman filter and RTS smoother with
-    /// `TrackConfig::default()`, a forward-looking radar on a road
-    /// vehicle); the lines gain the smoothed velocity and what the filter
+    /// (tdfa-radar's Kalman filter and RTS smoother; `TrackConfig`'s
+    /// defaults but for --accel-std); the lines gain the smoothed velocity and what the filter
     /// did with the scan, and each sequence's counts go to stderr.
     #[arg(long)]
     pub(crate) smooth: bool,
+    /// With --smooth: the model's acceleration standard deviations in
+    /// m/s^2 along the radar's forward, left and up axes, `FWD,LAT,UP`
+    /// (`TrackConfig::accel_std_mps2`). Lower values smooth more and
+    /// follow quick changes less.
+    #[arg(long, value_name = "FWD,LAT,UP", default_value = "3,1,0.3")]
+    pub(crate) accel_std: String,
+}
+
+/// The sequence smoother's configuration from the flags.
+fn track_config(a: &EgoArgs) -> Result<TrackConfig> {
+    let parts: Vec<&str> = a.accel_std.split(',').map(str::trim).collect();
+    let [fwd, lat, up] = parts[..] else {
+        bail!(
+            "--accel-std takes FWD,LAT,UP in m/s^2, got `{}`",
+            a.accel_std
+        );
+    };
+    let num = |v: &str| -> Result<f64> {
+        v.parse::<f64>()
+            .with_context(|| format!("--accel-std: `{v}` is not a number"))
+    };
+    let cfg = TrackConfig {
+        accel_std_mps2: [num(fwd)?, num(lat)?, num(up)?],
+        ..Default::default()
+    };
+    cfg.validate()
+        .context("--accel-std gives an invalid smoother configuration")?;
+    Ok(cfg)
 }
 
 /// The estimator's configuration from the flags.
@@ -169,6 +196,7 @@ fn read(format: &str, path: &Path) -> Result<RadarScan> {
 
 pub(crate) fn ego_velocity(a: &EgoArgs) -> Result<()> {
     let est = EgoVelocityEstimator::new(config(a)?)?;
+    let track_config = track_config(a)?;
     let mut rows = Vec::new();
     match (&a.dataset, a.files.is_empty()) {
         (Some(_), false) => bail!("give radar files or --dataset, not both"),
@@ -206,7 +234,7 @@ pub(crate) fn ego_velocity(a: &EgoArgs) -> Result<()> {
                 }
                 if a.smooth {
                     let track = smooth_ego_velocities(
-                        &TrackConfig::default(),
+                        &track_config,
                         estimates.iter().map(|(t, e)| (*t, e.as_ref())),
                     )
                     .with_context(|| format!("smoothing sequence {name}"))?;

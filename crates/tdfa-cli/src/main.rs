@@ -105,7 +105,8 @@ enum Command {
         run: experiment::DemoArgs,
     },
     /// The radar's ego-velocity per scan (RANSAC, least-squares refit),
-    /// from radar files or every scan of a dataset.
+    /// from radar files or every scan of a dataset; with --smooth, also
+    /// smoothed over each dataset sequence.
     ///
     /// Example: tdfa ego-velocity --format vod --json radar/training/velodyne/00549.bin
     EgoVelocity(ego::EgoArgs),

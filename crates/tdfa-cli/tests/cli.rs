@@ -634,6 +634,14 @@ fn ego_velocity_prints_a_json_line_per_scan_and_bad_files_are_one_line_errors() 
             vec!["--smooth", "--format", "vod", "x.bin"],
             "--smooth needs timed sequences",
         ),
+        (
+            vec!["--smooth", "--accel-std", "3,1", "--dataset", data],
+            "--accel-std",
+        ),
+        (
+            vec!["--smooth", "--accel-std", "3,1,-1", "--dataset", data],
+            "--accel-std",
+        ),
     ] {
         let out = Command::new(exe)
             .arg("ego-velocity")
