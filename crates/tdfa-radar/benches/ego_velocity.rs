@@ -148,7 +148,7 @@ fn bench(c: &mut Criterion) {
         );
     }
     group.finish();
-    bench_track(c, &variants[2].1.as_ref().expect("valid config").clone());
+    bench_track(c, variants[2].1.as_ref().expect("valid config"));
 }
 
 /// The filter and the smoother over a sequence of corrected estimates.

@@ -14,7 +14,7 @@
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, bad_config};
 use crate::linalg::{
     M3, V3, cross3, dot3, inverse_small, is_positive_definite, lstsq_qr, mat_vec3, solve_small,
     sym_eigen3,
@@ -189,67 +189,61 @@ impl Default for EgoVelocityConfig {
 impl EgoVelocityConfig {
     /// Checks every value's range.
     pub fn validate(&self) -> Result<()> {
-        fn bad(key: &'static str, reason: impl Into<String>) -> Result<()> {
-            Err(Error::InvalidConfig {
-                key,
-                reason: reason.into(),
-            })
-        }
         let open01 = |v: f64| v > 0.0 && v < 1.0;
         if !(self.inlier_threshold_mps.is_finite() && self.inlier_threshold_mps > 0.0) {
-            return bad("inlier_threshold_mps", "must be finite and positive");
+            return bad_config("inlier_threshold_mps", "must be finite and positive");
         }
         if !open01(self.success_probability) {
-            return bad("success_probability", "must be in (0, 1)");
+            return bad_config("success_probability", "must be in (0, 1)");
         }
         if !(0.0..1.0).contains(&self.assumed_outlier_ratio) {
-            return bad("assumed_outlier_ratio", "must be in [0, 1)");
+            return bad_config("assumed_outlier_ratio", "must be in [0, 1)");
         }
         if self.max_iterations == 0 {
-            return bad("max_iterations", "must be at least 1");
+            return bad_config("max_iterations", "must be at least 1");
         }
         if self.min_iterations > self.max_iterations {
-            return bad("min_iterations", "must not exceed max_iterations");
+            return bad_config("min_iterations", "must not exceed max_iterations");
         }
         if self.refine_passes == 0 {
-            return bad("refine_passes", "must be at least 1");
+            return bad_config("refine_passes", "must be at least 1");
         }
         if self.min_inliers < 3 {
-            return bad("min_inliers", "must be at least 3");
+            return bad_config("min_inliers", "must be at least 3");
         }
         if !(0.0..=1.0).contains(&self.min_inlier_ratio) {
-            return bad("min_inlier_ratio", "must be in [0, 1]");
+            return bad_config("min_inlier_ratio", "must be in [0, 1]");
         }
         if !(self.min_sample_det >= 0.0 && self.min_sample_det < 1.0) {
-            return bad("min_sample_det", "must be in [0, 1)");
+            return bad_config("min_sample_det", "must be in [0, 1)");
         }
         if !open01(self.min_eigen_ratio) {
-            return bad("min_eigen_ratio", "must be in (0, 1)");
+            return bad_config("min_eigen_ratio", "must be in (0, 1)");
         }
         if !(self.max_noise_gain.is_finite() && self.max_noise_gain > 0.0) {
-            return bad("max_noise_gain", "must be finite and positive");
+            return bad_config("max_noise_gain", "must be finite and positive");
         }
         let n = self.planar_unobservable_axis;
         let len = dot3(n, n).sqrt();
         if !(len.is_finite() && len > 1e-9) {
-            return bad(
+            return bad_config(
                 "planar_unobservable_axis",
                 "must be a finite non-zero vector",
             );
         }
         if !(0.0..=std::f64::consts::FRAC_PI_2).contains(&self.planar_snap_angle_rad) {
-            return bad("planar_snap_angle_rad", "must be in [0, pi/2]");
+            return bad_config("planar_snap_angle_rad", "must be in [0, pi/2]");
         }
         if let Some(n) = self.angle_noise {
             let ok = |v: f64| (0.0..0.5).contains(&v);
             if !(ok(n.azimuth_rad) && ok(n.elevation_rad)) {
-                return bad(
+                return bad_config(
                     "angle_noise",
                     "each standard deviation must be in [0, 0.5) rad",
                 );
             }
             if !(n.doppler_mps.is_finite() && n.doppler_mps > 0.0) {
-                return bad("angle_noise.doppler_mps", "must be finite and positive");
+                return bad_config("angle_noise.doppler_mps", "must be finite and positive");
             }
             if let Some(snr) = n.snr {
                 let [lo, hi] = snr.factor_range;
@@ -259,7 +253,7 @@ impl EgoVelocityConfig {
                     && lo <= hi
                     && hi.is_finite())
                 {
-                    return bad(
+                    return bad_config(
                         "angle_noise.snr",
                         "needs finite SNRs and 0 < factor_range[0] <= factor_range[1]",
                     );
@@ -923,8 +917,14 @@ impl EgoVelocityEstimator {
         let mut passes = 0;
         // With angle noise, each pass weighs the points by their variance at
         // the previous pass's velocity.
-        let fit_on = |set: &[usize], at: V3| -> Result<(V3, M3, Basis, Moments, bool)> {
-            let moments = moments_of(&prep, set, cfg.angle_noise.map(|_| at));
+        // The weights come back with the fit, so that the final residuals
+        // reuse them when the set did not change.
+        let fit_on = |set: &[usize], at: V3| -> Result<(V3, M3, Basis, Moments, bool, Vec<f64>)> {
+            let weights = match cfg.angle_noise {
+                Some(_) => prep.weights(set, at),
+                None => Vec::new(),
+            };
+            let moments = moments_of(&prep, set, cfg.angle_noise.map(|_| weights.as_slice()));
             let fit_basis = Basis::from_scatter(&moments.scatter, set.len(), cfg)?;
             let fit = if fit_basis.dim == 3 {
                 refit_normal::<3>(&moments, &fit_basis)
@@ -937,12 +937,28 @@ impl EgoVelocityEstimator {
                 eigen_ratio: 0.0,
                 noise_gain: f64::INFINITY,
             })?;
-            Ok((velocity, unscaled_cov, fit_basis, moments, compensated))
+            Ok((
+                velocity,
+                unscaled_cov,
+                fit_basis,
+                moments,
+                compensated,
+                weights,
+            ))
         };
         let mut at = hyp.velocity;
-        let (mut velocity, unscaled_cov, fit_basis, final_moments, compensated, mut selected) = loop {
+        let (
+            mut velocity,
+            unscaled_cov,
+            fit_basis,
+            final_moments,
+            compensated,
+            fit_weights,
+            mut selected,
+        ) = loop {
             passes += 1;
-            let (velocity, unscaled_cov, fit_basis, moments, compensated) = fit_on(&set, at)?;
+            let (velocity, unscaled_cov, fit_basis, moments, compensated, weights) =
+                fit_on(&set, at)?;
             let next = select(velocity);
             if next == set || passes >= cfg.refine_passes || next.len() < required {
                 break (
@@ -951,6 +967,7 @@ impl EgoVelocityEstimator {
                     fit_basis,
                     moments,
                     compensated,
+                    weights,
                     next,
                 );
             }
@@ -976,10 +993,10 @@ impl EgoVelocityEstimator {
         if selected.len() < required {
             return Err(no_consensus(selected.len(), hyp.iterations));
         }
-        // Empty without angle noise.
+        // Empty without angle noise; the last pass's when its set is final.
         let weights = match cfg.angle_noise {
-            Some(_) => prep.weights(&selected, at),
-            None => Vec::new(),
+            Some(_) if selected != set => prep.weights(&selected, at),
+            _ => fit_weights,
         };
         let (mut rss, mut weighted_rss) = (0.0, 0.0);
         for (k, &j) in selected.iter().enumerate() {
@@ -1062,10 +1079,10 @@ struct Weighted {
     angle: M3,
 }
 
-/// The moments of `set`; with `weights_at`, also the weighted ones, each
-/// point weighing its inverse range-rate variance at that velocity.
+/// The moments of `set`; with `weights` (one a point of `set`, from
+/// [`Prepared::weights`]), also the weighted ones.
 #[inline(always)]
-fn moments_of(prep: &Prepared, set: &[usize], weights_at: Option<V3>) -> Moments {
+fn moments_of(prep: &Prepared, set: &[usize], weights: Option<&[f64]>) -> Moments {
     let mut m = Moments {
         scatter: [[0.0; 3]; 3],
         g: [0.0; 3],
@@ -1076,7 +1093,6 @@ fn moments_of(prep: &Prepared, set: &[usize], weights_at: Option<V3>) -> Moments
         g: [0.0; 3],
         angle: [[0.0; 3]; 3],
     };
-    let weights = weights_at.map_or_else(Vec::new, |v| prep.weights(set, v));
     for (i, &j) in set.iter().enumerate() {
         let u = prep.u64[j];
         let d = f64::from(prep.d[j]);
@@ -1086,7 +1102,7 @@ fn moments_of(prep: &Prepared, set: &[usize], weights_at: Option<V3>) -> Moments
                 m.scatter[k][l] += u[k] * u[l];
             }
         }
-        if let Some(&wj) = weights.get(i) {
+        if let Some(&wj) = weights.and_then(|w| w.get(i)) {
             let (by_az, by_el) = prep.angle_dirs[j];
             let [va, ve] = prep.angle_base_var.map(|b| b * prep.angle_factor2[j]);
             for k in 0..3 {
@@ -1105,7 +1121,7 @@ fn moments_of(prep: &Prepared, set: &[usize], weights_at: Option<V3>) -> Moments
             w.angle[k][l] = w.angle[l][k];
         }
     }
-    if weights_at.is_some() {
+    if weights.is_some() {
         m.weighted = Some(w);
     }
     m

@@ -104,3 +104,12 @@ pub enum Error {
 
 /// `Result` with this crate's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// The error of a configuration value out of its range, for the configs'
+/// `validate`.
+pub(crate) fn bad_config(key: &'static str, reason: impl Into<String>) -> Result<()> {
+    Err(Error::InvalidConfig {
+        key,
+        reason: reason.into(),
+    })
+}

@@ -20,7 +20,7 @@
 //! [`TrackCounts`] sums the events.
 
 use crate::ego::{EgoVelocity, Observability};
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, bad_config};
 use crate::frame::RigidTransform;
 use crate::linalg::{
     M3, V3, add3, cross3, dot3, inverse_small, mat_mul3, mat_vec3, sub3, symmetric, transpose3,
@@ -78,30 +78,24 @@ impl Default for TrackConfig {
 impl TrackConfig {
     /// Checks every value's range.
     pub fn validate(&self) -> Result<()> {
-        fn bad(key: &'static str, reason: &str) -> Result<()> {
-            Err(Error::InvalidConfig {
-                key,
-                reason: reason.into(),
-            })
-        }
         let positive = |v: f64| v.is_finite() && v > 0.0;
         if !self.accel_std_mps2.iter().all(|&v| positive(v)) {
-            return bad("accel_std_mps2", "each must be finite and positive");
+            return bad_config("accel_std_mps2", "each must be finite and positive");
         }
         if !positive(self.gate_chi2) {
-            return bad("gate_chi2", "must be finite and positive");
+            return bad_config("gate_chi2", "must be finite and positive");
         }
         if self.restart_after_rejections == 0 {
-            return bad("restart_after_rejections", "must be at least 1");
+            return bad_config("restart_after_rejections", "must be at least 1");
         }
         if !positive(self.max_gap_secs) {
-            return bad("max_gap_secs", "must be finite and positive");
+            return bad_config("max_gap_secs", "must be finite and positive");
         }
         if !positive(self.initial_std_mps) {
-            return bad("initial_std_mps", "must be finite and positive");
+            return bad_config("initial_std_mps", "must be finite and positive");
         }
         if !(self.measurement_floor_mps.is_finite() && self.measurement_floor_mps >= 0.0) {
-            return bad("measurement_floor_mps", "must be finite and not negative");
+            return bad_config("measurement_floor_mps", "must be finite and not negative");
         }
         // The rotation was checked when the transform was built; a
         // hand-written one is checked here.
@@ -507,11 +501,11 @@ impl Measurement {
             Observability::Planar { unobservable_axis } => {
                 let h = plane_basis(unobservable_axis);
                 let z = h.map(|a| dot3(a, e.velocity));
+                let ch = h.map(|a| mat_vec3(&e.covariance, a));
                 let mut r = [[0.0; 2]; 2];
                 for i in 0..2 {
                     for j in 0..2 {
-                        let ca = mat_vec3(&e.covariance, h[j]);
-                        r[i][j] = dot3(h[i], ca);
+                        r[i][j] = dot3(h[i], ch[j]);
                     }
                     r[i][i] += floor;
                 }
