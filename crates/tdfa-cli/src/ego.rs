@@ -47,8 +47,9 @@ pub(crate) struct EgoArgs {
     pub(crate) doppler_noise: f64,
     /// With --dataset: also smooth each sequence's estimates over time
     /// (tdfa-radar's Kalman filter and RTS smoother; `TrackConfig`'s
-    /// defaults but for --accel-std); the lines gain the smoothed velocity and what the filter
-    /// did with the scan, and each sequence's counts go to stderr.
+    /// defaults but for --accel-std); the lines gain the smoothed velocity
+    /// and what the filter did with the scan, and each sequence's counts
+    /// go to stderr.
     #[arg(long)]
     pub(crate) smooth: bool,
     /// With --smooth: the model's acceleration standard deviations in
@@ -59,21 +60,26 @@ pub(crate) struct EgoArgs {
     pub(crate) accel_std: String,
 }
 
+/// `N` comma-separated numbers of a flag, e.g. `--accel-std 3,1,0.3`;
+/// `shape` names them for the error (`FWD,LAT,UP in m/s^2`).
+fn numbers<const N: usize>(flag: &str, shape: &str, text: &str) -> Result<[f64; N]> {
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    if parts.len() != N {
+        bail!("{flag} takes {shape}, got `{text}`");
+    }
+    let mut out = [0.0; N];
+    for (o, v) in out.iter_mut().zip(parts) {
+        *o = v
+            .parse::<f64>()
+            .with_context(|| format!("{flag}: `{v}` is not a number"))?;
+    }
+    Ok(out)
+}
+
 /// The sequence smoother's configuration from the flags.
 fn track_config(a: &EgoArgs) -> Result<TrackConfig> {
-    let parts: Vec<&str> = a.accel_std.split(',').map(str::trim).collect();
-    let [fwd, lat, up] = parts[..] else {
-        bail!(
-            "--accel-std takes FWD,LAT,UP in m/s^2, got `{}`",
-            a.accel_std
-        );
-    };
-    let num = |v: &str| -> Result<f64> {
-        v.parse::<f64>()
-            .with_context(|| format!("--accel-std: `{v}` is not a number"))
-    };
     let cfg = TrackConfig {
-        accel_std_mps2: [num(fwd)?, num(lat)?, num(up)?],
+        accel_std_mps2: numbers("--accel-std", "FWD,LAT,UP in m/s^2", &a.accel_std)?,
         ..Default::default()
     };
     cfg.validate()
@@ -86,18 +92,10 @@ fn config(a: &EgoArgs) -> Result<EgoVelocityConfig> {
     let angle_noise = match &a.angle_noise_deg {
         None => None,
         Some(text) => {
-            let parts: Vec<&str> = text.split(',').map(str::trim).collect();
-            let [az, el] = parts[..] else {
-                bail!("--angle-noise-deg takes AZ,EL in degrees, got `{text}`");
-            };
-            let deg = |v: &str| -> Result<f64> {
-                v.parse::<f64>()
-                    .map(f64::to_radians)
-                    .with_context(|| format!("--angle-noise-deg: `{v}` is not a number"))
-            };
+            let [az, el] = numbers("--angle-noise-deg", "AZ,EL in degrees", text)?;
             Some(AngleNoise {
-                azimuth_rad: deg(az)?,
-                elevation_rad: deg(el)?,
+                azimuth_rad: az.to_radians(),
+                elevation_rad: el.to_radians(),
                 snr: None,
                 doppler_mps: a.doppler_noise,
             })
