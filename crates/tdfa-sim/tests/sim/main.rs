@@ -174,7 +174,7 @@ fn simulated_radar_looks_like_radar_on_the_demo_preset() {
     // Over the sequence, the filter adds what one scan lacks: consecutive
     // scans 0.1 s apart see almost the same velocity, and a road vehicle's
     // vertical velocity changes slowly (0.3 m/s^2 in the default model).
-    // Measured: corrected 99.5 % filtered and 100.0 % smoothed in 3D; plain
+    // Measured: corrected 99.5 % filtered and 99.96 % smoothed in 3D; plain
     // 91.6 and 95.5 (its vz bias stays).
     assert!(cf_h >= 99.0 && cs_h >= 99.0);
     assert!(cf_3d >= 97.0, "filtered 3D {cf_3d}");
