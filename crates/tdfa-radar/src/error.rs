@@ -85,7 +85,8 @@ pub enum Error {
     /// A step of a track whose time is not finite or not after the
     /// previous step's.
     #[error(
-        "track step at {timestamp_secs} s: times must be finite and increasing (previous step {previous_secs:?} s)"
+        "track step at {timestamp_secs} s: times must be finite and increasing{}",
+        .previous_secs.map_or(String::new(), |p| format!(" (the previous step was at {p} s)"))
     )]
     Timestamp {
         /// The step's time.

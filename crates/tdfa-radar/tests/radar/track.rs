@@ -286,6 +286,10 @@ fn times_must_be_finite_and_increasing() {
             matches!(err, Error::Timestamp { previous_secs: Some(p), .. } if p == 1.0),
             "{err}"
         );
+        assert!(
+            err.to_string().ends_with("(the previous step was at 1 s)"),
+            "{err}"
+        );
     }
     // The bad steps changed nothing.
     assert_eq!(f.counts().started, 1);
