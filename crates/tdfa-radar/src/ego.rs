@@ -919,61 +919,52 @@ impl EgoVelocityEstimator {
         // the previous pass's velocity.
         // The weights come back with the fit, so that the final residuals
         // reuse them when the set did not change.
-        let fit_on = |set: &[usize], at: V3| -> Result<(V3, M3, Basis, Moments, bool, Vec<f64>)> {
+        let fit_on = |set: &[usize], at: V3| -> Result<Fit> {
             let weights = match cfg.angle_noise {
                 Some(_) => prep.weights(set, at),
                 None => Vec::new(),
             };
             let moments = moments_of(&prep, set, cfg.angle_noise.map(|_| weights.as_slice()));
-            let fit_basis = Basis::from_scatter(&moments.scatter, set.len(), cfg)?;
-            let fit = if fit_basis.dim == 3 {
-                refit_normal::<3>(&moments, &fit_basis)
+            let basis = Basis::from_scatter(&moments.scatter, set.len(), cfg)?;
+            let fit = if basis.dim == 3 {
+                refit_normal::<3>(&moments, &basis)
             } else {
-                refit_normal::<2>(&moments, &fit_basis)
+                refit_normal::<2>(&moments, &basis)
             };
             let (velocity, unscaled_cov, compensated) = fit.ok_or(Error::Degenerate {
                 points: set.len(),
-                rank: fit_basis.dim - 1,
+                rank: basis.dim - 1,
                 eigen_ratio: 0.0,
                 noise_gain: f64::INFINITY,
             })?;
-            Ok((
+            Ok(Fit {
                 velocity,
                 unscaled_cov,
-                fit_basis,
+                basis,
                 moments,
                 compensated,
                 weights,
-            ))
+            })
         };
         let mut at = hyp.velocity;
-        let (
-            mut velocity,
-            unscaled_cov,
-            fit_basis,
-            final_moments,
-            compensated,
-            fit_weights,
-            mut selected,
-        ) = loop {
+        let (fit, mut selected) = loop {
             passes += 1;
-            let (velocity, unscaled_cov, fit_basis, moments, compensated, weights) =
-                fit_on(&set, at)?;
-            let next = select(velocity);
+            let fit = fit_on(&set, at)?;
+            let next = select(fit.velocity);
             if next == set || passes >= cfg.refine_passes || next.len() < required {
-                break (
-                    velocity,
-                    unscaled_cov,
-                    fit_basis,
-                    moments,
-                    compensated,
-                    weights,
-                    next,
-                );
+                break (fit, next);
             }
             set = next;
-            at = velocity;
+            at = fit.velocity;
         };
+        let Fit {
+            mut velocity,
+            unscaled_cov,
+            basis: fit_basis,
+            moments: final_moments,
+            compensated,
+            weights: fit_weights,
+        } = fit;
         // The weighted, corrected refit is defined on the normal equations;
         // QR would undo it.
         if cfg.refit == RefitMethod::Qr && cfg.angle_noise.is_none() && selected.len() >= required {
@@ -1057,6 +1048,18 @@ impl EgoVelocityEstimator {
             .map(|(i, scan)| self.estimate(scan, &mut scan_rng(seed, i)))
             .collect()
     }
+}
+
+/// One refit pass on a set: the velocity, its unscaled covariance, the
+/// basis it was fitted in, the set's moments, whether the angle-noise
+/// correction applied, and the weights used (empty without angle noise).
+struct Fit {
+    velocity: V3,
+    unscaled_cov: M3,
+    basis: Basis,
+    moments: Moments,
+    compensated: bool,
+    weights: Vec<f64>,
 }
 
 /// Sums over a set of usable points that the refit needs: the direction
