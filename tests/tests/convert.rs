@@ -31,6 +31,7 @@ fn converted_vod_sample_loads_and_gives_ego_velocities() -> Result<()> {
         frame_rate_hz: 10.0,
         train: vec![],
         train_only_scenarios: vec![],
+        validation: vec![],
         sensor: SensorInfo {
             name: "ZF FRGen21".into(),
             azimuth_fov_deg: 100.0,

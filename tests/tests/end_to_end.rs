@@ -45,6 +45,7 @@ fn fit(
     let data = FitData {
         sequences: seqs,
         train_only_scenarios: train_only,
+        validation: &[],
         validate: false,
         query_stride: 1,
     };

@@ -37,6 +37,16 @@ impl Sequence {
         }
     }
 
+    /// Its manifest entry as written: the counts and flags from the data.
+    pub fn stored_info(&self) -> SequenceInfo {
+        SequenceInfo {
+            scans: self.scans.len(),
+            ego_velocity: self.ego_velocity.is_some(),
+            labels: self.labels.is_some(),
+            ..self.info.clone()
+        }
+    }
+
     /// Checks that the per-scan arrays agree.
     pub fn validate(&self) -> Result<()> {
         let n = self.scans.len();
@@ -75,10 +85,24 @@ pub struct Dataset {
 }
 
 impl Dataset {
-    /// Opens the dataset at `root`, reading its manifest.
+    /// Opens the dataset at `root`, reading its manifest. A file, or a
+    /// folder without `manifest.toml`, is an error that says so.
     pub fn open(root: impl Into<PathBuf>) -> Result<Self> {
         let root = root.into();
-        let manifest = Manifest::read(&root.join("manifest.toml"))?;
+        if root.is_file() {
+            return Err(Error::invalid(format!(
+                "{} is a file, not a dataset folder (a folder with manifest.toml)",
+                root.display()
+            )));
+        }
+        let path = root.join("manifest.toml");
+        if root.is_dir() && !path.exists() {
+            return Err(Error::invalid(format!(
+                "{} is not a dataset: it has no manifest.toml",
+                root.display()
+            )));
+        }
+        let manifest = Manifest::read(&path)?;
         Ok(Self { root, manifest })
     }
 
@@ -91,31 +115,55 @@ impl Dataset {
         sequences: &[Sequence],
     ) -> Result<Self> {
         let root = root.into();
-        manifest.sequences.clear();
-        for seq in sequences {
-            seq.validate()?;
-            let mut info = seq.info.clone();
-            info.scans = seq.scans.len();
-            info.ego_velocity = seq.ego_velocity.is_some();
-            info.labels = seq.labels.is_some();
-            manifest.sequences.push(info);
-        }
+        manifest.sequences = sequences.iter().map(Sequence::stored_info).collect();
         manifest.validate(&root.join("manifest.toml"))?;
         for seq in sequences {
-            let dir = root.join("sequences").join(&seq.info.name);
-            write_scan_file(&dir.join("scans.bin"), &seq.scans, seq.labels.as_deref())?;
-            write_poses(&dir.join("poses.csv"), &seq.poses)?;
-            if let Some(e) = &seq.ego_velocity {
-                let rows: Vec<(f64, [f64; 3])> = seq
-                    .scans
-                    .iter()
-                    .map(|s| s.timestamp_secs())
-                    .zip(e.iter().copied())
-                    .collect();
-                write_ego_velocities(&dir.join("ego_velocity.csv"), &rows)?;
+            Self::write_sequence(&root, seq)?;
+        }
+        Self::commit(root, manifest)
+    }
+
+    /// Writes one sequence's files under `root` (each atomically) and
+    /// returns its manifest entry; the dataset does not list it until a
+    /// manifest that does is written ([`Dataset::commit`]). Sequences of
+    /// distinct names may be written in parallel.
+    pub fn write_sequence(root: &Path, seq: &Sequence) -> Result<SequenceInfo> {
+        seq.validate()?;
+        let dir = root.join("sequences").join(&seq.info.name);
+        write_scan_file(&dir.join("scans.bin"), &seq.scans, seq.labels.as_deref())?;
+        write_poses(&dir.join("poses.csv"), &seq.poses)?;
+        if let Some(e) = &seq.ego_velocity {
+            let rows: Vec<(f64, [f64; 3])> = seq
+                .scans
+                .iter()
+                .map(|s| s.timestamp_secs())
+                .zip(e.iter().copied())
+                .collect();
+            write_ego_velocities(&dir.join("ego_velocity.csv"), &rows)?;
+        }
+        Ok(seq.stored_info())
+    }
+
+    /// Writes `manifest` (validated, atomically) as the manifest of the
+    /// sequences already written under `root`: the last step of a write,
+    /// after which the dataset is complete. Every listed sequence's scan
+    /// file must be there and hold the listed number of scans.
+    pub fn commit(root: impl Into<PathBuf>, manifest: Manifest) -> Result<Self> {
+        let root = root.into();
+        let path = root.join("manifest.toml");
+        manifest.validate(&path)?;
+        for s in &manifest.sequences {
+            let scans = root.join("sequences").join(&s.name).join("scans.bin");
+            let found = ScanFile::open(&scans)?.len();
+            if found != s.scans {
+                return Err(Error::corrupt(
+                    &scans,
+                    0,
+                    format!("{found} scans, the manifest would say {}", s.scans),
+                ));
             }
         }
-        manifest.write(&root.join("manifest.toml"))?;
+        manifest.write(&path)?;
         Ok(Self { root, manifest })
     }
 

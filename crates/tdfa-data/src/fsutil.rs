@@ -53,3 +53,30 @@ fn write_atomic_impl(path: &Path, bytes: &[u8], stop: Option<usize>) -> Result<(
 pub fn read(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| Error::io(path, e))
 }
+
+/// Copies `src` to `dst` atomically (a temporary file beside `dst`,
+/// fsync, rename), creating `dst`'s folder.
+pub fn copy_atomic(src: &Path, dst: &Path) -> Result<()> {
+    let dir = dst
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let name = dst
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let result = (|| {
+        std::fs::copy(src, &tmp).map_err(|e| Error::io(src, e))?;
+        std::fs::File::open(&tmp)
+            .and_then(|f| f.sync_all())
+            .map_err(|e| Error::io(&tmp, e))?;
+        std::fs::rename(&tmp, dst).map_err(|e| Error::io(dst, e))
+    })();
+    if result.is_err() {
+        // Best effort: the error that matters is the one returned.
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}

@@ -7,6 +7,8 @@
 //!   `ego_velocity.csv`; the layout is in `docs/dataset-format.md`. Reading
 //!   is strict and bounded (typed errors with the file and byte offset);
 //!   writing is atomic.
+//! - [`check`] and [`merge`]: a dataset checked whole against the format
+//!   and the protocol; datasets converted apart made into one.
 //! - [`evaluation_sets`]: the per-scenario database/query sets and "All",
 //!   with positives within 5 m from a kiddo tree ([`PositionIndex`]).
 //! - [`windows`]: K consecutive scans, never across a time gap.
@@ -25,12 +27,14 @@
 //! assert_eq!(windows(&t, WindowConfig::default()), vec![2, 3, 4]);
 //! ```
 
+mod check;
 mod csv;
 mod dataset;
 mod error;
 pub mod formats;
 pub mod fsutil;
 mod manifest;
+mod merge;
 mod places;
 mod pose;
 pub mod scanfile;
@@ -38,15 +42,19 @@ mod split;
 mod tuples;
 mod window;
 
+pub use check::{CheckOptions, CheckReport, SequenceCheck, check};
 pub use csv::{
     EGO_HEADER, POSES_HEADER, read_ego_velocities, read_poses, write_ego_velocities, write_poses,
 };
 pub use dataset::{Dataset, Sequence};
 pub use error::{Error, Result};
 pub use manifest::{MANIFEST_VERSION, Manifest, SensorInfo, SequenceInfo};
+pub use merge::{MergeOptions, Merged, merge};
 pub use places::PositionIndex;
 pub use pose::{Pose, heading_difference};
-pub use split::{EvalSet, FrameRef, Query, Radii, SequencePoses, evaluation_sets};
+pub use split::{
+    EvalSet, FrameRef, Query, Radii, SequencePoses, Split, evaluation_sets, split_sets,
+};
 pub use tdfa_radar::PointLabel;
 pub use tuples::{NegativeMiner, Tuple, TupleConfig, TupleSampler};
 pub use window::{WindowConfig, window_frames, windows};

@@ -62,6 +62,13 @@ pub struct Manifest {
     /// Scenarios whose traversals are never queried (a training town).
     #[serde(default)]
     pub train_only_scenarios: Vec<u32>,
+    /// The validation split: sequences whose queries pick the best
+    /// checkpoint and any tuned setting, and that the test sets never
+    /// hold (a validation town's later traversals, or a held-out
+    /// traversal of a training town). Empty: no split, and training
+    /// validates on the test queries (and says so).
+    #[serde(default)]
+    pub validation: Vec<String>,
     /// The sensor.
     pub sensor: SensorInfo,
     /// The sequences.
@@ -110,6 +117,22 @@ impl Manifest {
                 return Err(bad(format!("train lists `{t}`, which is not a sequence")));
             }
         }
+        let mut validation = std::collections::BTreeSet::new();
+        for v in &self.validation {
+            if !names.contains(v.as_str()) {
+                return Err(bad(format!(
+                    "validation lists `{v}`, which is not a sequence"
+                )));
+            }
+            if !validation.insert(v.as_str()) {
+                return Err(bad(format!("validation lists `{v}` twice")));
+            }
+            if self.train.contains(v) {
+                return Err(bad(format!(
+                    "`{v}` is listed in both train and validation: the splits must be disjoint"
+                )));
+            }
+        }
         Ok(())
     }
 
@@ -131,6 +154,11 @@ impl Manifest {
         self.validate(path)?;
         let text = toml::to_string_pretty(self).map_err(|e| Error::invalid(e.to_string()))?;
         write_atomic(path, text.as_bytes())
+    }
+
+    /// Whether `name` is in the validation split.
+    pub fn is_validation(&self, name: &str) -> bool {
+        self.validation.iter().any(|v| v == name)
     }
 
     /// The sequence called `name`.

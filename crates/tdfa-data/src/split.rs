@@ -3,7 +3,9 @@
 //! are queries, one set per query sequence (`1-2`, `3-3`, ... as in the
 //! paper's tables); a query's positives are the database frames of its
 //! scenario within a radius (5 m); queries with none are left out and
-//! counted. "All" mixes every scenario's database and every query.
+//! counted. "All" mixes every scenario's database and every query. A
+//! manifest's validation split ([`Split`]) is scored apart from the test
+//! sets and never mixed into them.
 
 use crate::manifest::SequenceInfo;
 use crate::places::PositionIndex;
@@ -75,25 +77,81 @@ pub struct EvalSet {
     pub left_out: usize,
 }
 
+/// Which query sequences a set of evaluation sets scores: the test sets
+/// or the validation split of a manifest (its `validation` list).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Split<'a> {
+    /// Every query sequence except these validation sequences, never in
+    /// a train-only scenario. A scenario whose every query sequence is in
+    /// the validation split is left out whole (its database too).
+    Test {
+        /// The validation split (empty: every query sequence is a test set).
+        validation: &'a [String],
+    },
+    /// Only these sequences' queries, against their scenarios' databases;
+    /// a train-only scenario's held-out traversal included.
+    Validation(&'a [String]),
+}
+
+impl Split<'_> {
+    /// The test sets of a dataset without a validation split.
+    pub const ALL_TESTS: Split<'static> = Split::Test { validation: &[] };
+
+    fn queries(&self, info: &SequenceInfo, train_only_scenarios: &[u32]) -> bool {
+        match self {
+            Split::Test { validation } => {
+                !train_only_scenarios.contains(&info.scenario) && !validation.contains(&info.name)
+            }
+            Split::Validation(names) => names.contains(&info.name),
+        }
+    }
+}
+
 /// Builds one set per query sequence and "All". Sequences of
-/// `train_only_scenarios` are skipped.
+/// `train_only_scenarios` are skipped. The same as [`split_sets`] with
+/// [`Split::ALL_TESTS`].
 pub fn evaluation_sets(
     sequences: &[SequencePoses<'_>],
     train_only_scenarios: &[u32],
     radii: Radii,
 ) -> Vec<EvalSet> {
-    let mut scenarios: Vec<u32> = sequences
-        .iter()
-        .map(|s| s.info.scenario)
-        .filter(|s| !train_only_scenarios.contains(s))
-        .collect();
-    scenarios.sort_unstable();
-    scenarios.dedup();
+    split_sets(sequences, train_only_scenarios, Split::ALL_TESTS, radii)
+}
+
+/// Builds one set per query sequence that `split` selects, and "All"
+/// over them. A scenario's database is its earliest traversal, whatever
+/// the split; a scenario contributes to "All" when it has a selected
+/// query sequence, or (for the test split) when it has no later
+/// traversal at all and is not train-only (a database of distractors).
+pub fn split_sets(
+    sequences: &[SequencePoses<'_>],
+    train_only_scenarios: &[u32],
+    split: Split<'_>,
+    radii: Radii,
+) -> Vec<EvalSet> {
     let database_of = |scenario: u32| -> Option<usize> {
         (0..sequences.len())
             .filter(|&i| sequences[i].info.scenario == scenario)
             .min_by_key(|&i| (sequences[i].info.traversal, i))
     };
+    let selected =
+        |i: usize, db: usize| i != db && split.queries(sequences[i].info, train_only_scenarios);
+    let mut scenarios: Vec<u32> = sequences.iter().map(|s| s.info.scenario).collect();
+    scenarios.sort_unstable();
+    scenarios.dedup();
+    scenarios.retain(|&scenario| {
+        let Some(db) = database_of(scenario) else {
+            return false;
+        };
+        let mut later = (0..sequences.len())
+            .filter(|&i| i != db && sequences[i].info.scenario == scenario)
+            .peekable();
+        let lone = later.peek().is_none();
+        let any = later.any(|i| selected(i, db));
+        any || (lone
+            && matches!(split, Split::Test { .. })
+            && !train_only_scenarios.contains(&scenario))
+    });
     let mut sets = Vec::new();
     let mut all_db = Vec::new();
     let mut all_db_scenario = Vec::new();
@@ -106,7 +164,7 @@ pub fn evaluation_sets(
             .map(|scan| FrameRef { sequence: db, scan })
             .collect();
         let queries: Vec<FrameRef> = (0..sequences.len())
-            .filter(|&i| i != db && sequences[i].info.scenario == scenario)
+            .filter(|&i| sequences[i].info.scenario == scenario && selected(i, db))
             .flat_map(|i| {
                 (0..sequences[i].poses.len()).map(move |scan| FrameRef { sequence: i, scan })
             })
@@ -114,7 +172,8 @@ pub fn evaluation_sets(
         let scen = vec![scenario; database.len()];
         let index = position_index(sequences, &database);
         // One set per query sequence, as the paper's tables report them.
-        for q in (0..sequences.len()).filter(|&i| i != db && sequences[i].info.scenario == scenario)
+        for q in (0..sequences.len())
+            .filter(|&i| sequences[i].info.scenario == scenario && selected(i, db))
         {
             let frames: Vec<FrameRef> = queries
                 .iter()

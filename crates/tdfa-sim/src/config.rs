@@ -155,6 +155,9 @@ pub struct SimConfig {
     pub scenarios: Vec<ScenarioSpec>,
     /// Sequences that train (names `scenario-traversal`).
     pub train: Vec<String>,
+    /// Sequences of the validation split (the dataset manifest's
+    /// `validation`); empty in every preset for now.
+    pub validation: Vec<String>,
 }
 
 impl Default for WorldConfig {
@@ -289,6 +292,7 @@ impl SimConfig {
                 train_only: false,
             }],
             train: vec!["1-1".into()],
+            validation: vec![],
         }
     }
 
@@ -327,6 +331,7 @@ impl SimConfig {
             traffic: TrafficConfig::default(),
             scenarios,
             train: vec!["4-1".into(), "4-2".into(), "4-3".into()],
+            validation: vec![],
         }
     }
 
@@ -368,6 +373,7 @@ impl SimConfig {
                 },
             ],
             train: vec!["1-1".into()],
+            validation: vec![],
         }
     }
 

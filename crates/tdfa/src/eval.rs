@@ -5,7 +5,7 @@
 //! ([`descriptor_report`]) see the same databases and the same queries.
 
 use tdfa_baselines::{ScanContextConfig, ScanContextDatabase};
-use tdfa_data::{EvalSet, FrameRef, Radii, Sequence, SequencePoses, evaluation_sets};
+use tdfa_data::{EvalSet, FrameRef, Radii, Sequence, SequencePoses, Split, split_sets};
 use tdfa_radar::RadarScan;
 use tdfa_retrieval::{Backend, DescriptorIndex, Exclude, QueryResult, Report, SetReport, evaluate};
 
@@ -28,15 +28,54 @@ pub struct EvalPlan {
 }
 
 impl EvalPlan {
-    /// The plan for `sequences`, never querying `train_only_scenarios`.
+    /// The plan for `sequences`, never querying `train_only_scenarios`:
+    /// every query sequence is a test set ([`Split::ALL_TESTS`]).
     pub fn new(
         sequences: &[Sequence],
         train_only_scenarios: &[u32],
         radii: Radii,
         query_stride: usize,
     ) -> Self {
+        Self::with_split(
+            sequences,
+            train_only_scenarios,
+            Split::ALL_TESTS,
+            radii,
+            query_stride,
+        )
+    }
+
+    /// The test sets of a dataset: its train-only scenarios never queried,
+    /// its validation split left out.
+    pub fn test_sets(
+        sequences: &[Sequence],
+        manifest: &tdfa_data::Manifest,
+        radii: Radii,
+        query_stride: usize,
+    ) -> Self {
+        let split = Split::Test {
+            validation: &manifest.validation,
+        };
+        Self::with_split(
+            sequences,
+            &manifest.train_only_scenarios,
+            split,
+            radii,
+            query_stride,
+        )
+    }
+
+    /// The plan of one split of `sequences`: the test sets without the
+    /// manifest's validation sequences, or the validation split alone.
+    pub fn with_split(
+        sequences: &[Sequence],
+        train_only_scenarios: &[u32],
+        split: Split<'_>,
+        radii: Radii,
+        query_stride: usize,
+    ) -> Self {
         let poses: Vec<SequencePoses<'_>> = sequences.iter().map(Sequence::poses_view).collect();
-        let mut sets = evaluation_sets(&poses, train_only_scenarios, radii);
+        let mut sets = split_sets(&poses, train_only_scenarios, split, radii);
         for set in &mut sets {
             set.queries = set
                 .queries

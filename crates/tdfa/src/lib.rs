@@ -135,6 +135,7 @@ pub fn manifest_for(cfg: &sim::SimConfig) -> Manifest {
             .filter(|s| s.train_only)
             .map(|s| s.scenario)
             .collect(),
+        validation: cfg.validation.clone(),
         sensor: SensorInfo {
             name: "tdfa-sim 4D radar".into(),
             azimuth_fov_deg: 2.0 * cfg.sensor.azimuth_half_fov_rad.to_degrees(),

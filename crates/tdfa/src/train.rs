@@ -203,6 +203,11 @@ pub struct FitData<'a> {
     pub sequences: &'a [Sequence],
     /// Scenarios never queried.
     pub train_only_scenarios: &'a [u32],
+    /// The manifest's validation split: when it names sequences, each
+    /// epoch is validated on their queries alone; when empty, on the
+    /// test queries (every query sequence), which makes "best"
+    /// optimistic. The epoch record says which (`validated_on`).
+    pub validation: &'a [String],
     /// Whether to evaluate after each epoch.
     pub validate: bool,
     /// Every how many queries one is evaluated.
@@ -543,7 +548,8 @@ impl Trainer {
     /// run where it stopped), writing one JSON object a line to `log`: a
     /// `step` record per step (step, epoch, lr, loss) and an `epoch` record
     /// per epoch (mean loss and, with `validate`, Recall@1 of the "All" set
-    /// on every `query_stride`-th query). After each epoch it saves the
+    /// on every `query_stride`-th query of the validation split, or of the
+    /// test queries where the dataset has none). After each epoch it saves the
     /// `latest` checkpoint in `dir`, and `best` when Recall@1 improved.
     /// Steps and validation are reported to `progress` (phases
     /// `"training"`, in steps, and `"describing"`).
@@ -579,9 +585,15 @@ impl Trainer {
             let mean = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
             let mut metrics = std::collections::BTreeMap::from([("loss".to_string(), mean)]);
             let recall = if data.validate {
-                let plan = EvalPlan::new(
+                let split = if data.validation.is_empty() {
+                    tdfa_data::Split::ALL_TESTS
+                } else {
+                    tdfa_data::Split::Validation(data.validation)
+                };
+                let plan = EvalPlan::with_split(
                     data.sequences,
                     data.train_only_scenarios,
+                    split,
                     self.cfg.tuple.radii,
                     data.query_stride,
                 );
@@ -598,8 +610,14 @@ impl Trainer {
             if let Some(r) = recall {
                 metrics.insert("recall@1".to_string(), r);
             }
+            let validated_on = match (data.validate, data.validation.is_empty()) {
+                (false, _) => serde_json::Value::Null,
+                (true, true) => "test queries".into(),
+                (true, false) => "validation split".into(),
+            };
             let line = serde_json::json!({
                 "kind": "epoch", "epoch": epoch, "loss": mean, "recall@1": recall,
+                "validated_on": validated_on,
             });
             writeln!(log, "{line}").map_err(io)?;
             self.save(dir, "latest", metrics.clone())?;

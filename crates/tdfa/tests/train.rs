@@ -103,6 +103,7 @@ fn fit_logs_every_step_and_epoch_and_keeps_latest_and_best() {
     let data = tdfa::FitData {
         sequences: &seqs,
         train_only_scenarios: &[],
+        validation: &[],
         validate: true,
         query_stride: 10,
     };
@@ -313,6 +314,7 @@ fn a_fitted_whitening_is_kept_in_the_checkpoint_and_whitens_what_the_describer_g
     let data = tdfa::FitData {
         sequences: &seqs,
         train_only_scenarios: &[],
+        validation: &[],
         validate: false,
         query_stride: 10,
     };

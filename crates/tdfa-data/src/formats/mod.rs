@@ -2,7 +2,8 @@
 //! with the file and byte offset, and no allocation beyond what the file
 //! holds. So far: View-of-Delft radar scans, KITTI calibration and VoD
 //! poses; aiMotive radar frames and calibration; PCD (ascii, binary,
-//! binary_compressed; nuScenes radar fields); TUM, KITTI and GPS poses.
+//! binary_compressed; nuScenes radar fields); TUM, KITTI and GPS poses;
+//! scan times (`times.txt`).
 
 pub mod aimotive;
 pub mod mcap;
@@ -10,6 +11,7 @@ pub mod pcd;
 pub mod poses;
 pub mod ros;
 pub mod rosbag;
+pub mod times;
 pub mod vod;
 
 use std::path::Path;

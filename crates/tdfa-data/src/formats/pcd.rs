@@ -527,3 +527,58 @@ pub fn read_dir(dir: &Path, map: &FieldMap, rate_hz: f64) -> Result<Vec<RadarSca
         })
         .collect()
 }
+
+/// Every `*.pcd` of a folder of numbered scans, in the order of the
+/// number in each name (so that `2.pcd` comes before `10.pcd`), timed by
+/// the lines of `times` ([`super::times::read_times`]): the k-th scan by
+/// the k-th time. A name without a number, two files of one number, or a
+/// count that differs from the times file's are errors naming the file.
+pub fn read_dir_with_times(dir: &Path, map: &FieldMap, times: &Path) -> Result<Vec<RadarScan>> {
+    let t = super::times::read_times(times)?;
+    let mut numbered: Vec<(u64, String)> = Vec::new();
+    for stem in super::names_in(dir, "", ".pcd")? {
+        let n = last_number(&stem).ok_or_else(|| {
+            Error::invalid(format!(
+                "{}: no number in the name to order the scan by",
+                dir.join(format!("{stem}.pcd")).display()
+            ))
+        })?;
+        numbered.push((n, stem));
+    }
+    numbered.sort();
+    if let Some(w) = numbered.windows(2).find(|w| w[0].0 == w[1].0) {
+        return Err(Error::invalid(format!(
+            "{}: {}.pcd and {}.pcd carry the same number {}",
+            dir.display(),
+            w[0].1,
+            w[1].1,
+            w[0].0
+        )));
+    }
+    if numbered.len() != t.len() {
+        return Err(Error::corrupt(
+            times,
+            0,
+            format!(
+                "{} times for {} PCD files in {} (one line per scan)",
+                t.len(),
+                numbered.len(),
+                dir.display()
+            ),
+        ));
+    }
+    numbered
+        .iter()
+        .zip(t)
+        .map(|((_, stem), t)| read_pcd(&dir.join(format!("{stem}.pcd")), map, t))
+        .collect()
+}
+
+/// The last run of digits of a name, as a number.
+fn last_number(stem: &str) -> Option<u64> {
+    let end = stem.rfind(|c: char| c.is_ascii_digit())? + 1;
+    let start = stem[..end]
+        .rfind(|c: char| !c.is_ascii_digit())
+        .map_or(0, |k| k + 1);
+    stem[start..end].parse().ok()
+}

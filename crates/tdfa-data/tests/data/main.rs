@@ -10,6 +10,7 @@ mod malformed;
 mod mcap;
 mod protocol;
 mod ros;
+mod sets;
 
 use tdfa_data::{MANIFEST_VERSION, Manifest, Pose, SensorInfo, Sequence, SequenceInfo};
 use tdfa_radar::{RadarPoint, RadarScan};
@@ -22,6 +23,7 @@ pub fn manifest(name: &str) -> Manifest {
         frame_rate_hz: 10.0,
         train: vec![],
         train_only_scenarios: vec![],
+        validation: vec![],
         sensor: SensorInfo {
             name: "test".into(),
             azimuth_fov_deg: 112.0,
