@@ -2,6 +2,7 @@
 //! `.cargo/config.toml`). One module per command.
 
 mod convert;
+mod plan;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -19,8 +20,16 @@ enum Command {
     Convert(convert::Args),
 }
 
-fn main() -> Result<()> {
-    match Cli::parse().command {
+fn main() -> std::process::ExitCode {
+    let result: Result<()> = match Cli::parse().command {
         Command::Convert(args) => convert::run(&args),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        // One line: the error and its causes, as the `tdfa` command prints them.
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
     }
 }

@@ -4,7 +4,6 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use tdfa::data::Dataset;
 use tdfa::data::formats::{aimotive, vod};
 use tdfa::radar::{
     AngleNoise, EgoVelocity, EgoVelocityConfig, EgoVelocityEstimator, Error as RadarError,
@@ -181,6 +180,20 @@ fn event_name(e: TrackEvent) -> &'static str {
 }
 
 fn read(format: &str, path: &Path) -> Result<RadarScan> {
+    if path.is_dir() {
+        if path.join("manifest.toml").is_file() {
+            bail!(
+                "{} is a dataset folder: pass it as --dataset {}",
+                path.display(),
+                path.display()
+            );
+        }
+        bail!(
+            "{} is a folder: give radar files (e.g. {}/*.bin) or a dataset as --dataset DIR",
+            path.display(),
+            path.display()
+        );
+    }
     Ok(match format {
         "vod" => vod::read_radar_bin(path, f64::NAN)?.scan,
         // Elevations are ignored for a radar whose calibration (found from
@@ -211,7 +224,7 @@ pub(crate) fn ego_velocity(a: &EgoArgs) -> Result<()> {
             }
         }
         (Some(dir), true) => {
-            let ds = Dataset::open(dir).with_context(|| format!("opening {}", dir.display()))?;
+            let ds = crate::dataset::open(dir, "--dataset")?;
             let names: Vec<String> = match &a.sequence {
                 Some(s) => vec![s.clone()],
                 None => ds

@@ -256,7 +256,7 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
     let (ds, seqs) = load(&dataset)?;
     let train = training(&ds)?;
     let train_only = ds.manifest().train_only_scenarios.clone();
-    let plan = EvalPlan::new(&seqs, &train_only, Radii::default(), a.query_stride);
+    let plan = EvalPlan::test_sets(&seqs, ds.manifest(), Radii::default(), a.query_stride);
     println!(
         "protocol: {} sets, {} queries (every {} of each set), {} frames described per model",
         plan.sets.len(),
@@ -273,12 +273,7 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
         let dir = out.join("held-out-dataset");
         simulated(&dir, &a.world, &held_out_config(&a.world, a.seed)?)?;
         let (hds, hseqs) = load(&dir)?;
-        let hplan = EvalPlan::new(
-            &hseqs,
-            &hds.manifest().train_only_scenarios,
-            Radii::default(),
-            a.query_stride,
-        );
+        let hplan = EvalPlan::test_sets(&hseqs, hds.manifest(), Radii::default(), a.query_stride);
         Some((hseqs, hplan))
     } else {
         None
@@ -317,6 +312,7 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
         let data = FitData {
             sequences: &seqs,
             train_only_scenarios: &train_only,
+            validation: &ds.manifest().validation,
             validate: false,
             query_stride: a.query_stride,
         };

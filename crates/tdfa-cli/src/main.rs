@@ -7,6 +7,7 @@
 
 mod alloc;
 mod bench;
+mod dataset;
 mod ego;
 mod experiment;
 mod map;
@@ -146,6 +147,29 @@ enum Command {
     ///
     /// Example: tdfa whiten --dataset target/demo --run target/run --checkpoint best
     Whiten(train::WhitenArgs),
+    /// Check a dataset before training, or merge datasets converted apart.
+    ///
+    /// Example: tdfa dataset check target/demo
+    Dataset {
+        #[command(subcommand)]
+        command: DatasetCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum DatasetCommand {
+    /// Read a dataset whole and check it against the format and the
+    /// protocol; print per sequence its role, scans, time span, path
+    /// length, windows and the queries with a database scan within 5 m.
+    /// Exit 1 on any problem.
+    ///
+    /// Example: tdfa dataset check target/demo
+    Check(dataset::CheckArgs),
+    /// Merge datasets converted separately into a new one (files copied,
+    /// roles kept, the manifest last).
+    ///
+    /// Example: tdfa dataset merge merged/ place1/ place2/ --renumber-scenarios
+    Merge(dataset::MergeArgs),
 }
 
 #[derive(Subcommand)]
@@ -231,6 +255,10 @@ fn run(command: Command) -> Result<()> {
             } => map::query(&map, &dataset, &sequences, top, json),
         },
         Command::Bench(a) => bench::bench(&a),
+        Command::Dataset { command } => match command {
+            DatasetCommand::Check(a) => dataset::check_cmd(&a),
+            DatasetCommand::Merge(a) => dataset::merge_cmd(&a),
+        },
         Command::Demo { run } => experiment::run(experiment::Experiment::Demo, &run),
         Command::Experiment { name, run } => {
             let which = experiment::Experiment::named(&name)?;
@@ -266,7 +294,7 @@ fn run(command: Command) -> Result<()> {
             out,
             size,
         } => {
-            let ds = tdfa::data::Dataset::open(&dataset)?;
+            let ds = dataset::open(&dataset, "--dataset")?;
             let seq = ds.read_sequence(&sequence)?;
             let k = scan.unwrap_or(seq.scans.len() / 2);
             if k >= seq.scans.len() {

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use tdfa::Describer;
-use tdfa::data::{Dataset, Sequence};
+use tdfa::data::Sequence;
 use tdfa::retrieval::{Backend, DescriptorIndex, Exclude};
 
 use crate::progress::Bars;
@@ -37,7 +37,7 @@ pub(crate) struct Source {
 /// The named sequences of a dataset (all when none are named) with their
 /// positions in the manifest.
 fn sequences(dataset: &Path, names: &[String]) -> Result<(Vec<Sequence>, Vec<usize>)> {
-    let ds = Dataset::open(dataset).with_context(|| format!("opening {}", dataset.display()))?;
+    let ds = crate::dataset::open(dataset, "--dataset")?;
     let all: Vec<String> = ds
         .manifest()
         .sequences

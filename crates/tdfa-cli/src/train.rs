@@ -9,7 +9,7 @@ use tdfa::{Augment, DescribePath, Describer, FitData, ModelConfig, TrainConfig, 
 
 /// The dataset's sequences, in manifest order.
 pub(crate) fn load(dataset: &Path) -> Result<(Dataset, Vec<Sequence>)> {
-    let ds = Dataset::open(dataset).with_context(|| format!("opening {}", dataset.display()))?;
+    let ds = crate::dataset::open(dataset, "--dataset")?;
     let seqs = ds
         .manifest()
         .sequences
@@ -142,6 +142,7 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
     let data = FitData {
         sequences: &seqs,
         train_only_scenarios: &ds.manifest().train_only_scenarios,
+        validation: &ds.manifest().validation,
         validate: !a.no_validate,
         query_stride: a.query_stride,
     };
@@ -218,9 +219,9 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
         "TDFANet ({name}{label}{whitening}) on {}",
         dataset.display()
     );
-    let plan = tdfa::eval::EvalPlan::new(
+    let plan = tdfa::eval::EvalPlan::test_sets(
         &seqs,
-        &ds.manifest().train_only_scenarios,
+        ds.manifest(),
         tdfa::data::Radii::default(),
         a.query_stride,
     );

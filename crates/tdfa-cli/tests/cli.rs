@@ -849,3 +849,81 @@ fn gated_tdfanet_beats_scancontext_in_the_demo() {
         "TDFANet {tdfanet} against ScanContext {scancontext} All Recall@1\n{stdout}"
     );
 }
+
+/// Runs `tdfa ARGS`; (success, stdout, stderr).
+fn tdfa(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_tdfa"))
+        .args(args)
+        .output()
+        .expect("run tdfa");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn dataset_check_prints_the_demo_table_and_fails_on_a_query_without_a_database() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let demo = dir.path().join("demo");
+    let demo = demo.to_str().expect("utf-8");
+    let (ok, _, err) = tdfa(&["simulate", "--preset", "demo", "--out", demo]);
+    assert!(ok, "{err}");
+    let (ok, out, err) = tdfa(&["dataset", "check", demo]);
+    assert!(ok, "{out}{err}");
+    assert!(out.contains("| sequence | role | scans |"), "{out}");
+    assert!(out.contains("| 1-1 | database | 406 |"), "{out}");
+    assert!(out.contains("| 4-2 | train, train-only |"), "{out}");
+    // Every demo query sequence has its queries within 5 m of a database scan.
+    assert!(
+        out.contains("| 1-2 | test query | 339 |") && out.contains("339 of 339 |"),
+        "{out}"
+    );
+    assert!(out.contains("no validation split"), "{out}");
+
+    // A merge of a dataset with a folder that is none names it.
+    let (ok, out, err) = tdfa(&[
+        "dataset",
+        "merge",
+        dir.path().join("merged").to_str().expect("utf-8"),
+        demo,
+        dir.path().join("absent").to_str().expect("utf-8"),
+    ]);
+    assert!(!ok && err.contains("absent"), "{out}{err}");
+
+    // A query sequence without its database: town 3's second traversal alone.
+    let ds = tdfa::data::Dataset::open(demo).expect("demo");
+    let mut m = ds.manifest().clone();
+    m.train.clear();
+    m.train_only_scenarios.clear();
+    let broken = dir.path().join("broken");
+    let seq = ds.read_sequence("3-2").expect("3-2");
+    tdfa::data::Dataset::write(&broken, m, &[seq]).expect("write");
+    let (ok, out, err) = tdfa(&["dataset", "check", broken.to_str().expect("utf-8")]);
+    assert!(!ok, "{out}{err}");
+    let last = err.lines().last().unwrap_or("");
+    assert!(
+        last.starts_with("error:") && last.contains("scenario 3 has one traversal (3-2)"),
+        "{err}"
+    );
+
+    // A dataset folder where files are expected, and a file where a
+    // dataset is: each says which flag was meant.
+    let (ok, _, err) = tdfa(&["ego-velocity", "--json", demo]);
+    assert!(
+        !ok && err.contains(&format!("pass it as --dataset {demo}")),
+        "{err}"
+    );
+    let manifest = dir.path().join("demo/manifest.toml");
+    let (ok, _, err) = tdfa(&[
+        "ego-velocity",
+        "--dataset",
+        manifest.to_str().expect("utf-8"),
+    ]);
+    assert!(
+        !ok && err.contains("is a file; --dataset takes a dataset folder"),
+        "{err}"
+    );
+    assert_eq!(err.lines().count(), 1, "{err}");
+}

@@ -1,0 +1,127 @@
+//! `tdfa dataset check` and `tdfa dataset merge`: a dataset checked whole
+//! before training, and datasets converted apart made into one.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use tdfa::data::{CheckOptions, Dataset, MergeOptions, check, merge};
+
+/// What `tdfa dataset check` takes.
+#[derive(clap::Args)]
+pub(crate) struct CheckArgs {
+    /// The dataset folder.
+    pub(crate) dataset: PathBuf,
+    /// A query counts when a database scan lies within this distance (m).
+    #[arg(long, default_value_t = 5.0)]
+    pub(crate) radius_m: f64,
+    /// A step between poses faster than this (m/s) is a jump.
+    #[arg(long, default_value_t = 100.0)]
+    pub(crate) max_speed_mps: f64,
+}
+
+/// What `tdfa dataset merge` takes.
+#[derive(clap::Args)]
+pub(crate) struct MergeArgs {
+    /// The new dataset folder (must not exist, or be empty).
+    pub(crate) out: PathBuf,
+    /// The datasets to merge, in order.
+    #[arg(required = true, num_args = 2..)]
+    pub(crate) inputs: Vec<PathBuf>,
+    /// Give a scenario number that an earlier input already uses a new
+    /// number (renaming its `S-T` sequences); without it a shared number
+    /// is the same place, and a sequence name in two inputs is an error.
+    #[arg(long)]
+    pub(crate) renumber_scenarios: bool,
+    /// The merged dataset's name.
+    #[arg(long)]
+    pub(crate) name: Option<String>,
+}
+
+/// Opens the dataset passed as `flag`, saying so when it is a file.
+pub(crate) fn open(path: &Path, flag: &str) -> Result<Dataset> {
+    if path.is_file() {
+        bail!(
+            "{flag} {} is a file; {flag} takes a dataset folder (with manifest.toml)",
+            path.display()
+        );
+    }
+    Dataset::open(path).with_context(|| format!("opening {flag} {}", path.display()))
+}
+
+pub(crate) fn check_cmd(a: &CheckArgs) -> Result<()> {
+    let ds = open(&a.dataset, "the dataset")?;
+    let opts = CheckOptions {
+        radius_m: a.radius_m,
+        max_speed_mps: a.max_speed_mps,
+        ..Default::default()
+    };
+    let report = check(&ds, opts);
+    let m = ds.manifest();
+    println!(
+        "dataset {} ({}): {} sequences, sensor `{}`",
+        ds.root().display(),
+        m.name,
+        m.sequences.len(),
+        m.sensor.name
+    );
+    print!("{}", report.table());
+    for n in &report.notes {
+        println!("note: {n}");
+    }
+    for p in &report.problems {
+        eprintln!("problem: {p}");
+    }
+    if !report.ok() {
+        bail!(
+            "{}: {} problem{}; the first: {}",
+            ds.root().display(),
+            report.problems.len(),
+            if report.problems.len() == 1 { "" } else { "s" },
+            report.problems[0]
+        );
+    }
+    println!("ok: every rule of the format and the protocol holds");
+    Ok(())
+}
+
+pub(crate) fn merge_cmd(a: &MergeArgs) -> Result<()> {
+    let inputs = a
+        .inputs
+        .iter()
+        .map(|p| open(p, "an input"))
+        .collect::<Result<Vec<_>>>()?;
+    let opts = MergeOptions {
+        renumber_scenarios: a.renumber_scenarios,
+        name: a.name.clone(),
+    };
+    let merged = merge(&a.out, &inputs, &opts)
+        .with_context(|| format!("merging into {}", a.out.display()))?;
+    for (dir, old, new) in &merged.renumbered {
+        println!("{}: scenario {old} is now {new}", dir.display());
+    }
+    for (dir, old, new) in &merged.renamed {
+        println!("{}: sequence {old} is now {new}", dir.display());
+    }
+    for s in &merged.shared_scenarios {
+        println!("scenario {s} holds sequences of several inputs (the same place)");
+    }
+    for n in &merged.notes {
+        println!("note: {n}");
+    }
+    let m = merged.dataset.manifest();
+    println!(
+        "wrote {}: {} sequences ({}), {} scans; train: [{}], validation: [{}], train-only scenarios: {:?}",
+        a.out.display(),
+        m.sequences.len(),
+        m.sequences
+            .iter()
+            .map(|s| s.name.as_str())
+            .collect::<Vec<_>>()
+            .join(", "),
+        m.sequences.iter().map(|s| s.scans).sum::<usize>(),
+        m.train.join(", "),
+        m.validation.join(", "),
+        m.train_only_scenarios
+    );
+    Ok(())
+}
