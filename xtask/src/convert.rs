@@ -182,6 +182,19 @@ impl Spec {
     fn rate_hz(&self) -> f64 {
         self.options.rate_hz.unwrap_or(10.0)
     }
+
+    /// Its manifest entry before conversion (no scans yet).
+    fn info(&self) -> Result<SequenceInfo> {
+        let (scenario, traversal) = scenario_traversal(&self.name)?;
+        Ok(SequenceInfo {
+            name: self.name.clone(),
+            scenario,
+            traversal,
+            scans: 0,
+            ego_velocity: false,
+            labels: false,
+        })
+    }
 }
 
 pub(crate) fn scenario_traversal(name: &str) -> Result<(u32, u32)> {
@@ -611,7 +624,6 @@ struct Converted {
 /// Reads one sequence, attaches its poses and (unless `out` is `None`)
 /// writes its files under `out`.
 fn convert_one(spec: &Spec, out: Option<&Path>, quiet: bool) -> Result<Converted> {
-    let (scenario, traversal) = scenario_traversal(&spec.name)?;
     let rate = spec.rate_hz();
     if !(rate.is_finite() && rate > 0.0) {
         bail!("the frame rate (--rate-hz) must be positive, not {rate}");
@@ -619,14 +631,7 @@ fn convert_one(spec: &Spec, out: Option<&Path>, quiet: bool) -> Result<Converted
     if spec.options.times.is_some() && !matches!(spec.from, From::PcdDir | From::Nuscenes) {
         bail!("--times applies to folders of numbered scans (pcd-dir, nuscenes)");
     }
-    let info = SequenceInfo {
-        name: spec.name.clone(),
-        scenario,
-        traversal,
-        scans: 0,
-        ego_velocity: false,
-        labels: false,
-    };
+    let info = spec.info()?;
     let mut log = Vec::new();
     let (scans, own_poses, sensor) = read_input(spec, &info, &mut log, quiet)?;
     if scans.is_empty() {
@@ -676,6 +681,8 @@ fn convert_one(spec: &Spec, out: Option<&Path>, quiet: bool) -> Result<Converted
 /// Where each field of the sensor came from.
 struct SensorSource {
     format: bool,
+    /// Appended: the fields the format does not know are the dataset's.
+    inherited: bool,
     fields: [bool; 4],
 }
 
@@ -717,6 +724,8 @@ fn describe_sensor(s: &SensorInfo, src: &SensorSource) -> String {
             "set"
         } else if src.format {
             "the format's"
+        } else if src.inherited {
+            "the dataset's"
         } else {
             "guessed"
         }
@@ -732,7 +741,7 @@ fn describe_sensor(s: &SensorInfo, src: &SensorSource) -> String {
         s.max_range_m,
         tag(src.fields[3])
     );
-    if !src.format && src.fields.iter().any(|f| !f) {
+    if !src.format && !src.inherited && src.fields.iter().any(|f| !f) {
         text.push_str(
             "; set them with --sensor-name, --sensor-fov-deg, --sensor-elevation-fov-deg, --sensor-range-m or a plan's [sensor]",
         );
@@ -824,16 +833,8 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         },
     };
     for (spec, at) in &job.specs {
-        let (scenario, traversal) =
-            scenario_traversal(&spec.name).map_err(|e| anyhow::anyhow!("{at}: {e:#}"))?;
-        skeleton.sequences.push(SequenceInfo {
-            name: spec.name.clone(),
-            scenario,
-            traversal,
-            scans: 0,
-            ego_velocity: false,
-            labels: false,
-        });
+        let info = spec.info().map_err(|e| anyhow::anyhow!("{at}: {e:#}"))?;
+        skeleton.sequences.push(info);
     }
     add_roles(&mut skeleton, &job);
     skeleton.validate(&job.source)?;
@@ -888,6 +889,7 @@ pub(crate) fn run(args: &Args) -> Result<()> {
             .specs
             .iter()
             .all(|(s, _)| matches!(s.from, From::Vod | From::Aimotive)),
+        inherited: false,
         fields: [
             job.sensor.name.is_some(),
             job.sensor.azimuth_fov_deg.is_some(),
@@ -895,9 +897,19 @@ pub(crate) fn run(args: &Args) -> Result<()> {
             job.sensor.max_range_m.is_some(),
         ],
     };
+    // Appended to a dataset, a format that knows no sensor takes the
+    // dataset's rather than a guess.
+    let inherited = existing.as_ref().filter(|_| !source.format);
+    let source = SensorSource {
+        inherited: inherited.is_some(),
+        ..source
+    };
     let sensors: Vec<SensorInfo> = converted
         .iter()
-        .map(|c| apply_sensor(c.sensor.clone(), &job.sensor))
+        .map(|c| {
+            let base = inherited.map_or_else(|| c.sensor.clone(), |d| d.manifest().sensor.clone());
+            apply_sensor(base, &job.sensor)
+        })
         .collect();
     let sensor = sensors[0].clone();
     if let Some(k) = sensors.iter().position(|s| *s != sensor) {

@@ -5,8 +5,11 @@
 
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
+
+use common::convert;
 
 use tdfa_data::Dataset;
 use tdfa_data::formats::pcd::{PcdData, write_pcd};
@@ -23,18 +26,6 @@ fn real(sub: &str) -> Option<PathBuf> {
         eprintln!("skipping: real radar sample {} not found", p.display());
         None
     }
-}
-
-/// Runs `xtask convert ARGS`; (success, stdout + stderr).
-fn convert(args: &[&str]) -> (bool, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_xtask"))
-        .arg("convert")
-        .args(args)
-        .output()
-        .unwrap();
-    let text =
-        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    (out.status.success(), text)
 }
 
 /// Opens the dataset and estimates every scan's ego-velocity; returns

@@ -7,24 +7,16 @@
 
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
+
+use common::{convert, output};
 
 use tdfa_data::formats::pcd::{PcdData, write_pcd};
 use tdfa_data::{Dataset, Pose};
 use tdfa_sim::{Direction, ScenarioSpec, SimConfig, TraversalSpec};
-
-/// Runs `xtask convert ARGS`; (success, stdout + stderr).
-fn convert(args: &[&str]) -> (bool, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_xtask"))
-        .arg("convert")
-        .args(args)
-        .output()
-        .unwrap();
-    let text =
-        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    (out.status.success(), text)
-}
 
 /// The `tdfa` binary of the same build, built first when this test runs
 /// alone (`cargo test -p xtask`).
@@ -46,10 +38,7 @@ fn tdfa_exe() -> PathBuf {
 }
 
 fn tdfa(args: &[&str]) -> (bool, String) {
-    let out = Command::new(tdfa_exe()).args(args).output().unwrap();
-    let text =
-        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    (out.status.success(), text)
+    output(Command::new(tdfa_exe()).args(args))
 }
 
 /// Three places, two forward traversals each, from the simulator; every
@@ -104,32 +93,16 @@ fn write_tree(root: &Path, world: &[tdfa_sim::SimSequence]) {
     }
 }
 
-const PLAN: &str = r#"name = "three places"
-train = ["3-1"]
-train_only_scenarios = [3]
-validation = ["3-2"]
-
-[sensor]
-name = "simulated 4D radar"
-azimuth_fov_deg = 112.0
-elevation_fov_deg = 30.0
-max_range_m = 70.0
-
-[defaults]
-from = "pcd-dir"
-poses_format = "tum"
-"#;
-
+/// The plan of docs/datasets.md's worked example, read from the doc, so
+/// that the doc shows what this test converts.
 fn plan_text() -> String {
-    let mut text = PLAN.to_string();
-    for s in 1..=3 {
-        for t in 1..=2 {
-            text.push_str(&format!(
-                "\n[[sequence]]\nname = \"{s}-{t}\"\ninput = \"place{s}/run{t}/radar\"\nposes = \"place{s}/run{t}/poses.txt\"\n"
-            ));
-        }
-    }
-    text
+    let doc =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/datasets.md"))
+            .unwrap();
+    let marker = "<!-- The plan below is the one xtask/tests/plan.rs converts. -->\n```toml\n";
+    let start = doc.find(marker).expect("the plan in docs/datasets.md") + marker.len();
+    let len = doc[start..].find("```").unwrap();
+    doc[start..start + len].to_string()
 }
 
 #[test]
@@ -389,14 +362,16 @@ fn append_adds_a_new_sequence_with_the_same_sensor_and_refuses_others() {
     let (ok, text) = run("1-1", &["--append", "--sensor-fov-deg", "100"]);
     assert!(!ok && text.contains("already has a sequence 1-1"), "{text}");
     // Another sensor: refused, and the dataset is as it was.
-    let (ok, text) = run("1-2", &["--append"]);
+    let (ok, text) = run("1-2", &["--append", "--sensor-fov-deg", "90"]);
     assert!(!ok && text.contains("differs"), "{text}");
     let ds = Dataset::open(&c.out).unwrap();
     assert_eq!(ds.manifest().sequences.len(), 1);
     assert!(!c.out.join("sequences/1-2").exists());
-    let (ok, text) = run("1-2", &["--append", "--sensor-fov-deg", "100"]);
+    // A PCD folder knows no sensor: the appended sequence takes the dataset's.
+    let (ok, text) = run("1-2", &["--append"]);
     assert!(ok, "{text}");
     assert!(text.contains("2 sequences (1 appended)"), "{text}");
+    assert!(text.contains("100 deg (the dataset's)"), "{text}");
     let ds = Dataset::open(&c.out).unwrap();
     assert_eq!(ds.manifest().sequences.len(), 2);
     assert_eq!(ds.manifest().sensor.azimuth_fov_deg, 100.0);

@@ -19,7 +19,9 @@ pub fn write_atomic_interrupted(path: &Path, bytes: &[u8], written: usize) -> Re
     write_atomic_impl(path, bytes, Some(written.min(bytes.len())))
 }
 
-fn write_atomic_impl(path: &Path, bytes: &[u8], stop: Option<usize>) -> Result<()> {
+/// The temporary file beside `path` that an atomic write fills before
+/// the rename, its folder created.
+fn temp_beside(path: &Path) -> Result<std::path::PathBuf> {
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -29,7 +31,11 @@ fn write_atomic_impl(path: &Path, bytes: &[u8], stop: Option<usize>) -> Result<(
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    Ok(dir.join(format!(".{name}.tmp-{}", std::process::id())))
+}
+
+fn write_atomic_impl(path: &Path, bytes: &[u8], stop: Option<usize>) -> Result<()> {
+    let tmp = temp_beside(path)?;
     let result = (|| {
         let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
         if let Some(n) = stop {
@@ -57,16 +63,7 @@ pub fn read(path: &Path) -> Result<Vec<u8>> {
 /// Copies `src` to `dst` atomically (a temporary file beside `dst`,
 /// fsync, rename), creating `dst`'s folder.
 pub fn copy_atomic(src: &Path, dst: &Path) -> Result<()> {
-    let dir = dst
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let name = dst
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let tmp = temp_beside(dst)?;
     let result = (|| {
         std::fs::copy(src, &tmp).map_err(|e| Error::io(src, e))?;
         std::fs::File::open(&tmp)
