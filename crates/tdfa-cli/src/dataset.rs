@@ -48,6 +48,21 @@ pub(crate) fn open(path: &Path, flag: &str) -> Result<Dataset> {
     Dataset::open(path).with_context(|| format!("opening {flag} {}", path.display()))
 }
 
+/// Checks that `path`, given as `flag`, is not a file or a dataset
+/// folder where `what` (a run folder, a map folder) is meant.
+pub(crate) fn expect_folder(path: &Path, flag: &str, what: &str) -> Result<()> {
+    if path.is_file() {
+        bail!("{flag} {} is a file; {flag} takes {what}", path.display());
+    }
+    if path.join("manifest.toml").is_file() {
+        bail!(
+            "{flag} {} is a dataset folder; {flag} takes {what} (a dataset goes to --dataset)",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
 pub(crate) fn check_cmd(a: &CheckArgs) -> Result<()> {
     let ds = open(&a.dataset, "the dataset")?;
     let opts = CheckOptions {

@@ -13,6 +13,7 @@ use tdfa::data::Sequence;
 use tdfa::retrieval::{Backend, DescriptorIndex, Exclude};
 
 use crate::progress::Bars;
+use crate::train::RUN_FOLDER;
 
 /// The model and the sequences to describe.
 #[derive(clap::Args)]
@@ -67,6 +68,7 @@ fn sequences(dataset: &Path, names: &[String]) -> Result<(Vec<Sequence>, Vec<usi
 
 /// Descriptors of every window of the source's sequences, with the model.
 fn describe_source(src: &Source) -> Result<(Describer, Vec<Sequence>, Vec<f32>)> {
+    crate::dataset::expect_folder(&src.run, "--run", RUN_FOLDER)?;
     let model = Describer::from_checkpoint(&src.run, &src.checkpoint).with_context(|| {
         format!(
             "loading checkpoint `{}` of {}",
@@ -157,6 +159,7 @@ const META_FILE: &str = "map.json";
 /// `tdfa map build`: the descriptor index of the source's windows and the
 /// place of each entry, in the folder `out`.
 pub(crate) fn build(src: &Source, out: &Path) -> Result<()> {
+    crate::dataset::expect_folder(out, "--out", "the map folder to write")?;
     let (model, seqs, d) = describe_source(src)?;
     let dim = model.net().config().stpdfa.descriptor_dim;
     let mut places = Vec::new();
@@ -210,6 +213,7 @@ pub(crate) fn query(
     top: usize,
     json: bool,
 ) -> Result<()> {
+    crate::dataset::expect_folder(map, "--map", "a map folder (from tdfa map build --out)")?;
     let meta_path = map.join(META_FILE);
     let text = std::fs::read_to_string(&meta_path)
         .with_context(|| format!("reading {}", meta_path.display()))?;

@@ -122,7 +122,12 @@ pub(crate) struct TrainArgs {
     pub(crate) augment_drop: f64,
 }
 
+/// What `--run` (and `tdfa train --out`) takes, for error messages.
+pub(crate) const RUN_FOLDER: &str =
+    "a run folder (checkpoints and train.jsonl, from tdfa train --out)";
+
 pub(crate) fn train(a: TrainArgs) -> Result<()> {
+    crate::dataset::expect_folder(&a.out, "--out", RUN_FOLDER)?;
     let (ds, seqs) = load(&a.dataset)?;
     let train = training(&ds)?;
     let cfg = TrainConfig {
@@ -199,6 +204,7 @@ pub(crate) struct EvalArgs {
 
 pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
     let (dataset, run, name) = (&a.on.dataset, &a.on.run, a.on.checkpoint.as_str());
+    crate::dataset::expect_folder(run, "--run", RUN_FOLDER)?;
     let (ds, seqs) = load(dataset)?;
     let mut model = Describer::from_checkpoint(run, name)
         .with_context(|| format!("loading checkpoint `{name}` of {}", run.display()))?;
@@ -265,6 +271,7 @@ pub(crate) struct WhitenArgs {
 
 pub(crate) fn whiten(a: &WhitenArgs) -> Result<()> {
     let (run, name) = (&a.on.run, a.on.checkpoint.as_str());
+    crate::dataset::expect_folder(run, "--run", RUN_FOLDER)?;
     let (ds, seqs) = load(&a.on.dataset)?;
     let train = training(&ds)?;
     let save_as = a
