@@ -154,3 +154,18 @@ fn dependency_versions_live_in_the_workspace() -> Result<()> {
     }
     Ok(())
 }
+
+/// The Python package is a thin layer over the facade: it may depend on
+/// `tdfa` and the binding crates, nothing else of ours (DESIGN.md).
+#[test]
+fn the_python_package_depends_on_the_facade_only() -> Result<()> {
+    let manifest = root().join("python/Cargo.toml");
+    let doc: toml::Table = std::fs::read_to_string(&manifest)?.parse()?;
+    let deps: Vec<&String> = doc["dependencies"]
+        .as_table()
+        .context("dependencies")?
+        .keys()
+        .collect();
+    assert_eq!(deps, ["numpy", "pyo3", "tdfa"], "{deps:?}");
+    Ok(())
+}
