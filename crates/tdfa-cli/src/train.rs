@@ -56,12 +56,67 @@ pub(crate) fn open_run(
         Trainer::new(model()?, cfg, seqs, train)?
     };
     let log_path = dir.join("train.jsonl");
+    if resume {
+        let dropped = trim_log(&log_path, trainer.steps())?;
+        if dropped > 0 {
+            eprintln!(
+                "{}: {dropped} lines logged after the checkpoint (step {}) dropped: the run resumes from there",
+                log_path.display(),
+                trainer.steps()
+            );
+        }
+    }
     let log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(&log_path)
         .with_context(|| format!("opening {}", log_path.display()))?;
     Ok((trainer, log))
+}
+
+/// Keeps the records of `train.jsonl` that the checkpoint at `step` holds:
+/// a run killed after its last checkpoint logged steps (and perhaps half
+/// a line) that the resumed run takes again, so that without this a log
+/// would hold them twice. Step records after `step`, epoch records of
+/// epochs not complete by then, and lines that are not a JSON record are
+/// dropped; the file is rewritten atomically. Returns the lines dropped.
+fn trim_log(path: &Path, step: usize) -> Result<usize> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let mut kept = String::with_capacity(text.len());
+    let mut dropped = 0;
+    // The epoch records whose epochs ended by `step`: as many as there are
+    // epoch records before the first step record past `step`.
+    let mut past = false;
+    for line in text.lines() {
+        let record: Option<serde_json::Value> = serde_json::from_str(line).ok();
+        let keep = match record.as_ref().and_then(|r| r.get("kind")?.as_str()) {
+            Some("step") => {
+                let s = record
+                    .as_ref()
+                    .and_then(|r| r.get("step")?.as_u64())
+                    .map_or(usize::MAX, |s| s as usize);
+                past |= s > step;
+                s <= step
+            }
+            Some(_) => !past,
+            None => false,
+        };
+        if keep {
+            kept.push_str(line);
+            kept.push('\n');
+        } else {
+            dropped += 1;
+        }
+    }
+    if dropped > 0 {
+        tdfa::data::fsutil::write_atomic(path, kept.as_bytes())
+            .with_context(|| format!("rewriting {}", path.display()))?;
+    }
+    Ok(dropped)
 }
 
 /// A model config from a TOML file or a preset name.

@@ -927,3 +927,61 @@ fn dataset_check_prints_the_demo_table_and_fails_on_a_query_without_a_database()
     );
     assert_eq!(err.lines().count(), 1, "{err}");
 }
+
+#[test]
+fn a_resumed_run_logs_each_step_once() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let data = dir.path().join("tiny");
+    let data = data.to_str().expect("utf-8");
+    let (ok, _, err) = tdfa(&["simulate", "--preset", "tiny", "--out", data]);
+    assert!(ok, "{err}");
+    let run = dir.path().join("run");
+    let run_s = run.to_str().expect("utf-8");
+    let train = |epochs: &str, resume: bool| {
+        let mut args = vec![
+            "train",
+            "--dataset",
+            data,
+            "--out",
+            run_s,
+            "--epochs",
+            epochs,
+            "--steps-per-epoch",
+            "2",
+            "--no-validate",
+        ];
+        if resume {
+            args.push("--resume");
+        }
+        tdfa(&args)
+    };
+    let (ok, _, err) = train("1", false);
+    assert!(ok, "{err}");
+    // A run killed after its checkpoint (step 2) had logged steps 3 and 4
+    // and half a line.
+    let log = run.join("train.jsonl");
+    let mut text = std::fs::read_to_string(&log).expect("log");
+    text.push_str(
+        "{\"epoch\":1,\"kind\":\"step\",\"loss\":0.3,\"lr\":0.0008,\"step\":3}\n{\"epoch\":1,\"kind\":\"step\",\"loss\":0.3,\"lr\":0.0008,\"step\":4}\n{\"epoch\":1,\"ki",
+    );
+    std::fs::write(&log, text).expect("write");
+    let (ok, _, err) = train("2", true);
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("3 lines logged after the checkpoint (step 2) dropped"),
+        "{err}"
+    );
+    let text = std::fs::read_to_string(&log).expect("log");
+    let steps: Vec<u64> = text
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("a JSON line"))
+        .filter(|r| r["kind"] == "step")
+        .map(|r| r["step"].as_u64().expect("step"))
+        .collect();
+    assert_eq!(steps, [1, 2, 3, 4], "{text}");
+    let epochs = text
+        .lines()
+        .filter(|l| l.contains("\"kind\":\"epoch\""))
+        .count();
+    assert_eq!(epochs, 2, "{text}");
+}
