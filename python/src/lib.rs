@@ -78,6 +78,7 @@ fn tdfa_err(e: tdfa::Error) -> PyErr {
     match e {
         tdfa::Error::Radar(r) => radar_err(r),
         tdfa::Error::Data(d) => data_err(d),
+        tdfa::Error::Timestamp { .. } => RadarError::new_err(message(&e)),
         tdfa::Error::Config(_) | tdfa::Error::Sim(_) => ConfigError::new_err(message(&e)),
         e => ModelError::new_err(message(&e)),
     }
@@ -837,6 +838,9 @@ struct Recognition {
     entry: usize,
     /// The candidates, nearest first.
     candidates: Vec<Py<LoopCandidate>>,
+    /// Scans of the window whose front end fell back (no ego-velocity):
+    /// a caller may skip such windows.
+    front_end_fallbacks: usize,
 }
 
 /// Online loop-closure detection, one scan at a time.
@@ -848,13 +852,14 @@ struct PlaceRecognizer {
 #[pymethods]
 impl PlaceRecognizer {
     #[new]
-    #[pyo3(signature = (model, *, top_k=5, exclude_recent_secs=30.0, max_distance_sq=None, cached_pyramid=false, seed=0))]
+    #[pyo3(signature = (model, *, top_k=5, exclude_recent_secs=30.0, max_distance_sq=None, cached_pyramid=false, max_gap_secs=0.5, seed=0))]
     fn new(
         model: &Model,
         top_k: usize,
         exclude_recent_secs: f64,
         max_distance_sq: Option<f32>,
         cached_pyramid: bool,
+        max_gap_secs: f64,
         seed: u64,
     ) -> PyResult<Self> {
         let cfg = tdfa::RecognizerConfig {
@@ -862,6 +867,7 @@ impl PlaceRecognizer {
             exclude_recent_secs,
             max_distance_sq,
             cached_pyramid,
+            max_gap_secs,
             ..Default::default()
         };
         let inner = tdfa::PlaceRecognizer::new(model.inner.net().clone(), cfg, scan_rng(seed, 0))
@@ -904,11 +910,18 @@ impl PlaceRecognizer {
         Ok(Some(Recognition {
             entry: r.entry,
             candidates,
+            front_end_fallbacks: r.front_end_fallbacks,
         }))
     }
 
     fn __len__(&self) -> usize {
         self.inner.len()
+    }
+
+    /// How many times a gap in the scans' times started the window over.
+    #[getter]
+    fn window_resets(&self) -> usize {
+        self.inner.window_resets()
     }
 }
 

@@ -153,6 +153,7 @@ class LoopCandidate:
 class Recognition:
     entry: int
     candidates: list[LoopCandidate]
+    front_end_fallbacks: int
 
 class PlaceRecognizer:
     def __init__(
@@ -163,6 +164,7 @@ class PlaceRecognizer:
         exclude_recent_secs: float = 30.0,
         max_distance_sq: Optional[float] = None,
         cached_pyramid: bool = False,
+        max_gap_secs: float = 0.5,
         seed: int = 0,
     ) -> None: ...
     def add_scan(
@@ -172,3 +174,5 @@ class PlaceRecognizer:
         position: Optional[Sequence[float]] = None,
     ) -> Optional[Recognition]: ...
     def __len__(self) -> int: ...
+    @property
+    def window_resets(self) -> int: ...

@@ -115,6 +115,8 @@ def test_the_model_describes_windows_and_the_recogniser_finds_the_revisit(tiny_w
                 near = [np.linalg.norm(np.subtract(c.position, pose[1:4])) for c in r.candidates]
                 hits += min(near) < 5.0
     assert len(rec) > 0
+    # 1-2's clock starts 1000 s after 1-1's: the window started over once.
+    assert rec.window_resets == 1
     # Every 1-2 window is a query against 1-1 (1000 s earlier), and most
     # find the place again within their top 5.
     assert queried > 50 and hits / queried > 0.5, (hits, queried)
@@ -144,7 +146,12 @@ def test_bad_arrays_and_inputs_raise_typed_errors(tiny_world, tiny_run, tmp_path
     rec = tdfa.PlaceRecognizer(tdfa.Model.load(tiny_run / "latest.json"))
     with pytest.raises(ValueError, match="timestamp must be finite"):
         rec.add_scan(good, float("nan"))
-    assert len(rec) == 0
+    for t in (1.0, 1.1):
+        assert rec.add_scan(good, t) is None
+    with pytest.raises(tdfa.RadarError, match="times must be finite and increasing"):
+        rec.add_scan(good, 1.1)
+    r = rec.add_scan(np.zeros((0, 5), np.float32), 1.2)
+    assert len(rec) == 1 and r.front_end_fallbacks == 1
     with pytest.raises(tdfa.ConfigError, match="inlier"):
         tdfa.EgoVelocityEstimator(inlier_threshold_mps=-1.0)
     with pytest.raises(tdfa.ConfigError, match="unknown preset"):

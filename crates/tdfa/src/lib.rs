@@ -73,6 +73,18 @@ pub enum Error {
     /// A checkpoint that cannot be written or read (the message names the file).
     #[error("checkpoint: {0}")]
     Checkpoint(String),
+    /// A stream's scan time that is not finite or not after the previous
+    /// scan's (the recogniser inserts nothing for it).
+    #[error(
+        "scan at {timestamp_secs} s: times must be finite and increasing{}",
+        previous_scan(*.previous_secs)
+    )]
+    Timestamp {
+        /// The scan's time (s).
+        timestamp_secs: f64,
+        /// The previous scan's time, if any (s).
+        previous_secs: Option<f64>,
+    },
     /// From the radar stage.
     #[error(transparent)]
     Radar(#[from] radar::Error),
@@ -94,6 +106,12 @@ pub enum Error {
     /// From the dataset layer.
     #[error(transparent)]
     Data(#[from] data::Error),
+}
+
+fn previous_scan(previous: Option<f64>) -> String {
+    previous.map_or(String::new(), |p| {
+        format!(" (the previous scan was at {p} s)")
+    })
 }
 
 /// `Result` with the facade's [`Error`].

@@ -7,7 +7,7 @@ use tdfa_align::MotionSample;
 use tdfa_radar::{ChaCha8Rng, RadarScan};
 use tdfa_retrieval::{Backend, DescriptorIndex, Exclude};
 
-use crate::model::TdfaNet;
+use crate::model::{MotionStatus, TdfaNet};
 use crate::{Error, Result};
 
 /// How the recogniser queries.
@@ -29,6 +29,11 @@ pub struct RecognizerConfig {
     /// once per scan, not K times. An approximation; its recall against
     /// the exact path is in docs/results.md ("Streaming").
     pub cached_pyramid: bool,
+    /// A gap between consecutive scans longer than this (s) starts the
+    /// window over, as the dataset's windows never cross one
+    /// ([`tdfa_data::WindowConfig`]): the alignment would integrate the
+    /// ego-velocity across it. The next K - 1 scans then give no window.
+    pub max_gap_secs: f64,
 }
 
 impl Default for RecognizerConfig {
@@ -39,6 +44,7 @@ impl Default for RecognizerConfig {
             max_distance_sq: None,
             backend: Backend::Flat,
             cached_pyramid: false,
+            max_gap_secs: tdfa_data::WindowConfig::default().max_gap_secs,
         }
     }
 }
@@ -63,6 +69,11 @@ pub struct Recognition {
     pub entry: usize,
     /// Candidates, nearest first.
     pub candidates: Vec<LoopCandidate>,
+    /// Scans of the window whose front end fell back (the ego-velocity
+    /// estimate failed: too few points, no consensus, degenerate
+    /// geometry), so that they kept all their points and counted as
+    /// standing still for the alignment. A caller may skip such windows.
+    pub front_end_fallbacks: usize,
 }
 
 /// Takes scans one at a time, keeps the last K after the front end,
@@ -74,7 +85,11 @@ pub struct PlaceRecognizer {
     /// The last K - 1 (then K) scans' motion and BEV map (with
     /// `cached_pyramid`, its pyramid levels): each scan is encoded once,
     /// when it arrives.
-    history: VecDeque<(MotionSample, Vec<Tensor>)>,
+    history: VecDeque<(MotionSample, MotionStatus, Vec<Tensor>)>,
+    /// The previous scan's time.
+    last_secs: Option<f64>,
+    /// Windows started over at a gap.
+    resets: usize,
     index: DescriptorIndex,
     times: Vec<f64>,
     positions: Vec<Option<[f64; 3]>>,
@@ -86,9 +101,10 @@ impl PlaceRecognizer {
     /// RANSAC.
     pub fn new(net: TdfaNet, cfg: RecognizerConfig, rng: ChaCha8Rng) -> Result<Self> {
         let recent_ok = cfg.exclude_recent_secs.is_finite() && cfg.exclude_recent_secs >= 0.0;
-        if cfg.top_k == 0 || !recent_ok {
+        let gap_ok = cfg.max_gap_secs.is_finite() && cfg.max_gap_secs > 0.0;
+        if cfg.top_k == 0 || !recent_ok || !gap_ok {
             return Err(Error::Config(format!(
-                "the recogniser needs top_k >= 1 and exclude_recent_secs >= 0: {cfg:?}"
+                "the recogniser needs top_k >= 1, exclude_recent_secs >= 0 and max_gap_secs > 0: {cfg:?}"
             )));
         }
         let dim = net.config().stpdfa.descriptor_dim;
@@ -102,7 +118,14 @@ impl PlaceRecognizer {
             times: Vec::new(),
             positions: Vec::new(),
             rng,
+            last_secs: None,
+            resets: 0,
         })
+    }
+
+    /// How many times a gap started the window over.
+    pub fn window_resets(&self) -> usize {
+        self.resets
     }
 
     /// Entries in the database.
@@ -121,12 +144,30 @@ impl PlaceRecognizer {
     }
 
     /// Feeds one scan (with its position, if known): `None` until K scans
-    /// have arrived, then the window's candidates and its new entry.
+    /// have arrived (after the start or a gap), then the window's
+    /// candidates and its new entry. A time that is not finite or not
+    /// after the previous scan's is [`Error::Timestamp`], and nothing of
+    /// the scan is kept.
     pub fn push(
         &mut self,
         scan: &RadarScan,
         position: Option<[f64; 3]>,
     ) -> Result<Option<Recognition>> {
+        let now = scan.timestamp_secs();
+        if !now.is_finite() || self.last_secs.is_some_and(|p| now <= p) {
+            return Err(Error::Timestamp {
+                timestamp_secs: now,
+                previous_secs: self.last_secs,
+            });
+        }
+        if self
+            .last_secs
+            .is_some_and(|p| now - p > self.cfg.max_gap_secs)
+        {
+            self.history.clear();
+            self.resets += 1;
+        }
+        self.last_secs = Some(now);
         let k = self.net.config().frames;
         let front = self.net.front_end(scan, &mut self.rng);
         let kept = if self.cfg.cached_pyramid {
@@ -137,12 +178,17 @@ impl PlaceRecognizer {
         if self.history.len() == k {
             self.history.pop_front();
         }
-        self.history.push_back((front.motion, kept));
+        self.history.push_back((front.motion, front.status, kept));
         if self.history.len() < k {
             return Ok(None);
         }
+        let front_end_fallbacks = self
+            .history
+            .iter()
+            .filter(|(_, s, _)| *s == MotionStatus::Failed)
+            .count();
         let (motions, kept): (Vec<MotionSample>, Vec<Vec<Tensor>>) =
-            self.history.iter().map(|(m, t)| (*m, t.clone())).unzip();
+            self.history.iter().map(|(m, _, t)| (*m, t.clone())).unzip();
         let d = if self.cfg.cached_pyramid {
             self.net.describe_cached(&kept, &motions)?
         } else {
@@ -150,8 +196,7 @@ impl PlaceRecognizer {
             self.net.describe_maps(frames, &[motions], None)?
         };
         let d: Vec<f32> = d.flatten_all()?.to_vec1()?;
-        let now = scan.timestamp_secs();
-        let candidates = if now.is_finite() && !self.index.is_empty() {
+        let candidates = if !self.index.is_empty() {
             let hits = self
                 .index
                 .search(
@@ -178,6 +223,10 @@ impl PlaceRecognizer {
             .map_err(|e| Error::Model(format!("insert: {e}")))?;
         self.times.push(now);
         self.positions.push(position);
-        Ok(Some(Recognition { entry, candidates }))
+        Ok(Some(Recognition {
+            entry,
+            candidates,
+            front_end_fallbacks,
+        }))
     }
 }

@@ -27,17 +27,21 @@ fn the_recogniser_streams_windows_and_skips_recent_entries() {
         .map(|k| (0, k))
         .chain((0..20).map(|k| (1, k)))
         .collect();
+    let mut entries = 0;
     for (n, &(s, k)) in stream.iter().enumerate() {
         let seq = &seqs[s];
         let p = seq.poses[k];
         let out = rec.push(&seq.scans[k], Some([p.x, p.y, 0.0])).unwrap();
-        // The first K - 1 scans of the stream make no window.
-        if n < 2 {
+        // The first K - 1 scans of the stream, and of traversal 2 (its
+        // clock starts 1000 s later: a gap), make no window.
+        if k < 2 {
             assert!(out.is_none(), "scan {n}");
             continue;
         }
         let out = out.unwrap();
-        assert_eq!(out.entry, n - 2);
+        assert_eq!(out.entry, entries);
+        entries += 1;
+        assert!(out.front_end_fallbacks <= 3);
         let now = seq.scans[k].timestamp_secs();
         assert!(out.candidates.len() <= 3);
         for w in out.candidates.windows(2) {
@@ -61,7 +65,82 @@ fn the_recogniser_streams_windows_and_skips_recent_entries() {
             );
         }
     }
-    assert_eq!(rec.len(), stream.len() - 2);
+    assert_eq!(rec.len(), stream.len() - 4);
+    assert_eq!(rec.window_resets(), 1);
+}
+
+#[test]
+fn a_stream_with_bad_times_or_bad_scans_is_told_and_keeps_nothing_of_them() {
+    let sim = tdfa::sim::SimConfig::tiny();
+    let seqs = tdfa::sim::simulate(&sim).unwrap();
+    let vars = VarMap::new();
+    let net = TdfaNet::new(
+        ModelConfig::tiny(),
+        seeded_var_builder(&vars, 3, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let mut rec = PlaceRecognizer::new(
+        net,
+        RecognizerConfig::default(),
+        tdfa::radar::scan_rng(5, 0),
+    )
+    .unwrap();
+    let scans = &seqs[0].scans;
+    for scan in &scans[..3] {
+        rec.push(scan, None).unwrap();
+    }
+    assert_eq!(rec.len(), 1);
+    let t = scans[2].timestamp_secs();
+    // A NaN time, the same time again and a time going back: typed errors,
+    // nothing inserted, and the stream goes on where it was.
+    for bad in [f64::NAN, t, t - 0.05] {
+        let mut s = scans[3].clone();
+        s.set_timestamp_secs(bad);
+        let e = rec.push(&s, None).unwrap_err();
+        assert!(matches!(e, tdfa::Error::Timestamp { .. }), "{bad}: {e}");
+        assert!(
+            e.to_string()
+                .contains("times must be finite and increasing"),
+            "{e}"
+        );
+        assert_eq!(rec.len(), 1);
+    }
+    let r = rec.push(&scans[3], None).unwrap().unwrap();
+    assert_eq!((r.entry, r.front_end_fallbacks), (1, 0));
+    // Empty, one-point and all-NaN scans: windows whose front end fell
+    // back, and they say so.
+    let mut t = scans[3].timestamp_secs();
+    let mut one = tdfa::radar::RadarScan::empty(0.0);
+    one.push(tdfa::radar::RadarPoint {
+        x: 10.0,
+        y: 0.0,
+        z: 0.0,
+        v_r: -5.0,
+        rcs: 1.0,
+    });
+    let s4 = &scans[4];
+    let nan = tdfa::radar::RadarScan::new(
+        vec![f32::NAN; s4.len()],
+        s4.y().to_vec(),
+        s4.z().to_vec(),
+        s4.v_r().to_vec(),
+        s4.rcs().to_vec(),
+        0.0,
+    )
+    .unwrap();
+    let bad = [tdfa::radar::RadarScan::empty(0.0), one, nan];
+    for (i, scan) in bad.iter().enumerate() {
+        t += 0.1;
+        let mut s = scan.clone();
+        s.set_timestamp_secs(t);
+        let r = rec.push(&s, None).unwrap().unwrap();
+        assert_eq!(r.front_end_fallbacks, i + 1, "scan {i}");
+    }
+    // A gap starts the window over.
+    let mut s = scans[5].clone();
+    s.set_timestamp_secs(t + 10.0);
+    assert!(rec.push(&s, None).unwrap().is_none());
+    assert_eq!(rec.window_resets(), 1);
 }
 
 #[test]
