@@ -56,6 +56,7 @@ const LAYERS: &[&str] = &[
     "tdfa-stpdfa",
     "tdfa-retrieval",
     "tdfa-baselines",
+    "tdfa-verify",
     "tdfa",
     "tdfa-cli",
 ];
@@ -67,6 +68,7 @@ const NO_CANDLE: &[&str] = &[
     "tdfa-data",
     "tdfa-retrieval",
     "tdfa-baselines",
+    "tdfa-verify",
 ];
 
 #[test]
