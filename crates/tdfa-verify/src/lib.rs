@@ -571,13 +571,9 @@ fn icp(
     for it in 0..cfg.icp_iterations.max(1) {
         pairs.clear();
         for &q in query {
-            let p = pose.apply(q);
-            let nn = tree
-                .query(&p)
-                .nearest_one::<SquaredEuclidean<f64>>()
-                .execute();
-            if nn.distance <= bound * bound {
-                pairs.push((q, candidate[nn.item as usize]));
+            let (item, d2) = nearest(tree, pose.apply(q));
+            if d2 <= bound * bound {
+                pairs.push((q, candidate[item]));
             }
         }
         if pairs.len() < 3 {
@@ -624,6 +620,15 @@ fn align(pairs: &[([f64; 2], [f64; 2])]) -> Se2 {
     }
 }
 
+/// The nearest candidate point to `p` and its squared distance.
+fn nearest(tree: &ImmutableKdTree<f64, 2>, p: [f64; 2]) -> (usize, f64) {
+    let nn = tree
+        .query(&p)
+        .nearest_one::<SquaredEuclidean<f64>>()
+        .execute();
+    (nn.item as usize, nn.distance)
+}
+
 /// Query points within `within` of their nearest candidate point after
 /// `pose`, and the sum of their squared distances.
 fn residuals(
@@ -635,13 +640,10 @@ fn residuals(
     let mut n = 0;
     let mut sum = 0.0;
     for &q in query {
-        let nn = tree
-            .query(&pose.apply(q))
-            .nearest_one::<SquaredEuclidean<f64>>()
-            .execute();
-        if nn.distance <= within * within {
+        let (_, d2) = nearest(tree, pose.apply(q));
+        if d2 <= within * within {
             n += 1;
-            sum += nn.distance;
+            sum += d2;
         }
     }
     (n, sum)
@@ -672,17 +674,13 @@ fn fit(
     let mut inliers = 0usize;
     let neighbours = std::num::NonZeroUsize::new(6).unwrap_or(std::num::NonZeroUsize::MIN);
     for &q in query {
-        let p = pose.apply(q);
-        let nn = tree
-            .query(&p)
-            .nearest_one::<SquaredEuclidean<f64>>()
-            .execute();
-        if nn.distance > cfg.inlier_distance_m * cfg.inlier_distance_m {
+        let (item, d2) = nearest(tree, pose.apply(q));
+        if d2 > cfg.inlier_distance_m * cfg.inlier_distance_m {
             continue;
         }
         inliers += 1;
-        sum_sq += nn.distance;
-        let m = candidate[nn.item as usize];
+        sum_sq += d2;
+        let m = candidate[item];
         let w = structure(
             candidate,
             &tree
