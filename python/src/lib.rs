@@ -158,6 +158,17 @@ fn scan_to_array<'py>(py: Python<'py>, scan: &RadarScan) -> Bound<'py, PyArray2<
         .unwrap_or_else(|_| numpy::PyArray2::zeros(py, (0, 5), false))
 }
 
+/// A bool array of `n` that is true at `indices`.
+fn mask<'py>(py: Python<'py>, n: usize, indices: &[usize]) -> Bound<'py, PyArray1<bool>> {
+    let mut m = vec![false; n];
+    for &i in indices {
+        if let Some(v) = m.get_mut(i) {
+            *v = true;
+        }
+    }
+    PyArray1::from_vec(py, m)
+}
+
 fn matrix<'py>(py: Python<'py>, m: &[[f64; 3]; 3]) -> Bound<'py, PyArray2<f64>> {
     numpy::ndarray::arr2(m).to_pyarray(py)
 }
@@ -211,13 +222,7 @@ impl EgoVelocity {
     /// One bool a point of the scan: whether it is an inlier (static).
     #[getter]
     fn inlier_mask<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
-        let mut mask = vec![false; self.points];
-        for &i in &self.inner.inliers {
-            if let Some(m) = mask.get_mut(i) {
-                *m = true;
-            }
-        }
-        PyArray1::from_vec(py, mask)
+        mask(py, self.points, &self.inner.inliers)
     }
     /// "full", or "planar" when one axis is not determined.
     #[getter]
@@ -353,19 +358,14 @@ impl EgoVelocityEstimator {
                 tdfa::radar::remove_dynamic_points(&scan, &self.inner, &mut scan_rng(seed, index))
             })
             .map_err(radar_err)?;
-        let mut dynamic = vec![false; scan.len()];
-        for &i in &dpr.split.dynamic_indices {
-            if let Some(d) = dynamic.get_mut(i) {
-                *d = true;
-            }
-        }
+        let dynamic = mask(py, scan.len(), &dpr.split.dynamic_indices);
         Ok((
             scan_to_array(py, &dpr.static_scan),
             EgoVelocity {
                 inner: dpr.ego_velocity,
                 points: scan.len(),
             },
-            PyArray1::from_vec(py, dynamic),
+            dynamic,
         ))
     }
 }
@@ -429,10 +429,13 @@ impl TrackedVelocity {
     }
 }
 
-fn track_config(accel_std_mps2: [f64; 3], max_gap_secs: Option<f64>) -> PyResult<TrackConfig> {
+fn track_config(
+    accel_std_mps2: Option<[f64; 3]>,
+    max_gap_secs: Option<f64>,
+) -> PyResult<TrackConfig> {
     let d = TrackConfig::default();
     let cfg = TrackConfig {
-        accel_std_mps2,
+        accel_std_mps2: accel_std_mps2.unwrap_or(d.accel_std_mps2),
         max_gap_secs: max_gap_secs.unwrap_or(d.max_gap_secs),
         ..d
     };
@@ -450,8 +453,8 @@ struct EgoVelocityFilter {
 #[pymethods]
 impl EgoVelocityFilter {
     #[new]
-    #[pyo3(signature = (*, accel_std_mps2=[3.0, 1.0, 0.3], max_gap_secs=None))]
-    fn new(accel_std_mps2: [f64; 3], max_gap_secs: Option<f64>) -> PyResult<Self> {
+    #[pyo3(signature = (*, accel_std_mps2=None, max_gap_secs=None))]
+    fn new(accel_std_mps2: Option<[f64; 3]>, max_gap_secs: Option<f64>) -> PyResult<Self> {
         Ok(Self {
             inner: RustFilter::new(track_config(accel_std_mps2, max_gap_secs)?)
                 .map_err(radar_err)?,
@@ -490,12 +493,12 @@ fn counts_dict<'py>(py: Python<'py>, c: tdfa::radar::TrackCounts) -> PyResult<Bo
 /// Offline smoothing of a sequence (the filter forwards, then
 /// Rauch-Tung-Striebel backwards): one entry a scan, None where untracked.
 #[pyfunction]
-#[pyo3(signature = (timestamps, estimates, *, accel_std_mps2=[3.0, 1.0, 0.3], max_gap_secs=None))]
+#[pyo3(signature = (timestamps, estimates, *, accel_std_mps2=None, max_gap_secs=None))]
 fn smooth_ego_velocities(
     py: Python<'_>,
     timestamps: Vec<f64>,
     estimates: Vec<Option<PyRef<'_, EgoVelocity>>>,
-    accel_std_mps2: [f64; 3],
+    accel_std_mps2: Option<[f64; 3]>,
     max_gap_secs: Option<f64>,
 ) -> PyResult<Vec<Option<TrackedVelocity>>> {
     if timestamps.len() != estimates.len() {
@@ -622,7 +625,8 @@ impl Dataset {
             .map_err(data_err)?;
         Ok(seq.scans.iter().map(|s| scan_to_array(py, s)).collect())
     }
-    /// The scans' times of sequence `name`, s.
+    /// The times of sequence `name`'s poses (one a scan, at its time), s;
+    /// its scans are not read.
     fn timestamps<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let poses = py.detach(|| self.inner.poses(name)).map_err(data_err)?;
         let t: Vec<f64> = poses.iter().map(|p| p.timestamp_secs).collect();
@@ -635,12 +639,10 @@ impl Dataset {
         py: Python<'py>,
         name: &str,
     ) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
-        let seq = py
-            .detach(|| self.inner.read_sequence(name))
+        let v = py
+            .detach(|| self.inner.ego_velocities(name))
             .map_err(data_err)?;
-        Ok(seq
-            .ego_velocity
-            .map(|v| numpy::ndarray::Array2::from(v).to_pyarray(py)))
+        Ok(v.map(|v| numpy::ndarray::Array2::from(v).to_pyarray(py)))
     }
     /// The poses of sequence `name` as an (N, 8) array: t, x, y, z, qx,
     /// qy, qz, qw (world_from_body, metres).
@@ -852,23 +854,27 @@ struct PlaceRecognizer {
 #[pymethods]
 impl PlaceRecognizer {
     #[new]
-    #[pyo3(signature = (model, *, top_k=5, exclude_recent_secs=30.0, max_distance_sq=None, cached_pyramid=false, max_gap_secs=0.5, seed=0))]
+    /// Unset keywords take `tdfa::RecognizerConfig`'s defaults (top 5,
+    /// 30 s excluded as recent, no distance bound, the exact pyramid, a
+    /// 0.5 s gap).
+    #[pyo3(signature = (model, *, top_k=None, exclude_recent_secs=None, max_distance_sq=None, cached_pyramid=None, max_gap_secs=None, seed=0))]
     fn new(
         model: &Model,
-        top_k: usize,
-        exclude_recent_secs: f64,
+        top_k: Option<usize>,
+        exclude_recent_secs: Option<f64>,
         max_distance_sq: Option<f32>,
-        cached_pyramid: bool,
-        max_gap_secs: f64,
+        cached_pyramid: Option<bool>,
+        max_gap_secs: Option<f64>,
         seed: u64,
     ) -> PyResult<Self> {
+        let d = tdfa::RecognizerConfig::default();
         let cfg = tdfa::RecognizerConfig {
-            top_k,
-            exclude_recent_secs,
-            max_distance_sq,
-            cached_pyramid,
-            max_gap_secs,
-            ..Default::default()
+            top_k: top_k.unwrap_or(d.top_k),
+            exclude_recent_secs: exclude_recent_secs.unwrap_or(d.exclude_recent_secs),
+            max_distance_sq: max_distance_sq.or(d.max_distance_sq),
+            cached_pyramid: cached_pyramid.unwrap_or(d.cached_pyramid),
+            max_gap_secs: max_gap_secs.unwrap_or(d.max_gap_secs),
+            ..d
         };
         let inner = tdfa::PlaceRecognizer::new(model.inner.net().clone(), cfg, scan_rng(seed, 0))
             .map_err(tdfa_err)?;

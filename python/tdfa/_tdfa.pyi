@@ -81,7 +81,7 @@ class EgoVelocityFilter:
     def __init__(
         self,
         *,
-        accel_std_mps2: Sequence[float] = (3.0, 1.0, 0.3),
+        accel_std_mps2: Optional[Sequence[float]] = None,  # (3.0, 1.0, 0.3)
         max_gap_secs: Optional[float] = None,
     ) -> None: ...
     def update(
@@ -94,7 +94,7 @@ def smooth_ego_velocities(
     timestamps: Sequence[float],
     estimates: Sequence[Optional[EgoVelocity]],
     *,
-    accel_std_mps2: Sequence[float] = (3.0, 1.0, 0.3),
+    accel_std_mps2: Optional[Sequence[float]] = None,  # (3.0, 1.0, 0.3)
     max_gap_secs: Optional[float] = None,
 ) -> list[Optional[TrackedVelocity]]: ...
 
@@ -160,11 +160,11 @@ class PlaceRecognizer:
         self,
         model: Model,
         *,
-        top_k: int = 5,
-        exclude_recent_secs: float = 30.0,
+        top_k: Optional[int] = None,  # 5
+        exclude_recent_secs: Optional[float] = None,  # 30.0
         max_distance_sq: Optional[float] = None,
-        cached_pyramid: bool = False,
-        max_gap_secs: float = 0.5,
+        cached_pyramid: Optional[bool] = None,  # False
+        max_gap_secs: Optional[float] = None,  # 0.5
         seed: int = 0,
     ) -> None: ...
     def add_scan(

@@ -125,6 +125,18 @@ pub(crate) struct SeqOptions {
     pub(crate) rate_hz: Option<f64>,
 }
 
+impl SensorArgs {
+    /// Each field of `self`, or `other`'s where `self` has none.
+    pub(crate) fn or(self, other: SensorArgs) -> SensorArgs {
+        SensorArgs {
+            name: self.name.or(other.name),
+            azimuth_fov_deg: self.azimuth_fov_deg.or(other.azimuth_fov_deg),
+            elevation_fov_deg: self.elevation_fov_deg.or(other.elevation_fov_deg),
+            max_range_m: self.max_range_m.or(other.max_range_m),
+        }
+    }
+}
+
 impl SeqOptions {
     /// Each option of `self`, or `defaults`' where `self` has none.
     pub(crate) fn or(self, defaults: &SeqOptions) -> SeqOptions {
@@ -818,7 +830,8 @@ pub(crate) fn run(args: &Args) -> Result<()> {
             }
         }
     }
-    // The roles name sequences that exist, before anything is read.
+    // The manifest to write, less the converted sequences' counts: its
+    // roles must name sequences that exist, checked before anything is read.
     let mut skeleton = match &existing {
         Some(ds) => ds.manifest().clone(),
         None => Manifest {
@@ -935,21 +948,17 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         );
     }
     let infos: Vec<SequenceInfo> = converted.iter().map(|c| c.info.clone()).collect();
-    let mut manifest = match &existing {
-        Some(ds) => ds.manifest().clone(),
-        None => Manifest {
-            format_version: MANIFEST_VERSION,
-            name: job.name.clone(),
-            frame_rate_hz: converted[0].frame_rate_hz,
-            train: vec![],
-            train_only_scenarios: vec![],
-            validation: vec![],
-            sensor: sensor.clone(),
-            sequences: vec![],
-        },
-    };
+    // The skeleton checked before reading, with the converted sequences'
+    // entries (their counts) and, for a new dataset, its rate and sensor.
+    let mut manifest = skeleton;
+    manifest
+        .sequences
+        .truncate(manifest.sequences.len() - job.specs.len());
     manifest.sequences.extend(infos);
-    add_roles(&mut manifest, &job);
+    if existing.is_none() {
+        manifest.frame_rate_hz = converted[0].frame_rate_hz;
+        manifest.sensor = sensor.clone();
+    }
     let scans: usize = converted.iter().map(|c| c.scans).sum();
     let Some(root) = write_to else {
         manifest

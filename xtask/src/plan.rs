@@ -154,11 +154,7 @@ pub(crate) fn read(path: &Path, sensor: &SensorArgs, options: &SeqOptions) -> Re
             at,
         ));
     }
-    let mut sensor_all = plan.sensor;
-    sensor_all.name = sensor.name.clone().or(sensor_all.name);
-    sensor_all.azimuth_fov_deg = sensor.azimuth_fov_deg.or(sensor_all.azimuth_fov_deg);
-    sensor_all.elevation_fov_deg = sensor.elevation_fov_deg.or(sensor_all.elevation_fov_deg);
-    sensor_all.max_range_m = sensor.max_range_m.or(sensor_all.max_range_m);
+    let sensor_all = sensor.clone().or(plan.sensor);
     let name = plan.name.unwrap_or_else(|| {
         path.file_stem()
             .map_or("plan".into(), |s| s.to_string_lossy().into_owned())

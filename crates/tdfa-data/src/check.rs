@@ -4,8 +4,11 @@
 //! path length, windows and how many of its queries have a database scan
 //! within the positive radius.
 
+use std::collections::BTreeMap;
+
 use crate::dataset::{Dataset, Sequence};
-use crate::places::PositionIndex;
+use crate::manifest::SequenceInfo;
+use crate::split::{Radii, SequencePoses, Split, database_of, split_sets};
 use crate::window::{WindowConfig, windows};
 
 /// What [`check`] checks against.
@@ -124,14 +127,44 @@ pub fn check(ds: &Dataset, opts: CheckOptions) -> CheckReport {
             }
         }
     }
-    let database_of = |scenario: u32| {
-        m.sequences
-            .iter()
-            .enumerate()
-            .filter(|(_, s)| s.scenario == scenario)
-            .min_by_key(|(i, s)| (s.traversal, *i))
-            .map(|(i, _)| i)
+    let infos: Vec<&SequenceInfo> = m.sequences.iter().collect();
+    let database_of = |scenario: u32| database_of(&infos, scenario);
+    // Each query sequence's set as the protocol builds it (test sets and
+    // the validation split), over the sequences that could be read:
+    // name -> (queries with a database scan within the radius, all).
+    let views: Vec<SequencePoses<'_>> = read.iter().flatten().map(Sequence::poses_view).collect();
+    let radii = Radii {
+        positive_m: opts.radius_m,
+        ..Radii::default()
     };
+    let mut sets = split_sets(
+        &views,
+        &m.train_only_scenarios,
+        Split::Test {
+            validation: &m.validation,
+        },
+        radii,
+    );
+    // "All" is the test sets' last.
+    let test_queries = sets.last().map_or(0, |all| all.queries.len());
+    if !m.validation.is_empty() {
+        sets.extend(split_sets(
+            &views,
+            &m.train_only_scenarios,
+            Split::Validation(&m.validation),
+            radii,
+        ));
+    }
+    let counts: BTreeMap<String, (usize, usize)> = sets
+        .iter()
+        .filter(|s| s.name != "All")
+        .map(|s| {
+            (
+                s.name.clone(),
+                (s.queries.len(), s.queries.len() + s.left_out),
+            )
+        })
+        .collect();
     for &t in &m.train_only_scenarios {
         if !m.sequences.iter().any(|s| s.scenario == t) {
             report.problems.push(format!(
@@ -149,7 +182,6 @@ pub fn check(ds: &Dataset, opts: CheckOptions) -> CheckReport {
             "no validation split: training picks its best checkpoint on the test queries".into(),
         );
     }
-    let mut test_queries = 0usize;
     for (i, info) in m.sequences.iter().enumerate() {
         let train_only = m.train_only_scenarios.contains(&info.scenario);
         let db = database_of(info.scenario);
@@ -232,40 +264,13 @@ pub fn check(ds: &Dataset, opts: CheckOptions) -> CheckReport {
                 info.name, opts.window.frames, opts.window.max_gap_secs
             ));
         }
-        let queried = !is_db && (!train_only || validation);
-        let queries = match (queried, db.and_then(|d| read[d].as_ref())) {
-            (true, Some(dbs)) => {
-                let places = PositionIndex::new(
-                    &dbs.poses
-                        .iter()
-                        .map(|p| [p.position[0], p.position[1]])
-                        .collect::<Vec<_>>(),
-                );
-                let hit = seq
-                    .poses
-                    .iter()
-                    .filter(|p| {
-                        !places
-                            .within([p.position[0], p.position[1]], opts.radius_m)
-                            .is_empty()
-                    })
-                    .count();
-                if hit == 0 {
-                    report.problems.push(format!(
-                        "sequence {}: none of its {} scans has a database scan ({}) within {} m: the traversals do not overlap, or their poses are in different frames",
-                        info.name,
-                        seq.scans.len(),
-                        dbs.info.name,
-                        opts.radius_m
-                    ));
-                }
-                if !validation {
-                    test_queries += hit;
-                }
-                Some((hit, seq.scans.len()))
-            }
-            _ => None,
-        };
+        let queries = counts.get(&info.name).copied();
+        if let (Some((0, all)), Some(d)) = (queries, db) {
+            report.problems.push(format!(
+                "sequence {}: none of its {all} scans has a database scan ({}) within {} m: the traversals do not overlap, or their poses are in different frames",
+                info.name, m.sequences[d].name, opts.radius_m
+            ));
+        }
         let points: usize = seq.scans.iter().map(|s| s.len()).sum();
         report.sequences.push(SequenceCheck {
             name: info.name.clone(),

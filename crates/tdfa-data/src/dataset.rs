@@ -77,6 +77,21 @@ impl Sequence {
     }
 }
 
+/// Checks that the scan file of the sequence folder `dir` holds as many
+/// scans as its manifest entry says (its header and index only).
+pub(crate) fn check_scan_count(dir: &Path, info: &SequenceInfo) -> Result<()> {
+    let scans = dir.join("scans.bin");
+    let found = ScanFile::open(&scans)?.len();
+    if found != info.scans {
+        return Err(Error::corrupt(
+            &scans,
+            0,
+            format!("{found} scans, the manifest says {}", info.scans),
+        ));
+    }
+    Ok(())
+}
+
 /// An open dataset.
 #[derive(Debug, Clone)]
 pub struct Dataset {
@@ -153,15 +168,7 @@ impl Dataset {
         let path = root.join("manifest.toml");
         manifest.validate(&path)?;
         for s in &manifest.sequences {
-            let scans = root.join("sequences").join(&s.name).join("scans.bin");
-            let found = ScanFile::open(&scans)?.len();
-            if found != s.scans {
-                return Err(Error::corrupt(
-                    &scans,
-                    0,
-                    format!("{found} scans, the manifest would say {}", s.scans),
-                ));
-            }
+            check_scan_count(&root.join("sequences").join(&s.name), s)?;
         }
         manifest.write(&path)?;
         Ok(Self { root, manifest })
@@ -191,6 +198,16 @@ impl Dataset {
     pub fn poses(&self, name: &str) -> Result<Vec<Pose>> {
         self.manifest.sequence(name)?;
         read_poses(&self.dir(name).join("poses.csv"))
+    }
+
+    /// A sequence's ground-truth ego-velocities (one a scan), or `None`
+    /// where it has none; its scans are not read.
+    pub fn ego_velocities(&self, name: &str) -> Result<Option<Vec<[f64; 3]>>> {
+        if !self.manifest.sequence(name)?.ego_velocity {
+            return Ok(None);
+        }
+        let rows = read_ego_velocities(&self.dir(name).join("ego_velocity.csv"))?;
+        Ok(Some(rows.into_iter().map(|(_, v)| v).collect()))
     }
 
     /// Reads a whole sequence and checks it against the manifest: the same

@@ -5,11 +5,10 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use crate::dataset::Dataset;
+use crate::dataset::{Dataset, check_scan_count};
 use crate::error::{Error, Result};
 use crate::fsutil::copy_atomic;
 use crate::manifest::{MANIFEST_VERSION, Manifest};
-use crate::scanfile::ScanFile;
 
 /// How [`merge`] treats inputs that share a scenario number.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -158,15 +157,9 @@ pub fn merge(out: &Path, inputs: &[Dataset], opts: &MergeOptions) -> Result<Merg
             }
             let src = ds.root().join("sequences").join(&s.name);
             let dst = out.join("sequences").join(&name);
-            // The scan file's header and index, before anything is copied.
-            let found = ScanFile::open(&src.join("scans.bin"))?.len();
-            if found != s.scans {
-                return Err(Error::corrupt(
-                    src.join("scans.bin"),
-                    0,
-                    format!("{found} scans, the manifest says {}", s.scans),
-                ));
-            }
+            // The scan file's header and index, before anything is copied
+            // (the commit checks the copies again).
+            check_scan_count(&src, s)?;
             copies.push((src.join("scans.bin"), dst.join("scans.bin")));
             copies.push((src.join("poses.csv"), dst.join("poses.csv")));
             if s.ego_velocity {

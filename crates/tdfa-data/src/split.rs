@@ -129,11 +129,8 @@ pub fn split_sets(
     split: Split<'_>,
     radii: Radii,
 ) -> Vec<EvalSet> {
-    let database_of = |scenario: u32| -> Option<usize> {
-        (0..sequences.len())
-            .filter(|&i| sequences[i].info.scenario == scenario)
-            .min_by_key(|&i| (sequences[i].info.traversal, i))
-    };
+    let infos: Vec<&SequenceInfo> = sequences.iter().map(|s| s.info).collect();
+    let database_of = |scenario: u32| database_of(&infos, scenario);
     let selected =
         |i: usize, db: usize| i != db && split.queries(sequences[i].info, train_only_scenarios);
     let mut scenarios: Vec<u32> = sequences.iter().map(|s| s.info.scenario).collect();
@@ -201,6 +198,14 @@ pub fn split_sets(
         radii,
     ));
     sets
+}
+
+/// The protocol's database of `scenario`: its earliest traversal (the
+/// first listed among equals), as an index into `infos`.
+pub(crate) fn database_of(infos: &[&SequenceInfo], scenario: u32) -> Option<usize> {
+    (0..infos.len())
+        .filter(|&i| infos[i].scenario == scenario)
+        .min_by_key(|&i| (infos[i].traversal, i))
 }
 
 fn pose_of<'a>(sequences: &'a [SequencePoses<'_>], f: FrameRef) -> &'a Pose {

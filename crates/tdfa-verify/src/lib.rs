@@ -515,9 +515,11 @@ fn coarse_search(query: &[[f64; 2]], grid: &Occupancy, cfg: &VerifyConfig) -> Ve
         // resolution is the cell, its cost the cells times the offsets.
         let stride = cells.len().div_ceil(cfg.coarse_cells.max(1)).max(1);
         if stride > 1 {
-            let kept: Vec<[isize; 2]> = cells.iter().step_by(stride).copied().collect();
-            cells.clear();
-            cells.extend(kept);
+            let mut k = 0;
+            cells.retain(|_| {
+                k += 1;
+                (k - 1) % stride == 0
+            });
         }
         let score = |di: isize, dj: isize| {
             cells
@@ -673,6 +675,7 @@ fn fit(
     let mut h = [[0.0f64; 3]; 3];
     let mut inliers = 0usize;
     let neighbours = std::num::NonZeroUsize::new(6).unwrap_or(std::num::NonZeroUsize::MIN);
+    let mut weights: Vec<Option<[[f64; 2]; 2]>> = vec![None; candidate.len()];
     for &q in query {
         let (item, d2) = nearest(tree, pose.apply(q));
         if d2 > cfg.inlier_distance_m * cfg.inlier_distance_m {
@@ -680,17 +683,15 @@ fn fit(
         }
         inliers += 1;
         sum_sq += d2;
-        let m = candidate[item];
-        let w = structure(
-            candidate,
-            &tree
-                .query(&m)
+        // Each candidate point's structure once, however many query
+        // points pair with it.
+        let w = *weights[item].get_or_insert_with(|| {
+            let near = tree
+                .query(&candidate[item])
                 .nearest_n::<SquaredEuclidean<f64>>(neighbours)
-                .execute()
-                .iter()
-                .map(|r| r.item as usize)
-                .collect::<Vec<_>>(),
-        );
+                .execute();
+            structure(near.iter().map(|r| candidate[r.item as usize]))
+        });
         // d(R p + t)/d(x, y, yaw) = [I | dR/dyaw p].
         let dyaw = [-s * q[0] - c * q[1], c * q[0] - s * q[1]];
         let j = [[1.0, 0.0, dyaw[0]], [0.0, 1.0, dyaw[1]]];
@@ -738,20 +739,21 @@ fn fit(
 /// projection across their line when they lie on one (the smaller
 /// eigenvalue of their scatter under a tenth of the larger), else the
 /// identity.
-fn structure(points: &[[f64; 2]], neighbours: &[usize]) -> [[f64; 2]; 2] {
+fn structure(neighbours: impl Iterator<Item = [f64; 2]> + Clone) -> [[f64; 2]; 2] {
     let identity = [[1.0, 0.0], [0.0, 1.0]];
-    if neighbours.len() < 3 {
+    let count = neighbours.clone().count();
+    if count < 3 {
         return identity;
     }
-    let n = neighbours.len() as f64;
+    let n = count as f64;
     let mut m = [0.0f64; 2];
-    for &i in neighbours {
-        m[0] += points[i][0] / n;
-        m[1] += points[i][1] / n;
+    for p in neighbours.clone() {
+        m[0] += p[0] / n;
+        m[1] += p[1] / n;
     }
     let mut cov = [[0.0f64; 2]; 2];
-    for &i in neighbours {
-        let d = [points[i][0] - m[0], points[i][1] - m[1]];
+    for p in neighbours {
+        let d = [p[0] - m[0], p[1] - m[1]];
         for a in 0..2 {
             for b in 0..2 {
                 cov[a][b] += d[a] * d[b] / n;
@@ -762,23 +764,16 @@ fn structure(points: &[[f64; 2]], neighbours: &[usize]) -> [[f64; 2]; 2] {
     if large.is_nan() || large <= 0.0 || small > 0.1 * large {
         return identity;
     }
-    // The normal: the eigenvector of the smaller eigenvalue.
+    // The normal is the eigenvector of the smaller eigenvalue: orthogonal
+    // to the first row (a, b) of `cov - small I`, so (-b, a); when that row
+    // vanishes, `cov[0][0]` is the small eigenvalue and the normal is x.
     let (a, b) = (cov[0][0] - small, cov[0][1]);
-    let (nx, ny) = if b.abs() > 1e-12 || a.abs() > 1e-12 {
-        // (cov - small I) v = 0: v = (-b, a) or (a - .., ..); take the
-        // direction orthogonal to the first row.
-        let (x, y) = (-b, a);
-        let len = x.hypot(y);
-        if len > 0.0 {
-            (x / len, y / len)
-        } else {
-            (0.0, 1.0)
-        }
+    let len = a.hypot(b);
+    let (nx, ny) = if len > 1e-12 {
+        (-b / len, a / len)
     } else {
         (1.0, 0.0)
     };
-    // (-b, a) is orthogonal to the row (a, b) of (cov - small I), so it is
-    // the eigenvector of `small`: the normal of the line.
     [[nx * nx, nx * ny], [nx * ny, ny * ny]]
 }
 
