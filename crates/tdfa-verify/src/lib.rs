@@ -9,9 +9,11 @@
 //!    every offset of a grid is scored by the cells that land on the
 //!    candidate's (dilated) occupancy.
 //! 2. A robust refinement: point-to-point ICP on the ground plane, each
-//!    query point paired with its nearest candidate point (a kiddo tree)
-//!    within a distance that shrinks over the iterations, the pose solved in
-//!    closed form.
+//!    query point paired with its nearest candidate point within a distance
+//!    that shrinks over the iterations (a kiddo tree while it is wide,
+//!    buckets of the inlier distance once it is not), the pose solved in
+//!    closed form. The hypotheses run on an even sample of the query's
+//!    points; the winner is refined on all of them.
 //! 3. The fit: inlier share and residual RMS, and an information matrix
 //!    from the final pairs in which a point on a line (a wall) constrains
 //!    only the direction across it, so that a corridor or a single wall
@@ -92,6 +94,14 @@ impl Se2 {
     pub fn apply(&self, p: [f64; 2]) -> [f64; 2] {
         let (s, c) = self.yaw.sin_cos();
         [c * p[0] - s * p[1] + self.x, s * p[0] + c * p[1] + self.y]
+    }
+
+    /// The motion as a function of a point, its sine and cosine taken
+    /// once (for applying it to many points).
+    fn applier(&self) -> impl Fn([f64; 2]) -> [f64; 2] + use<> {
+        let (s, c) = self.yaw.sin_cos();
+        let (x, y) = (self.x, self.y);
+        move |p| [c * p[0] - s * p[1] + x, s * p[0] + c * p[1] + y]
     }
 
     /// The inverse motion.
@@ -274,6 +284,9 @@ impl VerifyConfig {
         {
             return bad("max_yaw_rad", "must lie in [0, pi]");
         }
+        if self.max_offset_m / self.cell_m > MAX_REACH_CELLS {
+            return bad("max_offset_m", "must be at most 1000 cells of cell_m");
+        }
         if !pos(self.yaw_step_rad) {
             return bad("yaw_step_rad", "must be positive");
         }
@@ -300,6 +313,9 @@ impl VerifyConfig {
         Ok(())
     }
 }
+
+/// The coarse search's reach at most, in cells.
+const MAX_REACH_CELLS: f64 = 1000.0;
 
 /// Why a candidate was rejected.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -345,6 +361,9 @@ pub struct Verification {
     pub rejection: Option<Rejection>,
 }
 
+/// ICP iterations at most of the final refinement on every query point.
+const REFINE_ITERATIONS: usize = 8;
+
 /// Registers `query` against `candidate` and decides: the coarse search,
 /// ICP from its best hypothesis, the fit and its information.
 pub fn verify(query: &Points, candidate: &Points, cfg: &VerifyConfig) -> Result<Verification> {
@@ -358,25 +377,26 @@ pub fn verify(query: &Points, candidate: &Points, cfg: &VerifyConfig) -> Result<
             });
         }
     }
-    let grid = Occupancy::new(candidate.xy(), cfg.cell_m, cfg.max_offset_m);
+    let reach = (cfg.max_offset_m / cfg.cell_m).round() as isize;
+    let grid = Occupancy::new(candidate.xy(), cfg.cell_m, reach);
     let hypotheses = coarse_search(query.xy(), &grid, cfg);
-    let tree = ImmutableKdTree::<f64, 2>::new_from_slice(candidate.xy()).map_err(|_| {
-        Error::TooFewPoints {
+    let near =
+        Neighbours::new(candidate.xy(), cfg.inlier_distance_m).ok_or(Error::TooFewPoints {
             which: "candidate",
             points: candidate.len(),
             needed: cfg.min_points,
-        }
-    })?;
+        })?;
     // ICP from the best hypothesis, and from the next ones while the fit
     // is not accepted (streets repeat: the best coarse overlap is not
-    // always the right yaw); the fit with the most inliers wins.
+    // always the right yaw); the fit with the most inliers wins. Each
+    // hypothesis is scored on the ICP's sample, the winner on every point.
     let mut best: Option<(Se2, usize, usize, f64)> = None;
     let stride = query.len().div_ceil(cfg.icp_points.max(3)).max(1);
     let sample: Vec<[f64; 2]> = query.xy().iter().step_by(stride).copied().collect();
     for &(start, overlap) in hypotheses.iter().take(cfg.hypotheses.max(1)) {
-        let (pose, iterations) = icp(&sample, candidate.xy(), &tree, start, cfg);
-        let (inliers, sum_sq) = residuals(query.xy(), &tree, &pose, cfg.inlier_distance_m);
-        let ratio = inliers as f64 / query.len() as f64;
+        let (pose, iterations) = icp(&sample, candidate.xy(), &near, start, cfg);
+        let (inliers, sum_sq) = residuals(&sample, &near, &pose, cfg.inlier_distance_m);
+        let ratio = inliers as f64 / sample.len() as f64;
         let rmse = (sum_sq / inliers.max(1) as f64).sqrt();
         if best.as_ref().is_none_or(|b| inliers > b.2) {
             best = Some((pose, iterations, inliers, overlap));
@@ -391,18 +411,20 @@ pub fn verify(query: &Points, candidate: &Points, cfg: &VerifyConfig) -> Result<
             reason: "gives no yaw to search",
         });
     };
-    // The winner refined on every query point, from where it is.
+    // The winner refined on every query point, from where it is: it has
+    // converged on the sample, so a few iterations settle it.
     let settled = VerifyConfig {
         icp_start_distance_m: cfg.inlier_distance_m,
+        icp_iterations: cfg.icp_iterations.min(REFINE_ITERATIONS),
         ..*cfg
     };
     let (pose, more) = if stride > 1 {
-        icp(query.xy(), candidate.xy(), &tree, pose, &settled)
+        icp(query.xy(), candidate.xy(), &near, pose, &settled)
     } else {
         (pose, 0)
     };
     let iterations = iterations + more;
-    let fit = fit(query.xy(), candidate.xy(), &tree, &pose, cfg);
+    let fit = fit(query.xy(), candidate.xy(), &near, &pose, cfg);
     let rejection = rejection(&fit, cfg);
     Ok(Verification {
         relative_pose: pose,
@@ -432,16 +454,20 @@ fn rejection(fit: &Fit, cfg: &VerifyConfig) -> Option<Rejection> {
 }
 
 /// The candidate's BEV occupancy, dilated by one cell, over its extent
-/// plus the search's offsets.
+/// plus a border of twice the search's reach: a query cell is clamped into
+/// the grid at least `reach` cells from its edge, so that every offset of
+/// the search reads a cell of the grid (no bounds test in the inner loop)
+/// and a clamped cell reads only the empty border.
 struct Occupancy {
     origin: [f64; 2],
     cell: f64,
     size: [usize; 2],
-    cells: Vec<bool>,
+    reach: isize,
+    cells: Vec<u8>,
 }
 
 impl Occupancy {
-    fn new(points: &[[f64; 2]], cell: f64, margin: f64) -> Self {
+    fn new(points: &[[f64; 2]], cell: f64, reach: isize) -> Self {
         let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
         for p in points {
             for k in 0..2 {
@@ -449,31 +475,35 @@ impl Occupancy {
                 hi[k] = hi[k].max(p[k]);
             }
         }
-        let pad = margin + 2.0 * cell;
+        let pad = (2 * reach + 3) as f64 * cell;
         let origin = [lo[0] - pad, lo[1] - pad];
         // Bounded: a scan's extent is its range; a cell count from it is
-        // capped so that a wild point cannot allocate without bound.
+        // capped so that a wild point cannot allocate without bound (the
+        // cap keeps the border: clamped cells stay inside it).
+        let cap = 4096 + 2 * (2 * reach.max(0) as usize + 3);
         let size =
-            [0, 1].map(|k| (((hi[k] + pad - origin[k]) / cell).ceil() as usize + 1).min(4096));
-        let mut cells = vec![false; size[0] * size[1]];
+            [0, 1].map(|k| (((hi[k] + pad - origin[k]) / cell).ceil() as usize + 1).min(cap));
+        let mut cells = vec![0u8; size[0] * size[1]];
+        let mut grid = Self {
+            origin,
+            cell,
+            size,
+            reach,
+            cells: Vec::new(),
+        };
         for p in points {
-            let i = ((p[0] - origin[0]) / cell).floor() as isize;
-            let j = ((p[1] - origin[1]) / cell).floor() as isize;
+            let [i, j] = grid.cell_of(*p);
             for di in -1..=1 {
                 for dj in -1..=1 {
                     let (a, b) = (i + di, j + dj);
                     if a >= 0 && b >= 0 && (a as usize) < size[0] && (b as usize) < size[1] {
-                        cells[a as usize * size[1] + b as usize] = true;
+                        cells[a as usize * size[1] + b as usize] = 1;
                     }
                 }
             }
         }
-        Self {
-            origin,
-            cell,
-            size,
-            cells,
-        }
+        grid.cells = cells;
+        grid
     }
 
     fn cell_of(&self, p: [f64; 2]) -> [isize; 2] {
@@ -483,12 +513,24 @@ impl Occupancy {
         ]
     }
 
-    fn occupied(&self, i: isize, j: isize) -> bool {
-        i >= 0
-            && j >= 0
-            && (i as usize) < self.size[0]
-            && (j as usize) < self.size[1]
-            && self.cells[i as usize * self.size[1] + j as usize]
+    /// The linear index of the cell of `p`, clamped `reach` cells inside
+    /// the grid's edge.
+    fn index_of(&self, p: [f64; 2]) -> isize {
+        let [i, j] = self.cell_of(p);
+        let r = self.reach;
+        let i = i.clamp(r, self.size[0] as isize - 1 - r);
+        let j = j.clamp(r, self.size[1] as isize - 1 - r);
+        i * self.size[1] as isize + j
+    }
+
+    /// How many of `cells` (from [`Occupancy::index_of`]) land on the
+    /// occupancy when moved by (di, dj) cells, |di|, |dj| <= reach.
+    fn score(&self, cells: &[isize], di: isize, dj: isize) -> usize {
+        let off = di * self.size[1] as isize + dj;
+        cells
+            .iter()
+            .map(|&c| usize::from(self.cells[(c + off) as usize]))
+            .sum()
     }
 }
 
@@ -497,9 +539,9 @@ impl Occupancy {
 /// best.
 fn coarse_search(query: &[[f64; 2]], grid: &Occupancy, cfg: &VerifyConfig) -> Vec<(Se2, f64)> {
     let steps = (cfg.max_yaw_rad / cfg.yaw_step_rad).floor() as i64;
-    let reach = (cfg.max_offset_m / cfg.cell_m).round() as isize;
+    let reach = grid.reach;
     let mut out: Vec<(Se2, f64)> = Vec::new();
-    let mut cells: Vec<[isize; 2]> = Vec::with_capacity(query.len());
+    let mut cells: Vec<isize> = Vec::with_capacity(query.len());
     for s in -steps..=steps {
         let yaw = s as f64 * cfg.yaw_step_rad;
         let turn = Se2 {
@@ -508,7 +550,8 @@ fn coarse_search(query: &[[f64; 2]], grid: &Occupancy, cfg: &VerifyConfig) -> Ve
             yaw,
         };
         cells.clear();
-        cells.extend(query.iter().map(|p| grid.cell_of(turn.apply(*p))));
+        let turn = turn.applier();
+        cells.extend(query.iter().map(|p| grid.index_of(turn(*p))));
         cells.sort_unstable();
         cells.dedup();
         // At most `coarse_cells` of them, evenly spread: the score's
@@ -521,25 +564,19 @@ fn coarse_search(query: &[[f64; 2]], grid: &Occupancy, cfg: &VerifyConfig) -> Ve
                 (k - 1) % stride == 0
             });
         }
-        let score = |di: isize, dj: isize| {
-            cells
-                .iter()
-                .filter(|c| grid.occupied(c[0] + di, c[1] + dj))
-                .count()
-        };
         let mut here = (0usize, 0isize, 0isize);
         for di in (-reach..=reach).step_by(2) {
             for dj in (-reach..=reach).step_by(2) {
-                let sc = score(di, dj);
+                let sc = grid.score(&cells, di, dj);
                 if sc > here.0 {
                     here = (sc, di, dj);
                 }
             }
         }
         let (_, ci, cj) = here;
-        for di in ci - 1..=ci + 1 {
-            for dj in cj - 1..=cj + 1 {
-                let sc = score(di, dj);
+        for di in (ci - 1).max(-reach)..=(ci + 1).min(reach) {
+            for dj in (cj - 1).max(-reach)..=(cj + 1).min(reach) {
+                let sc = grid.score(&cells, di, dj);
                 if sc > here.0 {
                     here = (sc, di, dj);
                 }
@@ -563,7 +600,7 @@ fn coarse_search(query: &[[f64; 2]], grid: &Occupancy, cfg: &VerifyConfig) -> Ve
 fn icp(
     query: &[[f64; 2]],
     candidate: &[[f64; 2]],
-    tree: &ImmutableKdTree<f64, 2>,
+    near: &Neighbours,
     start: Se2,
     cfg: &VerifyConfig,
 ) -> (Se2, usize) {
@@ -572,9 +609,9 @@ fn icp(
     let mut pairs: Vec<([f64; 2], [f64; 2])> = Vec::with_capacity(query.len());
     for it in 0..cfg.icp_iterations.max(1) {
         pairs.clear();
+        let moved = pose.applier();
         for &q in query {
-            let (item, d2) = nearest(tree, pose.apply(q));
-            if d2 <= bound * bound {
+            if let Some((item, _)) = near.within(moved(q), bound) {
                 pairs.push((q, candidate[item]));
             }
         }
@@ -622,28 +659,112 @@ fn align(pairs: &[([f64; 2], [f64; 2])]) -> Se2 {
     }
 }
 
-/// The nearest candidate point to `p` and its squared distance.
-fn nearest(tree: &ImmutableKdTree<f64, 2>, p: [f64; 2]) -> (usize, f64) {
-    let nn = tree
-        .query(&p)
-        .nearest_one::<SquaredEuclidean<f64>>()
-        .execute();
-    (nn.item as usize, nn.distance)
+/// The candidate's points for nearest-neighbour queries: a kiddo tree for
+/// the k nearest of a point (its local structure), and buckets on a square
+/// grid of the inlier distance for the nearest within it, the query of the
+/// settled ICP and of the fit (the 3 x 3 cells around the point); a larger
+/// bound (the first ICP iterations) asks the tree.
+struct Neighbours {
+    tree: ImmutableKdTree<f64, 2>,
+    origin: [f64; 2],
+    cell: f64,
+    size: [usize; 2],
+    /// `items[start[c]..start[c + 1]]` are the points of cell `c`: each
+    /// point's index and coordinates, cell by cell.
+    start: Vec<u32>,
+    items: Vec<(u32, [f64; 2])>,
+}
+
+impl Neighbours {
+    /// `None` for no points (or more than `u32` can count).
+    fn new(points: &[[f64; 2]], bound: f64) -> Option<Self> {
+        if points.is_empty() || u32::try_from(points.len()).is_err() {
+            return None;
+        }
+        let tree = ImmutableKdTree::<f64, 2>::new_from_slice(points).ok()?;
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for p in points {
+            for k in 0..2 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        // At most 1024 cells a side: wider extents get wider cells.
+        let extent = (hi[0] - lo[0]).max(hi[1] - lo[1]);
+        let cell = bound.max(extent / 1024.0);
+        let size = [0, 1].map(|k| ((hi[k] - lo[k]) / cell).floor() as usize + 1);
+        let cell_of = |p: &[f64; 2]| {
+            let i = (((p[0] - lo[0]) / cell).floor() as usize).min(size[0] - 1);
+            let j = (((p[1] - lo[1]) / cell).floor() as usize).min(size[1] - 1);
+            i * size[1] + j
+        };
+        let mut start = vec![0u32; size[0] * size[1] + 1];
+        for p in points {
+            start[cell_of(p) + 1] += 1;
+        }
+        for c in 1..start.len() {
+            start[c] += start[c - 1];
+        }
+        let mut fill = start.clone();
+        let mut items = vec![(0u32, [0.0; 2]); points.len()];
+        for (n, p) in points.iter().enumerate() {
+            let c = cell_of(p);
+            items[fill[c] as usize] = (n as u32, *p);
+            fill[c] += 1;
+        }
+        Some(Self {
+            tree,
+            origin: lo,
+            cell,
+            size,
+            start,
+            items,
+        })
+    }
+
+    /// The nearest point to `p` within `bound` (at most the cell; a larger
+    /// bound asks the tree), with its squared distance.
+    fn within(&self, p: [f64; 2], bound: f64) -> Option<(usize, f64)> {
+        let b2 = bound * bound;
+        if bound > self.cell {
+            let nn = self
+                .tree
+                .query(&p)
+                .nearest_one::<SquaredEuclidean<f64>>()
+                .execute();
+            return (nn.distance <= b2).then_some((nn.item as usize, nn.distance));
+        }
+        let fi = ((p[0] - self.origin[0]) / self.cell).floor();
+        let fj = ((p[1] - self.origin[1]) / self.cell).floor();
+        let (n0, n1) = (self.size[0] as f64, self.size[1] as f64);
+        if !(fi >= -1.0 && fj >= -1.0 && fi <= n0 && fj <= n1) {
+            return None;
+        }
+        let (i, j) = (fi as isize, fj as isize);
+        let mut best: Option<(usize, f64)> = None;
+        for a in (i - 1).max(0)..=(i + 1).min(self.size[0] as isize - 1) {
+            for b in (j - 1).max(0)..=(j + 1).min(self.size[1] as isize - 1) {
+                let c = a as usize * self.size[1] + b as usize;
+                for &(n, q) in &self.items[self.start[c] as usize..self.start[c + 1] as usize] {
+                    let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2);
+                    if d2 <= b2 && best.is_none_or(|(_, e)| d2 < e) {
+                        best = Some((n as usize, d2));
+                    }
+                }
+            }
+        }
+        best
+    }
 }
 
 /// Query points within `within` of their nearest candidate point after
 /// `pose`, and the sum of their squared distances.
-fn residuals(
-    query: &[[f64; 2]],
-    tree: &ImmutableKdTree<f64, 2>,
-    pose: &Se2,
-    within: f64,
-) -> (usize, f64) {
+fn residuals(query: &[[f64; 2]], near: &Neighbours, pose: &Se2, within: f64) -> (usize, f64) {
     let mut n = 0;
     let mut sum = 0.0;
+    let moved = pose.applier();
     for &q in query {
-        let (_, d2) = nearest(tree, pose.apply(q));
-        if d2 <= within * within {
+        if let Some((_, d2)) = near.within(moved(q), within) {
             n += 1;
             sum += d2;
         }
@@ -666,31 +787,32 @@ struct Fit {
 fn fit(
     query: &[[f64; 2]],
     candidate: &[[f64; 2]],
-    tree: &ImmutableKdTree<f64, 2>,
+    near: &Neighbours,
     pose: &Se2,
     cfg: &VerifyConfig,
 ) -> Fit {
     let (s, c) = pose.yaw.sin_cos();
+    let moved = pose.applier();
     let mut sum_sq = 0.0;
     let mut h = [[0.0f64; 3]; 3];
     let mut inliers = 0usize;
     let neighbours = std::num::NonZeroUsize::new(6).unwrap_or(std::num::NonZeroUsize::MIN);
     let mut weights: Vec<Option<[[f64; 2]; 2]>> = vec![None; candidate.len()];
     for &q in query {
-        let (item, d2) = nearest(tree, pose.apply(q));
-        if d2 > cfg.inlier_distance_m * cfg.inlier_distance_m {
+        let Some((item, d2)) = near.within(moved(q), cfg.inlier_distance_m) else {
             continue;
-        }
+        };
         inliers += 1;
         sum_sq += d2;
         // Each candidate point's structure once, however many query
         // points pair with it.
         let w = *weights[item].get_or_insert_with(|| {
-            let near = tree
+            let around = near
+                .tree
                 .query(&candidate[item])
                 .nearest_n::<SquaredEuclidean<f64>>(neighbours)
                 .execute();
-            structure(near.iter().map(|r| candidate[r.item as usize]))
+            structure(around.iter().map(|r| candidate[r.item as usize]))
         });
         // d(R p + t)/d(x, y, yaw) = [I | dR/dyaw p].
         let dyaw = [-s * q[0] - c * q[1], c * q[0] - s * q[1]];
@@ -783,4 +905,40 @@ fn eig2(m: [[f64; 2]; 2]) -> (f64, f64) {
     let det = m[0][0] * m[1][1] - m[0][1] * m[1][0];
     let disc = (tr * tr / 4.0 - det).max(0.0).sqrt();
     (tr / 2.0 - disc, tr / 2.0 + disc)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The buckets' nearest within a bound is the brute-force nearest, at
+    /// bounds under and over the cell, inside and outside the points'
+    /// extent.
+    #[test]
+    fn nearest_within_agrees_with_brute_force() {
+        let spread = |i: usize, k: f64| ((i as f64 * k).sin() * 43_758.545).fract();
+        let points: Vec<[f64; 2]> = (0..300)
+            .map(|i| [40.0 * spread(i, 12.9898), 25.0 * spread(i, 78.233)])
+            .collect();
+        let near = Neighbours::new(&points, 0.5).expect("points");
+        for k in 0..2000 {
+            let p = [
+                -45.0 + 90.0 * spread(k + 7, 3.1),
+                -30.0 + 60.0 * spread(k + 7, 5.7),
+            ];
+            for bound in [0.2, 0.5, 1.7] {
+                let brute = points
+                    .iter()
+                    .map(|q| (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2))
+                    .filter(|&d2| d2 <= bound * bound)
+                    .min_by(f64::total_cmp);
+                let got = near.within(p, bound).map(|(i, d2)| {
+                    let q = points[i];
+                    assert!((d2 - ((q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2))).abs() < 1e-9);
+                    d2
+                });
+                assert_eq!(got, brute, "{p:?} within {bound}");
+            }
+        }
+    }
 }

@@ -136,7 +136,7 @@ fn revisits_register_to_their_true_relative_pose_and_wrong_places_are_rejected()
     );
     assert!(tried >= 10, "{tried}");
     // Measured at the defaults: 15 of 32 accepted (all within 5 m and
-    // 0.5 rad of heading), median error 0.165 m and 0.49 deg; 32 of 32
+    // 0.5 rad of heading), median error 0.166 m and 0.49 deg; 32 of 32
     // wrong places rejected. The floor below keeps that shape.
     assert!(accepted * 5 >= tried * 2, "{accepted} of {tried}");
     assert!(
