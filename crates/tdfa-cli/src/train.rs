@@ -255,6 +255,27 @@ pub(crate) struct EvalArgs {
     /// Evaluate every n-th query of each set (the databases whole).
     #[arg(long, default_value_t = 1)]
     pub(crate) query_stride: usize,
+    /// Also score with geometric verification: each query's top
+    /// `--verify-top` verified against its candidates' static points,
+    /// re-ranked, accepted above a threshold calibrated on the dataset's
+    /// validation split (or its training sequences' revisits), never on
+    /// the test queries; prints both reports and the accepted closures'
+    /// pose errors.
+    #[arg(long)]
+    pub(crate) verify: bool,
+    /// Candidates verified per query.
+    #[arg(long, default_value_t = 5, requires = "verify")]
+    pub(crate) verify_top: usize,
+    /// The acceptance threshold instead of calibrating one (e.g. one
+    /// calibrated on another dataset of the same sensor).
+    #[arg(long, requires = "verify")]
+    pub(crate) min_score: Option<f64>,
+    /// The verification's inlier distance (m; default tdfa-verify's).
+    #[arg(long, requires = "verify")]
+    pub(crate) inlier_distance_m: Option<f64>,
+    /// The verification's bound on the inliers' RMS residual (m).
+    #[arg(long, requires = "verify")]
+    pub(crate) max_rmse_m: Option<f64>,
 }
 
 pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
@@ -288,6 +309,9 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
     );
     // The front end seeded as a run of seed 0 seeds it.
     let mut bars = crate::progress::Bars::new("tdfa eval");
+    if a.verify {
+        return eval_verified(a, &model, &ds, &seqs, &plan, &title, path, &mut bars);
+    }
     let report = model.evaluate(&seqs, &plan, &title, 0, path, &mut bars)?;
     if a.json {
         for set in &report.sets {
@@ -304,6 +328,134 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
         }
     } else {
         print!("{}", report.to_markdown());
+    }
+    Ok(())
+}
+
+/// `tdfa eval --verify`: the threshold calibrated (or given), then the
+/// test sets scored with and without verification.
+#[allow(clippy::too_many_arguments)]
+fn eval_verified(
+    a: &EvalArgs,
+    model: &Describer,
+    ds: &tdfa::data::Dataset,
+    seqs: &[tdfa::data::Sequence],
+    plan: &tdfa::eval::EvalPlan,
+    title: &str,
+    path: DescribePath,
+    bars: &mut crate::progress::Bars,
+) -> Result<()> {
+    use tdfa::closure::{ClosureConfig, calibrate};
+    let d = tdfa::verify::VerifyConfig::default();
+    let verify = tdfa::verify::VerifyConfig {
+        inlier_distance_m: a.inlier_distance_m.unwrap_or(d.inlier_distance_m),
+        max_rmse_m: a.max_rmse_m.unwrap_or(d.max_rmse_m),
+        ..d
+    };
+    verify.validate()?;
+    let mut closures = ClosureConfig {
+        top_k: a.verify_top,
+        ..ClosureConfig::default()
+    };
+    closures.validate()?;
+    let calibration = match a.min_score {
+        Some(m) => {
+            closures.min_score = m;
+            closures.validate()?;
+            serde_json::json!({"min_score": m, "given": true})
+        }
+        None => {
+            let radii = tdfa::data::Radii::default();
+            let Some((cal, what)) =
+                tdfa::eval::EvalPlan::calibration_sets(seqs, ds.manifest(), radii, a.query_stride)
+            else {
+                bail!(
+                    "{}: no split to calibrate the verification on (no validation sequences, no training sequence that revisits its scenario); give --min-score",
+                    a.on.dataset.display()
+                );
+            };
+            let (_, _, sets) = model.evaluate_verified(
+                seqs,
+                &cal,
+                "calibration",
+                0,
+                path,
+                &verify,
+                &closures,
+                bars,
+            )?;
+            let names: Vec<String> = cal
+                .sets
+                .iter()
+                .filter(|s| s.name != "All")
+                .map(|s| s.name.clone())
+                .collect();
+            let samples: Vec<_> = sets
+                .iter()
+                .filter(|s| s.name == "All")
+                .flat_map(|s| s.samples.iter().copied())
+                .collect();
+            let c = calibrate(&samples, names);
+            closures.min_score = c.min_score;
+            let mut v = serde_json::to_value(&c)?;
+            v["split"] = serde_json::json!(what);
+            v
+        }
+    };
+    let (plain, verified, sets) =
+        model.evaluate_verified(seqs, plan, title, 0, path, &verify, &closures, bars)?;
+    let errors = |s: &tdfa::eval::SetClosures| {
+        let q = tdfa::eval::SetClosures::quantile;
+        serde_json::json!({
+            "accepted": s.accepted,
+            "accepted_correct": s.accepted_correct,
+            "accepted_pose_wrong": s.accepted_pose_wrong,
+            "translation_m": {"median": q(&s.translation_error_m, 0.5), "p95": q(&s.translation_error_m, 0.95)},
+            "yaw_deg": {"median": q(&s.yaw_error_deg, 0.5), "p95": q(&s.yaw_error_deg, 0.95)},
+        })
+    };
+    if a.json {
+        crate::emit(serde_json::json!({ "calibration": calibration }))?;
+        for ((p, v), s) in plain.sets.iter().zip(&verified.sets).zip(&sets) {
+            let line = |e: &tdfa::retrieval::Evaluation| {
+                let at = |n: usize| e.recall.get(n - 1).copied().unwrap_or(0.0);
+                serde_json::json!({
+                    "recall": {"1": at(1), "5": at(5), "10": at(10)},
+                    "recall_at_full_precision": e.recall_at_full_precision,
+                    "max_f1": e.max_f1,
+                })
+            };
+            crate::emit(serde_json::json!({
+                "set": p.name,
+                "queries": p.evaluation.queries,
+                "left_out": p.evaluation.left_out,
+                "plain": line(&p.evaluation),
+                "verified": line(&v.evaluation),
+                "closures": errors(s),
+            }))?;
+        }
+    } else {
+        println!("calibration: {calibration}\n");
+        print!("{}\n{}", plain.to_markdown(), verified.to_markdown());
+        println!(
+            "\n| set | accepted | within 5 m | pose wrong | translation error median / p95 (m) | yaw error median / p95 (deg) |"
+        );
+        println!("|---|---|---|---|---|---|");
+        let f = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |x| format!("{x:.3}"));
+        for s in &sets {
+            let q = tdfa::eval::SetClosures::quantile;
+            println!(
+                "| {} | {} | {} | {} | {} / {} | {} / {} |",
+                s.name,
+                s.accepted,
+                s.accepted_correct,
+                s.accepted_pose_wrong,
+                f(q(&s.translation_error_m, 0.5)),
+                f(q(&s.translation_error_m, 0.95)),
+                f(q(&s.yaw_error_deg, 0.5)),
+                f(q(&s.yaw_error_deg, 0.95)),
+            );
+        }
     }
     Ok(())
 }

@@ -4,7 +4,10 @@
 /// One evaluated query: its retrieved list and its true matches.
 #[derive(Debug, Clone, PartialEq)]
 pub struct QueryResult {
-    /// Retrieved database indices with squared distances, best first.
+    /// Retrieved database indices with squared distances (or any score
+    /// where lower is better), best first. A top-1 whose distance is not
+    /// finite is no claim: a verifier rejected it, so it counts for
+    /// Recall@N but never as an accepted match on the PR curve.
     pub retrieved: Vec<(usize, f32)>,
     /// Database indices that are true matches (e.g. within 5 m).
     pub positives: Vec<usize>,
@@ -29,6 +32,10 @@ pub struct Evaluation {
     pub pr_curve: Vec<(f32, f64, f64)>,
     /// The best F1 on the curve.
     pub max_f1: f64,
+    /// The largest recall (percent) on the curve at 100 % precision: the
+    /// queries accepted before the first wrong top-1 (loop closure's
+    /// operating point in SLAM, where one false closure breaks the map).
+    pub recall_at_full_precision: f64,
 }
 
 fn recall_at(results: &[&QueryResult], max_n: usize) -> Vec<f64> {
@@ -64,12 +71,14 @@ pub fn evaluate(results: &[QueryResult], left_out: usize, max_n: usize) -> Evalu
     let opposite: Vec<&QueryResult> = results.iter().filter(|r| !r.same_direction).collect();
     // PR over the top-1 distance: a query is "accepted" below the threshold;
     // precision is the share of accepted top-1 matches that are correct,
-    // recall the share of all queries accepted and correct.
+    // recall the share of all queries accepted and correct. A non-finite
+    // top-1 is never accepted.
     let mut top1: Vec<(f32, bool)> = results
         .iter()
         .filter_map(|r| {
             r.retrieved
                 .first()
+                .filter(|(_, d)| d.is_finite())
                 .map(|&(i, d)| (d, r.positives.contains(&i)))
         })
         .collect();
@@ -77,6 +86,7 @@ pub fn evaluate(results: &[QueryResult], left_out: usize, max_n: usize) -> Evalu
     let mut pr_curve = Vec::with_capacity(top1.len());
     let mut correct = 0usize;
     let mut max_f1: f64 = 0.0;
+    let mut recall_at_full_precision: f64 = 0.0;
     for (k, &(d, ok)) in top1.iter().enumerate() {
         correct += usize::from(ok);
         // Emit a point after the last of equal distances only.
@@ -92,6 +102,9 @@ pub fn evaluate(results: &[QueryResult], left_out: usize, max_n: usize) -> Evalu
         if precision + recall > 0.0 {
             max_f1 = max_f1.max(2.0 * precision * recall / (precision + recall));
         }
+        if precision >= 1.0 {
+            recall_at_full_precision = recall_at_full_precision.max(100.0 * recall);
+        }
         pr_curve.push((d, precision, recall));
     }
     Evaluation {
@@ -102,6 +115,7 @@ pub fn evaluate(results: &[QueryResult], left_out: usize, max_n: usize) -> Evalu
         recall_opposite: (recall_at(&opposite, max_n), opposite.len()),
         pr_curve,
         max_f1,
+        recall_at_full_precision,
     }
 }
 
@@ -132,7 +146,8 @@ fn at(v: &[f64], n: usize) -> String {
 
 impl Report {
     /// Markdown: the protocol in words, then one row per set with
-    /// Recall@1/5/10 in total and split by direction, and max F1.
+    /// Recall@1/5/10 in total and split by direction, max F1 and the
+    /// recall at 100 % precision.
     pub fn to_markdown(&self) -> String {
         let r = self.positive_radius_m;
         let mut s = format!(
@@ -142,14 +157,14 @@ impl Report {
              scenario's database. Same/opposite: whether the query faces the way of its nearest true match.\n\n",
             self.title
         );
-        s.push_str("| set | queries | left out | R@1 | R@5 | R@10 | same: n, R@1, R@5, R@10 | opposite: n, R@1, R@5, R@10 | max F1 |\n");
-        s.push_str("|---|---|---|---|---|---|---|---|---|\n");
+        s.push_str("| set | queries | left out | R@1 | R@5 | R@10 | same: n, R@1, R@5, R@10 | opposite: n, R@1, R@5, R@10 | max F1 | R at 100 % P |\n");
+        s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
         for set in &self.sets {
             let e = &set.evaluation;
             let (same, ns) = (&e.recall_same.0, e.recall_same.1);
             let (opp, no) = (&e.recall_opposite.0, e.recall_opposite.1);
             s.push_str(&format!(
-                "| {} | {} | {} | {} | {} | {} | {ns}, {}, {}, {} | {no}, {}, {}, {} | {:.3} |\n",
+                "| {} | {} | {} | {} | {} | {} | {ns}, {}, {}, {} | {no}, {}, {}, {} | {:.3} | {:.1} |\n",
                 set.name,
                 e.queries,
                 e.left_out,
@@ -162,7 +177,8 @@ impl Report {
                 at(opp, 1),
                 at(opp, 5),
                 at(opp, 10),
-                e.max_f1
+                e.max_f1,
+                e.recall_at_full_precision
             ));
         }
         s

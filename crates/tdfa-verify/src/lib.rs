@@ -203,11 +203,15 @@ impl Points {
 }
 
 /// How a candidate is verified and when it is accepted. The acceptance
-/// defaults (inlier share 0.5, RMS 0.26 m) were read off the revisits and
-/// the other town's places of the simulated `demo` streets (seed 2024, with
-/// a 2 deg yaw grid and every query point in ICP: 18 of 28 revisits
-/// above both, 0 of 28 wrong places); the test checks them on another
-/// seed. A deployment calibrates them on its own validation split.
+/// defaults (inlier distance 0.35 m, inlier share 0.5, RMS 0.2 m) trade
+/// accepted revisits for wrong places, measured on the simulator's streets
+/// (docs/benchmarks.md, "verify"): against the earlier 0.5 m / 0.26 m, the
+/// revisits of the `demo` streets at seed 2024 went from 17 of 28 accepted
+/// with 1 of 28 other-town places accepted to 10 of 28 with none, and an
+/// untrained model's candidates in the one-block `tiny` town (which
+/// repeats itself) from 447 closures accepted, 64 % within 5 m, to 293,
+/// 77 % within 5 m. A deployment calibrates the score threshold above
+/// them on its own validation split (`tdfa::closure::calibrate`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VerifyConfig {
     /// BEV cell of the coarse search (m).
@@ -259,10 +263,10 @@ impl Default for VerifyConfig {
             icp_points: 250,
             icp_iterations: 30,
             icp_start_distance_m: 2.0,
-            inlier_distance_m: 0.5,
+            inlier_distance_m: 0.35,
             min_points: 10,
             min_inlier_ratio: 0.5,
-            max_rmse_m: 0.26,
+            max_rmse_m: 0.2,
             min_constraint_ratio: 0.05,
         }
     }
@@ -340,6 +344,9 @@ pub struct Verification {
     pub inliers: usize,
     /// `inliers` over the query's points.
     pub inlier_ratio: f64,
+    /// The share of the candidate's points within the inlier distance of
+    /// a moved query point: the overlap seen from the other side.
+    pub candidate_inlier_ratio: f64,
     /// RMS distance of the inliers to their nearest candidate point (m).
     pub rmse_m: f64,
     /// Information matrix of (x, y, yaw) from the final pairs, in the
@@ -425,11 +432,13 @@ pub fn verify(query: &Points, candidate: &Points, cfg: &VerifyConfig) -> Result<
     };
     let iterations = iterations + more;
     let fit = fit(query.xy(), candidate.xy(), &near, &pose, cfg);
+    let candidate_inlier_ratio = overlap_back(query.xy(), candidate.xy(), &pose, cfg);
     let rejection = rejection(&fit, cfg);
     Ok(Verification {
         relative_pose: pose,
         inliers: fit.inliers,
         inlier_ratio: fit.inlier_ratio,
+        candidate_inlier_ratio,
         rmse_m: fit.rmse_m,
         information: fit.information,
         constraint_ratio: fit.constraint_ratio,
@@ -438,6 +447,21 @@ pub fn verify(query: &Points, candidate: &Points, cfg: &VerifyConfig) -> Result<
         accepted: rejection.is_none(),
         rejection,
     })
+}
+
+/// The share of the candidate's points within the inlier distance of a
+/// query point moved by `pose`.
+fn overlap_back(query: &[[f64; 2]], candidate: &[[f64; 2]], pose: &Se2, cfg: &VerifyConfig) -> f64 {
+    let moved = pose.applier();
+    let moved: Vec<[f64; 2]> = query.iter().map(|&q| moved(q)).collect();
+    let Some(near) = Neighbours::new(&moved, cfg.inlier_distance_m) else {
+        return 0.0;
+    };
+    let hits = candidate
+        .iter()
+        .filter(|&&c| near.within(c, cfg.inlier_distance_m).is_some())
+        .count();
+    hits as f64 / candidate.len().max(1) as f64
 }
 
 /// Why a fit is not accepted, if it is not.

@@ -4,11 +4,17 @@
 //! ([`scancontext_report`]) and anything that can describe a frame
 //! ([`descriptor_report`]) see the same databases and the same queries.
 
+use rayon::prelude::*;
 use tdfa_baselines::{ScanContextConfig, ScanContextDatabase};
 use tdfa_data::{EvalSet, FrameRef, Radii, Sequence, SequencePoses, Split, split_sets};
 use tdfa_radar::RadarScan;
 use tdfa_retrieval::{Backend, DescriptorIndex, Exclude, QueryResult, Report, SetReport, evaluate};
+use tdfa_verify::{Points, Se2, VerifyConfig};
 
+use crate::closure::{
+    CORRECT_TRANSLATION_M, CORRECT_YAW_RAD, CalibrationSample, ClosureConfig, ClosureRejection,
+    LoopClosure, verify_candidates,
+};
 use crate::{Error, Result};
 
 /// Recall is reported for N = 1..=`MAX_N`.
@@ -63,6 +69,32 @@ impl EvalPlan {
             radii,
             query_stride,
         )
+    }
+
+    /// The split a tuned setting (the verification's threshold) is
+    /// calibrated on, never the test queries: the manifest's validation
+    /// split when it has one, else the training sequences that revisit
+    /// their scenario (a train-only town's later traversals), against
+    /// their scenarios' databases. `None` when neither has a query.
+    pub fn calibration_sets(
+        sequences: &[Sequence],
+        manifest: &tdfa_data::Manifest,
+        radii: Radii,
+        query_stride: usize,
+    ) -> Option<(Self, &'static str)> {
+        let (names, what) = if manifest.validation.is_empty() {
+            (&manifest.train, "the training sequences' revisits")
+        } else {
+            (&manifest.validation, "the validation split")
+        };
+        let plan = Self::with_split(
+            sequences,
+            &manifest.train_only_scenarios,
+            Split::Validation(names),
+            radii,
+            query_stride,
+        );
+        (plan.queries() > 0).then_some((plan, what))
     }
 
     /// The plan of one split of `sequences`: the test sets without the
@@ -122,37 +154,249 @@ pub fn descriptor_report(
     descriptors: &[f32],
     dim: usize,
 ) -> Result<Report> {
-    if dim == 0 || descriptors.len() != plan.frames.len() * dim {
+    let rows = Rows::new(plan, descriptors, dim)?;
+    report_by(title, plan, |set| {
+        let index = rows.index(set)?;
+        set.queries
+            .iter()
+            .map(|q| rows.search(&index, &q.frame))
+            .collect()
+    })
+}
+
+/// One descriptor row per frame of a plan.
+struct Rows<'a> {
+    plan: &'a EvalPlan,
+    descriptors: &'a [f32],
+    dim: usize,
+}
+
+impl<'a> Rows<'a> {
+    fn new(plan: &'a EvalPlan, descriptors: &'a [f32], dim: usize) -> Result<Self> {
+        if dim == 0 || descriptors.len() != plan.frames.len() * dim {
+            return Err(Error::Model(format!(
+                "{} descriptor values for {} frames of dimension {dim}",
+                descriptors.len(),
+                plan.frames.len()
+            )));
+        }
+        Ok(Self {
+            plan,
+            descriptors,
+            dim,
+        })
+    }
+
+    /// The position of `f` in the plan's frames.
+    fn position(&self, f: &FrameRef) -> Result<usize> {
+        self.plan
+            .frames
+            .binary_search(f)
+            .map_err(|_| Error::Model(format!("frame {f:?} is not in the plan")))
+    }
+
+    fn row(&self, f: &FrameRef) -> Result<&'a [f32]> {
+        let k = self.position(f)?;
+        Ok(&self.descriptors[k * self.dim..(k + 1) * self.dim])
+    }
+
+    /// An exact index of a set's database, in its order.
+    fn index(&self, set: &EvalSet) -> Result<DescriptorIndex> {
+        let mut db = Vec::with_capacity(set.database.len() * self.dim);
+        for f in &set.database {
+            db.extend_from_slice(self.row(f)?);
+        }
+        DescriptorIndex::from_batch(self.dim, &db, None, Backend::Flat)
+            .map_err(|e| Error::Model(format!("descriptor index: {e}")))
+    }
+
+    /// A query's top [`MAX_N`] (database position, squared distance).
+    fn search(&self, index: &DescriptorIndex, q: &FrameRef) -> Result<Vec<(usize, f32)>> {
+        let hits = index
+            .search(self.row(q)?, MAX_N, Exclude::None)
+            .map_err(|e| Error::Model(format!("search: {e}")))?;
+        Ok(hits.iter().map(|n| (n.index, n.distance_sq)).collect())
+    }
+}
+
+/// A query's retrieved (database position, distance), best first.
+type Retrieved = Vec<(usize, f32)>;
+
+/// What verification did on one set.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct SetClosures {
+    /// The set's name.
+    pub name: String,
+    /// Queries whose best candidate was accepted.
+    pub accepted: usize,
+    /// ... and lies within the positive radius.
+    pub accepted_correct: usize,
+    /// ... whose relative pose is wrong: another town's entry, or more
+    /// than [`CORRECT_TRANSLATION_M`] or [`CORRECT_YAW_RAD`] off the
+    /// poses' (a false closure in a pose graph, whatever the radius says).
+    pub accepted_pose_wrong: usize,
+    /// Translation error (m) of each accepted, correct best closure's
+    /// relative pose against the poses' (sorted).
+    pub translation_error_m: Vec<f64>,
+    /// Its yaw error (deg, sorted).
+    pub yaw_error_deg: Vec<f64>,
+    /// Every verified candidate, for [`crate::closure::calibrate`].
+    #[serde(skip)]
+    pub samples: Vec<CalibrationSample>,
+}
+
+impl SetClosures {
+    /// The `q`-quantile (0..1) of a sorted list (`None` when empty).
+    pub fn quantile(sorted: &[f64], q: f64) -> Option<f64> {
+        if sorted.is_empty() {
+            return None;
+        }
+        let k = ((sorted.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize;
+        Some(sorted[k])
+    }
+}
+
+/// The scores of a plan with verification: the descriptors retrieve each
+/// query's top [`MAX_N`], the top `cfg.top_k` are verified against
+/// `points` (one window per frame of the plan, in its order) and re-ranked
+/// by [`crate::closure::verify_candidates`]: the accepted first, then the
+/// rest. Recall@N counts the re-ranked list. The PR curve runs over the
+/// score of the geometrically consistent (their "distance" `1 - score`;
+/// the rest have an infinite one and are never claimed), so that its
+/// recall at 100 % precision is the best any score threshold reaches, as
+/// the descriptor distance's curve is for the plain report; what the
+/// calibrated threshold (`cfg.min_score`) accepts is in [`SetClosures`].
+/// `poses` (each sequence's, as the plan's frames index them) give each
+/// accepted closure's true relative pose.
+#[allow(clippy::too_many_arguments)]
+pub fn verified_report(
+    title: &str,
+    plan: &EvalPlan,
+    descriptors: &[f32],
+    dim: usize,
+    points: &[Points],
+    poses: &[&[tdfa_data::Pose]],
+    verify: &VerifyConfig,
+    cfg: &ClosureConfig,
+) -> Result<(Report, Vec<SetClosures>)> {
+    let rows = Rows::new(plan, descriptors, dim)?;
+    if points.len() != plan.frames.len() {
         return Err(Error::Model(format!(
-            "{} descriptor values for {} frames of dimension {dim}",
-            descriptors.len(),
+            "{} point windows for {} frames",
+            points.len(),
             plan.frames.len()
         )));
     }
-    let row = |f: &FrameRef| -> Result<&[f32]> {
-        let k = plan
-            .frames
-            .binary_search(f)
-            .map_err(|_| Error::Model(format!("frame {f:?} is not in the plan")))?;
-        Ok(&descriptors[k * dim..(k + 1) * dim])
+    let pose_of = |f: &FrameRef| -> Result<Se2> {
+        let p = poses
+            .get(f.sequence)
+            .and_then(|s| s.get(f.scan))
+            .ok_or_else(|| Error::Model(format!("no pose for frame {f:?}")))?;
+        Ok(Se2 {
+            x: p.position[0],
+            y: p.position[1],
+            yaw: p.yaw(),
+        })
     };
-    report_by(title, plan, |set| {
-        let mut db = Vec::with_capacity(set.database.len() * dim);
-        for f in &set.database {
-            db.extend_from_slice(row(f)?);
-        }
-        let index = DescriptorIndex::from_batch(dim, &db, None, Backend::Flat)
-            .map_err(|e| Error::Model(format!("descriptor index: {e}")))?;
-        set.queries
+    let mut closures = Vec::new();
+    let report = report_by(title, plan, |set| {
+        let index = rows.index(set)?;
+        let db_points: Vec<&Points> = set
+            .database
             .iter()
+            .map(|f| Ok(&points[rows.position(f)?]))
+            .collect::<Result<_>>()?;
+        let per_query: Vec<(Retrieved, Vec<LoopClosure>)> = set
+            .queries
+            .par_iter()
             .map(|q| {
-                let hits = index
-                    .search(row(&q.frame)?, MAX_N, Exclude::None)
-                    .map_err(|e| Error::Model(format!("search: {e}")))?;
-                Ok(hits.iter().map(|n| (n.index, n.distance_sq)).collect())
+                let hits = rows.search(&index, &q.frame)?;
+                let query_points = &points[rows.position(&q.frame)?];
+                let verified = verify_candidates(
+                    query_points,
+                    hits.iter().map(|&(i, d)| (i, d, db_points[i])),
+                    verify,
+                    cfg,
+                )?;
+                let mut retrieved: Vec<(usize, f32)> = verified
+                    .iter()
+                    .map(|c| {
+                        let d = if c.accepted || c.rejection == Some(ClosureRejection::LowScore) {
+                            (1.0 - c.score) as f32
+                        } else {
+                            f32::INFINITY
+                        };
+                        (c.entry, d)
+                    })
+                    .collect();
+                retrieved.extend(
+                    hits.iter()
+                        .skip(cfg.top_k)
+                        .map(|&(i, _)| (i, f32::INFINITY)),
+                );
+                Ok((retrieved, verified))
             })
-            .collect()
-    })
+            .collect::<Result<_>>()?;
+        let mut stats = SetClosures {
+            name: set.name.clone(),
+            accepted: 0,
+            accepted_correct: 0,
+            accepted_pose_wrong: 0,
+            translation_error_m: Vec::new(),
+            yaw_error_deg: Vec::new(),
+            samples: Vec::new(),
+        };
+        for (q, (_, verified)) in set.queries.iter().zip(&per_query) {
+            // The query's town: its positives' (every query has one).
+            let town = q.positives.first().map(|&p| set.database_scenario[p]);
+            let pose_right = |c: &LoopClosure| -> Result<bool> {
+                if Some(set.database_scenario[c.entry]) != town {
+                    return Ok(false);
+                }
+                let truth = pose_of(&set.database[c.entry])?
+                    .inverse()
+                    .compose(&pose_of(&q.frame)?);
+                let p = c.relative_pose;
+                Ok(
+                    (p.x - truth.x).hypot(p.y - truth.y) <= CORRECT_TRANSLATION_M
+                        && tdfa_data::heading_difference(p.yaw, truth.yaw) <= CORRECT_YAW_RAD,
+                )
+            };
+            for c in verified {
+                let consistent = c.accepted || c.rejection == Some(ClosureRejection::LowScore);
+                stats.samples.push(CalibrationSample {
+                    score: c.score,
+                    consistent,
+                    correct: consistent && pose_right(c)?,
+                });
+            }
+            let Some(best) = verified.first().filter(|c| c.accepted) else {
+                continue;
+            };
+            stats.accepted += 1;
+            if !pose_right(best)? {
+                stats.accepted_pose_wrong += 1;
+            }
+            if q.positives.contains(&best.entry) {
+                stats.accepted_correct += 1;
+                let truth = pose_of(&set.database[best.entry])?
+                    .inverse()
+                    .compose(&pose_of(&q.frame)?);
+                let p = best.relative_pose;
+                stats
+                    .translation_error_m
+                    .push((p.x - truth.x).hypot(p.y - truth.y));
+                stats
+                    .yaw_error_deg
+                    .push(tdfa_data::heading_difference(p.yaw, truth.yaw).to_degrees());
+            }
+        }
+        stats.translation_error_m.sort_by(f64::total_cmp);
+        stats.yaw_error_deg.sort_by(f64::total_cmp);
+        closures.push(stats);
+        Ok(per_query.into_iter().map(|(r, _)| r).collect())
+    })?;
+    Ok((report, closures))
 }
 
 /// The report of a method that, given a set, returns each query's

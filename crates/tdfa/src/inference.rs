@@ -14,7 +14,7 @@ use tdfa_radar::random::scan_rng;
 use tdfa_retrieval::Report;
 
 use crate::checkpoint::{self, CheckpointMeta};
-use crate::eval::{EvalPlan, descriptor_report};
+use crate::eval::{EvalPlan, SetClosures, descriptor_report, verified_report};
 use crate::model::{FrontEnd, TdfaNet};
 use crate::progress::Progress;
 use crate::{Error, Result};
@@ -230,6 +230,60 @@ impl Describer {
         path: DescribePath,
         progress: &mut dyn Progress,
     ) -> Result<Report> {
+        let (_, d) = self.describe_plan(sequences, plan, seed, path, progress)?;
+        descriptor_report(title, plan, &d, self.net.config().stpdfa.descriptor_dim)
+    }
+
+    /// [`Describer::evaluate`] with and without verification, from the
+    /// same descriptors: the plain report, the verified one
+    /// ([`crate::eval::verified_report`], each frame's window of front-end
+    /// points against its candidates') and what verification did per set.
+    #[allow(clippy::too_many_arguments)]
+    pub fn evaluate_verified(
+        &self,
+        sequences: &[Sequence],
+        plan: &EvalPlan,
+        title: &str,
+        seed: u64,
+        path: DescribePath,
+        verify: &tdfa_verify::VerifyConfig,
+        closures: &crate::closure::ClosureConfig,
+        progress: &mut dyn Progress,
+    ) -> Result<(Report, Report, Vec<SetClosures>)> {
+        let (fronts, d) = self.describe_plan(sequences, plan, seed, path, progress)?;
+        let dim = self.net.config().stpdfa.descriptor_dim;
+        let plain = descriptor_report(title, plan, &d, dim)?;
+        let k = self.net.config().frames;
+        let points = plan
+            .frames
+            .par_iter()
+            .map(|f| Ok(crate::closure::window_points(window(&fronts, k, *f)?)))
+            .collect::<Result<Vec<_>>>()?;
+        let poses: Vec<&[tdfa_data::Pose]> = sequences.iter().map(|s| s.poses.as_slice()).collect();
+        let verified_title = format!("{title}, verified");
+        let (verified, sets) = verified_report(
+            &verified_title,
+            plan,
+            &d,
+            dim,
+            &points,
+            &poses,
+            verify,
+            closures,
+        )?;
+        Ok((plain, verified, sets))
+    }
+
+    /// The front ends of the sequences `plan` uses (empty for the others)
+    /// and the descriptors of its frames.
+    fn describe_plan(
+        &self,
+        sequences: &[Sequence],
+        plan: &EvalPlan,
+        seed: u64,
+        path: DescribePath,
+        progress: &mut dyn Progress,
+    ) -> Result<(Vec<Vec<FrontEnd>>, Vec<f32>)> {
         let fronts: Vec<Vec<FrontEnd>> = sequences
             .iter()
             .enumerate()
@@ -248,6 +302,6 @@ impl Describer {
                 describe_frames_cached(&self.net, &fronts, &plan.frames, progress)?
             }
         };
-        descriptor_report(title, plan, &d, self.net.config().stpdfa.descriptor_dim)
+        Ok((fronts, d))
     }
 }

@@ -35,6 +35,7 @@ pub use tdfa_sim as sim;
 use data::{Dataset, MANIFEST_VERSION, Manifest, Pose, SensorInfo, Sequence, SequenceInfo};
 
 pub mod checkpoint;
+pub mod closure;
 pub mod eval;
 mod inference;
 mod init;
@@ -59,6 +60,7 @@ pub use tdfa_baselines as baselines;
 pub use tdfa_bev as bev;
 pub use tdfa_retrieval as retrieval;
 pub use tdfa_stpdfa as stpdfa;
+pub use tdfa_verify as verify;
 pub use train::{Augment, FitData, StepLog, TrainConfig, Trainer};
 
 /// Errors of the facade.

@@ -6,7 +6,11 @@ use candle::Tensor;
 use tdfa_align::MotionSample;
 use tdfa_radar::{ChaCha8Rng, RadarScan};
 use tdfa_retrieval::{Backend, DescriptorIndex, Exclude};
+use tdfa_verify::{Points, VerifyConfig};
 
+use crate::closure::{
+    ClosureConfig, ClosureRejection, Consistency, LoopClosure, verify_candidates,
+};
 use crate::model::{MotionStatus, TdfaNet};
 use crate::{Error, Result};
 
@@ -34,6 +38,19 @@ pub struct RecognizerConfig {
     /// ([`tdfa_data::WindowConfig`]): the alignment would integrate the
     /// ego-velocity across it. The next K - 1 scans then give no window.
     pub max_gap_secs: f64,
+    /// Verify the candidates geometrically ([`tdfa_verify`]): each
+    /// window's static points are kept with its entry (about 10 KB), and
+    /// the top `closures.top_k` candidates of each scan are registered
+    /// against the query's and returned as [`Recognition::closures`].
+    /// `None` (the default): candidates by descriptor distance only.
+    pub verify: Option<VerifyConfig>,
+    /// How verified candidates are ranked and accepted (the threshold is
+    /// one [`crate::closure::calibrate`] found on a validation split).
+    pub closures: ClosureConfig,
+    /// Sequence consistency: a closure stands only when the last M scans'
+    /// best accepted closures move along the database one way
+    /// ([`Consistency`]); `None` accepts each scan on its own.
+    pub consistency: Option<usize>,
 }
 
 impl Default for RecognizerConfig {
@@ -45,6 +62,9 @@ impl Default for RecognizerConfig {
             backend: Backend::Flat,
             cached_pyramid: false,
             max_gap_secs: tdfa_data::WindowConfig::default().max_gap_secs,
+            verify: None,
+            closures: ClosureConfig::default(),
+            consistency: None,
         }
     }
 }
@@ -74,6 +94,10 @@ pub struct Recognition {
     /// geometry), so that they kept all their points and counted as
     /// standing still for the alignment. A caller may skip such windows.
     pub front_end_fallbacks: usize,
+    /// With [`RecognizerConfig::verify`]: the verified candidates,
+    /// accepted closures first by score, then the rejected (empty without
+    /// it).
+    pub closures: Vec<LoopClosure>,
 }
 
 /// Takes scans one at a time, keeps the last K after the front end,
@@ -83,9 +107,9 @@ pub struct PlaceRecognizer {
     net: TdfaNet,
     cfg: RecognizerConfig,
     /// The last K - 1 (then K) scans' motion and BEV map (with
-    /// `cached_pyramid`, its pyramid levels): each scan is encoded once,
-    /// when it arrives.
-    history: VecDeque<(MotionSample, MotionStatus, Vec<Tensor>)>,
+    /// `cached_pyramid`, its pyramid levels), and with verification its
+    /// front end's points: each scan is encoded once, when it arrives.
+    history: VecDeque<Scan>,
     /// The previous scan's time.
     last_secs: Option<f64>,
     /// Windows started over at a gap.
@@ -93,7 +117,19 @@ pub struct PlaceRecognizer {
     index: DescriptorIndex,
     times: Vec<f64>,
     positions: Vec<Option<[f64; 3]>>,
+    /// Each entry's window points (empty without verification).
+    points: Vec<Points>,
+    consistency: Option<Consistency>,
     rng: ChaCha8Rng,
+}
+
+/// One scan of the window.
+struct Scan {
+    motion: MotionSample,
+    status: MotionStatus,
+    kept: Vec<Tensor>,
+    /// The front end's points, with verification.
+    points: Option<RadarScan>,
 }
 
 impl PlaceRecognizer {
@@ -107,6 +143,11 @@ impl PlaceRecognizer {
                 "the recogniser needs top_k >= 1, exclude_recent_secs >= 0 and max_gap_secs > 0: {cfg:?}"
             )));
         }
+        if let Some(v) = &cfg.verify {
+            v.validate().map_err(|e| Error::Config(e.to_string()))?;
+            cfg.closures.validate()?;
+        }
+        let consistency = cfg.consistency.map(Consistency::new).transpose()?;
         let dim = net.config().stpdfa.descriptor_dim;
         let index = DescriptorIndex::new(dim, cfg.backend)
             .map_err(|e| Error::Model(format!("descriptor index: {e}")))?;
@@ -117,6 +158,8 @@ impl PlaceRecognizer {
             index,
             times: Vec::new(),
             positions: Vec::new(),
+            points: Vec::new(),
+            consistency,
             rng,
             last_secs: None,
             resets: 0,
@@ -166,6 +209,9 @@ impl PlaceRecognizer {
         {
             self.history.clear();
             self.resets += 1;
+            if let Some(c) = &mut self.consistency {
+                c.reset();
+            }
         }
         self.last_secs = Some(now);
         let k = self.net.config().frames;
@@ -178,22 +224,28 @@ impl PlaceRecognizer {
         if self.history.len() == k {
             self.history.pop_front();
         }
-        self.history.push_back((front.motion, front.status, kept));
+        let points = self.cfg.verify.is_some().then(|| front.scan.clone());
+        self.history.push_back(Scan {
+            motion: front.motion,
+            status: front.status,
+            kept,
+            points,
+        });
         if self.history.len() < k {
             return Ok(None);
         }
         let front_end_fallbacks = self
             .history
             .iter()
-            .filter(|(_, s, _)| *s == MotionStatus::Failed)
+            .filter(|s| s.status == MotionStatus::Failed)
             .count();
-        let (motions, kept): (Vec<MotionSample>, Vec<Vec<Tensor>>) =
-            self.history.iter().map(|(m, _, t)| (*m, t.clone())).unzip();
+        let motions: Vec<MotionSample> = self.history.iter().map(|s| s.motion).collect();
+        let kept: Vec<Vec<Tensor>> = self.history.iter().map(|s| s.kept.clone()).collect();
         let d = if self.cfg.cached_pyramid {
             self.net.describe_cached(&kept, &motions)?
         } else {
             let frames = kept.into_iter().flatten().collect();
-            self.net.describe_maps(frames, &[motions], None)?
+            self.net.describe_maps(frames, std::slice::from_ref(&motions), None)?
         };
         let d: Vec<f32> = d.flatten_all()?.to_vec1()?;
         let candidates = if !self.index.is_empty() {
@@ -217,16 +269,64 @@ impl PlaceRecognizer {
         } else {
             Vec::new()
         };
+        let query_points = self.window_points(&motions);
+        let closures = match (self.cfg.verify, &query_points) {
+            (Some(v), Some(q)) => self.closures(q, &candidates, &v, now)?,
+            _ => Vec::new(),
+        };
         let entry = self
             .index
             .insert(&d, now)
             .map_err(|e| Error::Model(format!("insert: {e}")))?;
         self.times.push(now);
         self.positions.push(position);
+        self.points.push(query_points.unwrap_or_default());
         Ok(Some(Recognition {
             entry,
             candidates,
             front_end_fallbacks,
+            closures,
         }))
+    }
+
+    /// The window's points in its newest scan's frame, with verification.
+    fn window_points(&self, motions: &[MotionSample]) -> Option<Points> {
+        self.cfg.verify?;
+        let scans: Option<Vec<&RadarScan>> =
+            self.history.iter().map(|s| s.points.as_ref()).collect();
+        let velocities: Vec<[f64; 3]> = motions.iter().map(|m| m.velocity_mps).collect();
+        Points::from_window(&scans?, &velocities).ok()
+    }
+
+    /// The candidates verified against the query's points, re-ranked, and
+    /// held to sequence consistency when it is on.
+    fn closures(
+        &mut self,
+        query: &Points,
+        candidates: &[LoopCandidate],
+        verify: &VerifyConfig,
+        now: f64,
+    ) -> Result<Vec<LoopClosure>> {
+        let mut closures = verify_candidates(
+            query,
+            candidates
+                .iter()
+                .map(|c| (c.entry, c.distance_sq, &self.points[c.entry])),
+            verify,
+            &self.cfg.closures,
+        )?;
+        if let Some(consistency) = &mut self.consistency {
+            let best = closures
+                .first()
+                .filter(|c| c.accepted)
+                .map(|c| self.times[c.entry]);
+            if !consistency.push(now, best) {
+                for c in closures.iter_mut().filter(|c| c.accepted) {
+                    c.accepted = false;
+                    c.rejection = Some(ClosureRejection::Inconsistent);
+                }
+            }
+        }
+        Ok(closures)
     }
 }

@@ -157,3 +157,111 @@ fn bad_recogniser_settings_are_errors() {
     };
     assert!(PlaceRecognizer::new(net, bad, tdfa::radar::scan_rng(0, 0)).is_err());
 }
+
+/// A stream of both traversals of the `tiny` town through a recogniser
+/// that verifies (`tiny` on half the range, freshly initialised): each
+/// window's recognition with its true pose.
+fn verified_stream(consistency: Option<usize>) -> Vec<(tdfa::sim::SimPose, tdfa::Recognition)> {
+    let sim = tdfa::sim::SimConfig::tiny();
+    let seqs = tdfa::sim::simulate(&sim).unwrap();
+    let mut cfg = ModelConfig::tiny();
+    cfg.bev.x_range_m = [0.0, 34.56];
+    cfg.bev.y_range_m = [-19.84, 19.84];
+    let vars = VarMap::new();
+    let net = TdfaNet::new(cfg, seeded_var_builder(&vars, 3, DType::F32, &Device::Cpu)).unwrap();
+    let rc = RecognizerConfig {
+        top_k: 5,
+        exclude_recent_secs: 5.0,
+        verify: Some(tdfa::verify::VerifyConfig::default()),
+        consistency,
+        ..Default::default()
+    };
+    let mut rec = PlaceRecognizer::new(net, rc, tdfa::radar::scan_rng(5, 0)).unwrap();
+    let mut out = Vec::new();
+    for seq in &seqs {
+        for (k, scan) in seq.scans.iter().enumerate() {
+            let p = seq.poses[k];
+            if let Some(r) = rec.push(scan, Some([p.x, p.y, 0.0])).unwrap() {
+                assert_eq!(r.entry, out.len());
+                out.push((p, r));
+            }
+        }
+    }
+    out
+}
+
+fn se2(p: &tdfa::sim::SimPose) -> tdfa::verify::Se2 {
+    tdfa::verify::Se2 {
+        x: p.x,
+        y: p.y,
+        yaw: p.yaw,
+    }
+}
+
+#[test]
+fn verified_closures_come_with_their_relative_pose() {
+    let stream = verified_stream(None);
+    let (mut accepted, mut right, mut errors) = (0, 0, Vec::new());
+    for (q, r) in &stream {
+        assert_eq!(r.closures.len(), r.candidates.len().min(5));
+        // Accepted first, each part by score.
+        for w in r.closures.windows(2) {
+            assert!(w[0].accepted >= w[1].accepted);
+            if w[0].accepted == w[1].accepted {
+                assert!(w[0].score >= w[1].score);
+            }
+        }
+        for c in r.closures.iter().filter(|c| c.accepted) {
+            accepted += 1;
+            let db = &stream[c.entry].0;
+            if (db.x - q.x).hypot(db.y - q.y) > 5.0 {
+                continue;
+            }
+            right += 1;
+            // The query's pose in the candidate's frame.
+            let truth = se2(db).inverse().compose(&se2(q));
+            let p = c.relative_pose;
+            errors.push((p.x - truth.x).hypot(p.y - truth.y));
+        }
+    }
+    errors.sort_by(f64::total_cmp);
+    let quartile = errors
+        .get(errors.len() / 4)
+        .copied()
+        .unwrap_or(f64::INFINITY);
+    eprintln!(
+        "{} windows, {accepted} closures accepted (threshold 0), {right} of them within 5 m, pose error there: first quartile {quartile:.3} m, median {:?} m",
+        stream.len(),
+        errors.get(errors.len() / 2)
+    );
+    // An untrained model's candidates are anywhere, and this one-block
+    // town repeats itself (poles every 20 m, facades along every street):
+    // at threshold 0 many closures are other places or slid along a
+    // street (measured: 293 accepted, 227 within 5 m, median error there
+    // 0.62 m), which is what the calibrated threshold is for
+    // (docs/results.md, "Loop closures"). A frame or sign error in the
+    // wiring would put none of them near the truth; a quarter are within
+    // 0.3 m.
+    assert!(right >= 20, "{right} of {accepted}");
+    assert!(quartile <= 0.3, "{errors:?}");
+    // Sequence consistency only takes closures away, and a closure that
+    // stands has M - 1 scans before it.
+    let held = verified_stream(Some(3));
+    let standing: usize = held
+        .iter()
+        .map(|(_, r)| r.closures.iter().filter(|c| c.accepted).count())
+        .sum();
+    assert!(standing < accepted, "{standing} >= {accepted}");
+    let mut inconsistent = 0;
+    for (n, (_, r)) in held.iter().enumerate() {
+        if r.closures.iter().any(|c| c.accepted) {
+            assert!(n >= 2);
+        }
+        inconsistent += r
+            .closures
+            .iter()
+            .filter(|c| c.rejection == Some(tdfa::closure::ClosureRejection::Inconsistent))
+            .count();
+    }
+    assert!(inconsistent > 0);
+}

@@ -218,6 +218,17 @@ fn recall_and_f1_on_a_hand_made_case() {
         vec![(1.0, 0.25), (0.5, 0.25), (1.0 / 3.0, 0.25), (0.5, 0.5)]
     );
     assert!((e.max_f1 - 0.5).abs() < 1e-12);
+    // Before the first wrong top-1 (0.2), one query of four is right.
+    assert_eq!(e.recall_at_full_precision, 25.0);
+    // A verifier's rejection (an infinite top-1) is no claim: with the
+    // wrong 0.2 and 0.3 rejected, the curve is right up to 0.6.
+    let mut verified = results.clone();
+    verified[1].retrieved[0].1 = f32::INFINITY;
+    verified[2].retrieved[0].1 = f32::INFINITY;
+    let v = evaluate(&verified, 2, 5);
+    assert_eq!(v.recall, e.recall);
+    assert_eq!(v.pr_curve.len(), 2);
+    assert_eq!(v.recall_at_full_precision, 50.0);
 }
 
 #[test]
