@@ -7,6 +7,7 @@
 
 mod alloc;
 mod bench;
+mod closures;
 mod dataset;
 mod ego;
 mod experiment;
@@ -71,6 +72,14 @@ enum Command {
         /// Width and height of the picture in pixels.
         #[arg(long, default_value_t = 1200)]
         size: u32,
+        /// Draw this traversal's loop closures instead of a scan: the JSON
+        /// lines of `tdfa map query --verify --json --sequence S` (S the
+        /// `--sequence` here), each query's best candidate as a line to
+        /// its place, accepted and right, accepted and false (by the
+        /// poses) and rejected in three colours, with a legend and a scale
+        /// bar.
+        #[arg(long, value_name = "FILE")]
+        closures: Option<PathBuf>,
     },
     /// Train TDFANet on a dataset's training sequences, validating after
     /// each epoch; checkpoints `latest` and `best` and `train.jsonl` go to
@@ -180,6 +189,10 @@ enum MapCommand {
     Build {
         #[command(flatten)]
         source: map::Source,
+        /// Keep each place's window points and calibrate a threshold, so
+        /// that `map query --verify` can verify against them.
+        #[command(flatten)]
+        verify: closures::VerifyArgs,
         /// The map folder to write.
         #[arg(long)]
         out: PathBuf,
@@ -201,10 +214,30 @@ enum MapCommand {
         /// Places per query.
         #[arg(long, default_value_t = 5)]
         top: usize,
-        /// One JSON object a line: sequence, scan, x, y, matches [{sequence,
-        /// scan, distance, x, y}].
+        /// One JSON object a line: sequence, scan, x, y, matches [{entry,
+        /// sequence, scan, distance, x, y}], and with --verify closures
+        /// [{entry, sequence, scan, accepted, rejection, score, distance,
+        /// relative_pose {x, y, z, yaw, roll, pitch}, information, ...}]
+        /// (the query's newest scan in the place's frame).
         #[arg(long)]
         json: bool,
+        /// Verify each query's candidates against the map's points (a map
+        /// built with --verify), with its calibrated threshold.
+        #[arg(long)]
+        verify: bool,
+        /// Sequence consistency: a closure stands only when the last M
+        /// queries' best closures move along the map one way.
+        #[arg(long, value_name = "M", requires = "verify")]
+        consistency: Option<usize>,
+        /// Write the accepted closures as a g2o pose graph (VERTEX_SE2,
+        /// EDGE_SE2 from the place to the query scan).
+        #[arg(long, value_name = "FILE", requires = "verify")]
+        g2o: Option<PathBuf>,
+        /// With --g2o: every place and query scan as a vertex, and
+        /// odometry edges between consecutive scans from the poses (10 cm,
+        /// 1 deg).
+        #[arg(long, requires = "g2o")]
+        odometry: bool,
     },
 }
 
@@ -245,14 +278,32 @@ fn run(command: Command) -> Result<()> {
         Command::EgoVelocity(a) => ego::ego_velocity(&a),
         Command::Describe { source, out } => map::describe(&source, &out),
         Command::Map { command } => match command {
-            MapCommand::Build { source, out } => map::build(&source, &out),
+            MapCommand::Build {
+                source,
+                verify,
+                out,
+            } => map::build(&source, &verify, &out),
             MapCommand::Query {
                 map,
                 dataset,
                 sequences,
                 top,
                 json,
-            } => map::query(&map, &dataset, &sequences, top, json),
+                verify,
+                consistency,
+                g2o,
+                odometry,
+            } => {
+                let o = map::QueryOptions {
+                    top,
+                    json,
+                    verify,
+                    consistency,
+                    g2o,
+                    odometry,
+                };
+                map::query(&map, &dataset, &sequences, &o)
+            }
         },
         Command::Bench(a) => bench::bench(&a),
         Command::Dataset { command } => match command {
@@ -293,9 +344,23 @@ fn run(command: Command) -> Result<()> {
             scan,
             out,
             size,
+            closures,
         } => {
             let ds = dataset::open(&dataset, "--dataset")?;
             let seq = ds.read_sequence(&sequence)?;
+            if let Some(file) = closures {
+                let queries = render::read_closures(&file)?;
+                let c = render::closures_view(&seq, &queries, &out, size.clamp(300, 8000))?;
+                println!(
+                    "wrote {}: {} queries of {sequence}, {} closures accepted and right, {} accepted and false, {} rejected",
+                    out.display(),
+                    queries.len(),
+                    c.right,
+                    c.wrong,
+                    c.rejected
+                );
+                return Ok(());
+            }
             let k = scan.unwrap_or(seq.scans.len() / 2);
             if k >= seq.scans.len() {
                 bail!(

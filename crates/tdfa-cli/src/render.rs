@@ -153,3 +153,233 @@ pub(crate) fn write_png(path: &Path, img: &Image, size: u32) -> Result<()> {
     w.finish().context("PNG end")?;
     Ok(())
 }
+
+/// One query of `tdfa map query --verify --json`: where it was and its
+/// best verified candidate.
+pub(crate) struct QueryClosure {
+    /// The query's true position, when known.
+    query: Option<[f64; 2]>,
+    /// The best candidate's place pose (x, y, yaw), its relative pose
+    /// (x, y, yaw) and whether it was accepted.
+    best: Option<([f64; 3], [f64; 3], bool)>,
+}
+
+/// How a closure fares against the poses: where the closure puts the
+/// query (the place's pose composed with the relative pose) within
+/// [`tdfa::closure::CORRECT_TRANSLATION_M`] of where it was.
+fn closure_is_right(query: [f64; 2], place: [f64; 3], rel: [f64; 3]) -> bool {
+    let (s, c) = place[2].sin_cos();
+    let at = [
+        place[0] + c * rel[0] - s * rel[1],
+        place[1] + s * rel[0] + c * rel[1],
+    ];
+    (at[0] - query[0]).hypot(at[1] - query[1]) <= tdfa::closure::CORRECT_TRANSLATION_M
+}
+
+/// Reads the JSON lines of `tdfa map query --verify --json`; a line that
+/// is not one is an error naming the file and the line.
+pub(crate) fn read_closures(path: &Path) -> Result<Vec<QueryClosure>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut out = Vec::new();
+    for (n, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let v: serde_json::Value = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}: not JSON", path.display(), n + 1))?;
+        let Some(closures) = v["closures"].as_array() else {
+            anyhow::bail!(
+                "{} line {}: no `closures` (the output of tdfa map query --verify --json?)",
+                path.display(),
+                n + 1
+            );
+        };
+        let xy = |o: &serde_json::Value| Some([o["x"].as_f64()?, o["y"].as_f64()?]);
+        let best = closures.first().and_then(|c| {
+            let p = &c["place"];
+            let r = &c["relative_pose"];
+            Some((
+                [p["x"].as_f64()?, p["y"].as_f64()?, p["yaw"].as_f64()?],
+                [r["x"].as_f64()?, r["y"].as_f64()?, r["yaw"].as_f64()?],
+                c["accepted"].as_bool()?,
+            ))
+        });
+        out.push(QueryClosure {
+            query: xy(&v),
+            best,
+        });
+    }
+    Ok(out)
+}
+
+/// The counts a closures picture shows in its legend.
+#[derive(Debug, Default, PartialEq, Eq)]
+pub(crate) struct ClosureCounts {
+    pub(crate) right: usize,
+    pub(crate) wrong: usize,
+    pub(crate) rejected: usize,
+}
+
+/// A top view of a query traversal's closures over the map of `seq` (its
+/// static points and route): for each query, its best candidate's closure
+/// as a line from the query to the place, green when accepted and right
+/// by the poses, red with a cross when accepted and wrong, and an orange
+/// dot where the best candidate was rejected; a 20 m scale bar and a
+/// legend.
+pub(crate) fn closures_view(
+    seq: &Sequence,
+    closures: &[QueryClosure],
+    path: &Path,
+    size: u32,
+) -> Result<ClosureCounts> {
+    use plotters::prelude::*;
+    static FONT: std::sync::Once = std::sync::Once::new();
+    FONT.call_once(|| {
+        // An embedded TTF registers; if it did not, only text is missing.
+        let _ = plotters::style::register_font(
+            "sans-serif",
+            FontStyle::Normal,
+            dejavu::sans::regular(),
+        );
+    });
+    let err = |e: &dyn std::fmt::Display| anyhow::anyhow!("drawing {}: {e}", path.display());
+    let mut map: Vec<(f64, f64)> = Vec::new();
+    for (i, scan) in seq.scans.iter().enumerate().step_by(3) {
+        let p = &seq.poses[i];
+        let (s, c) = p.yaw().sin_cos();
+        let labels = seq.labels.as_ref().map(|l| &l[i]);
+        for j in 0..scan.len() {
+            let keep = labels.is_none_or(|l| l.get(j).copied() == Some(PointLabel::Static as u8));
+            if keep {
+                let (x, y) = (f64::from(scan.x()[j]), f64::from(scan.y()[j]));
+                map.push((p.position[0] + c * x - s * y, p.position[1] + s * x + c * y));
+            }
+        }
+    }
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    let route: Vec<(f64, f64)> = seq
+        .poses
+        .iter()
+        .map(|p| (p.position[0], p.position[1]))
+        .collect();
+    for &(x, y) in route.iter().chain(&map) {
+        lo = [lo[0].min(x - 5.0), lo[1].min(y - 5.0)];
+        hi = [hi[0].max(x + 5.0), hi[1].max(y + 5.0)];
+    }
+    if !lo[0].is_finite() {
+        anyhow::bail!("sequence {} has no poses to draw", seq.info.name);
+    }
+    let span = (hi[0] - lo[0]).max(hi[1] - lo[1]).max(10.0);
+    let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
+    let size = size.max(300);
+    let root = BitMapBackend::new(path, (size, size)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!("loop closures over {}", seq.info.name),
+            ("sans-serif", 18),
+        )
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(40)
+        .build_cartesian_2d(
+            c[0] - span / 2.0..c[0] + span / 2.0,
+            c[1] - span / 2.0..c[1] + span / 2.0,
+        )
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_desc("x (m)")
+        .y_desc("y (m)")
+        .draw()
+        .map_err(|e| err(&e))?;
+    let grey = RGBColor(190, 190, 190);
+    chart
+        .draw_series(map.iter().map(|&p| Pixel::new(p, grey)))
+        .map_err(|e| err(&e))?;
+    let mut counts = ClosureCounts::default();
+    let (mut right, mut wrong, mut rejected) = (Vec::new(), Vec::new(), Vec::new());
+    for q in closures {
+        let (Some(at), Some((place, rel, accepted))) = (q.query, q.best) else {
+            continue;
+        };
+        if !accepted {
+            counts.rejected += 1;
+            rejected.push((at[0], at[1]));
+        } else if closure_is_right(at, place, rel) {
+            counts.right += 1;
+            right.push(((at[0], at[1]), (place[0], place[1])));
+        } else {
+            counts.wrong += 1;
+            wrong.push(((at[0], at[1]), (place[0], place[1])));
+        }
+    }
+    let green = RGBColor(0, 150, 60);
+    let orange = RGBColor(235, 150, 40);
+    chart
+        .draw_series(rejected.iter().map(|&p| Circle::new(p, 3, orange.filled())))
+        .map_err(|e| err(&e))?
+        .label(format!("best candidate rejected ({})", counts.rejected))
+        .legend(move |(x, y)| Circle::new((x + 9, y), 3, orange.filled()));
+    let blue = RGBColor(40, 40, 160);
+    chart
+        .draw_series(LineSeries::new(route, blue.stroke_width(1)))
+        .map_err(|e| err(&e))?
+        .label("route")
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], blue.stroke_width(2)));
+    chart
+        .draw_series(
+            right
+                .iter()
+                .map(|&(a, b)| PathElement::new(vec![a, b], green.stroke_width(2))),
+        )
+        .map_err(|e| err(&e))?
+        .label(format!("accepted, right by the poses ({})", counts.right))
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], green.stroke_width(2)));
+    chart
+        .draw_series(
+            wrong
+                .iter()
+                .map(|&(a, b)| PathElement::new(vec![a, b], RED.stroke_width(2))),
+        )
+        .map_err(|e| err(&e))?
+        .label(format!("accepted, false by the poses ({})", counts.wrong))
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], RED.stroke_width(2)));
+    chart
+        .draw_series(
+            wrong
+                .iter()
+                .map(|&(a, _)| Cross::new(a, 6, RED.stroke_width(2))),
+        )
+        .map_err(|e| err(&e))?;
+    // The scale bar: 20 m in the lower left.
+    let (x0, y0) = (
+        c[0] - span / 2.0 + span * 0.05,
+        c[1] - span / 2.0 + span * 0.05,
+    );
+    chart
+        .draw_series(std::iter::once(PathElement::new(
+            vec![(x0, y0), (x0 + 20.0, y0)],
+            BLACK.stroke_width(3),
+        )))
+        .map_err(|e| err(&e))?;
+    chart
+        .draw_series(std::iter::once(Text::new(
+            "20 m",
+            (x0, y0 + span * 0.015),
+            ("sans-serif", 14),
+        )))
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))?;
+    Ok(counts)
+}

@@ -255,27 +255,10 @@ pub(crate) struct EvalArgs {
     /// Evaluate every n-th query of each set (the databases whole).
     #[arg(long, default_value_t = 1)]
     pub(crate) query_stride: usize,
-    /// Also score with geometric verification: each query's top
-    /// `--verify-top` verified against its candidates' static points,
-    /// re-ranked, accepted above a threshold calibrated on the dataset's
-    /// validation split (or its training sequences' revisits), never on
-    /// the test queries; prints both reports and the accepted closures'
-    /// pose errors.
-    #[arg(long)]
-    pub(crate) verify: bool,
-    /// Candidates verified per query.
-    #[arg(long, default_value_t = 5, requires = "verify")]
-    pub(crate) verify_top: usize,
-    /// The acceptance threshold instead of calibrating one (e.g. one
-    /// calibrated on another dataset of the same sensor).
-    #[arg(long, requires = "verify")]
-    pub(crate) min_score: Option<f64>,
-    /// The verification's inlier distance (m; default tdfa-verify's).
-    #[arg(long, requires = "verify")]
-    pub(crate) inlier_distance_m: Option<f64>,
-    /// The verification's bound on the inliers' RMS residual (m).
-    #[arg(long, requires = "verify")]
-    pub(crate) max_rmse_m: Option<f64>,
+    /// Also score with geometric verification (both reports, and the
+    /// accepted closures' pose errors).
+    #[command(flatten)]
+    pub(crate) verify: crate::closures::VerifyArgs,
 }
 
 pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
@@ -309,7 +292,7 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
     );
     // The front end seeded as a run of seed 0 seeds it.
     let mut bars = crate::progress::Bars::new("tdfa eval");
-    if a.verify {
+    if a.verify.verify {
         return eval_verified(a, &model, &ds, &seqs, &plan, &title, path, &mut bars);
     }
     let report = model.evaluate(&seqs, &plan, &title, 0, path, &mut bars)?;
@@ -345,63 +328,11 @@ fn eval_verified(
     path: DescribePath,
     bars: &mut crate::progress::Bars,
 ) -> Result<()> {
-    use tdfa::closure::{ClosureConfig, calibrate};
-    let d = tdfa::verify::VerifyConfig::default();
-    let verify = tdfa::verify::VerifyConfig {
-        inlier_distance_m: a.inlier_distance_m.unwrap_or(d.inlier_distance_m),
-        max_rmse_m: a.max_rmse_m.unwrap_or(d.max_rmse_m),
-        ..d
-    };
-    verify.validate()?;
-    let mut closures = ClosureConfig {
-        top_k: a.verify_top,
-        ..ClosureConfig::default()
-    };
-    closures.validate()?;
-    let calibration = match a.min_score {
-        Some(m) => {
-            closures.min_score = m;
-            closures.validate()?;
-            serde_json::json!({"min_score": m, "given": true})
-        }
-        None => {
-            let radii = tdfa::data::Radii::default();
-            let Some((cal, what)) =
-                tdfa::eval::EvalPlan::calibration_sets(seqs, ds.manifest(), radii, a.query_stride)
-            else {
-                bail!(
-                    "{}: no split to calibrate the verification on (no validation sequences, no training sequence that revisits its scenario); give --min-score",
-                    a.on.dataset.display()
-                );
-            };
-            let (_, _, sets) = model.evaluate_verified(
-                seqs,
-                &cal,
-                "calibration",
-                0,
-                path,
-                &verify,
-                &closures,
-                bars,
-            )?;
-            let names: Vec<String> = cal
-                .sets
-                .iter()
-                .filter(|s| s.name != "All")
-                .map(|s| s.name.clone())
-                .collect();
-            let samples: Vec<_> = sets
-                .iter()
-                .filter(|s| s.name == "All")
-                .flat_map(|s| s.samples.iter().copied())
-                .collect();
-            let c = calibrate(&samples, names);
-            closures.min_score = c.min_score;
-            let mut v = serde_json::to_value(&c)?;
-            v["split"] = serde_json::json!(what);
-            v
-        }
-    };
+    let settings = a
+        .verify
+        .settings(model, ds, seqs, a.query_stride, path, bars)?;
+    let (verify, closures) = (settings.verify(), settings.closures());
+    let calibration = &settings.calibration;
     let (plain, verified, sets) =
         model.evaluate_verified(seqs, plan, title, 0, path, &verify, &closures, bars)?;
     let errors = |s: &tdfa::eval::SetClosures| {

@@ -246,6 +246,7 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
                 .all(|m| m["sequence"] == "1-1" && m["distance"].as_f64().is_some())
         );
     }
+    verified_map_query_writes_closures_and_a_g2o_graph(&data, &runs, dir.path());
     // A map whose index file is cut short is an error naming it.
     let index = map_dir.join("index.tdfaidx");
     let full = std::fs::read(&index).expect("index");
@@ -337,6 +338,193 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("latest.json"), "{err}");
     assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
+}
+
+/// `map build --verify` and `map query --verify --json --g2o --odometry`
+/// on the tiny world with a (barely) trained run: the closures' fields,
+/// the g2o file's lines, and the file loaded and optimised by GTSAM when a
+/// Python with it is at hand (`TDFA_PYTHON`, else `python3`; `.ci/run`
+/// installs it), skipped with a message otherwise.
+fn verified_map_query_writes_closures_and_a_g2o_graph(
+    data: &std::path::Path,
+    runs: &std::path::Path,
+    dir: &std::path::Path,
+) {
+    let exe = env!("CARGO_BIN_EXE_tdfa");
+    let run = |args: &[&std::ffi::OsStr]| Command::new(exe).args(args).output().expect("run tdfa");
+    let os = |s: &str| std::ffi::OsString::from(s);
+    let map_dir = dir.join("vmap");
+    let build = |extra: &[&str]| {
+        let mut args = vec![
+            os("map"),
+            os("build"),
+            os("--dataset"),
+            data.as_os_str().to_owned(),
+            os("--run"),
+            runs.as_os_str().to_owned(),
+            os("--sequence"),
+            os("1-1"),
+            os("--out"),
+            map_dir.as_os_str().to_owned(),
+            os("--verify"),
+        ];
+        args.extend(extra.iter().map(|a| os(a)));
+        let refs: Vec<&std::ffi::OsStr> = args.iter().map(|a| a.as_os_str()).collect();
+        run(&refs)
+    };
+    // The tiny world trains on 1-1 alone: nothing to calibrate on.
+    let out = build(&[]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("give --min-score"), "{err}");
+    let out = build(&["--min-score", "0"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(map_dir.join("points.safetensors").is_file());
+    let g2o = dir.join("closures.g2o");
+    let out = run(&[
+        &os("map"),
+        &os("query"),
+        &os("--map"),
+        map_dir.as_os_str(),
+        &os("--dataset"),
+        data.as_os_str(),
+        &os("--sequence"),
+        &os("1-2"),
+        &os("--verify"),
+        &os("--json"),
+        &os("--g2o"),
+        g2o.as_os_str(),
+        &os("--odometry"),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let jsonl = dir.join("closures.jsonl");
+    std::fs::write(&jsonl, &out.stdout).expect("write");
+    let mut accepted = 0;
+    for (k, l) in String::from_utf8_lossy(&out.stdout).lines().enumerate() {
+        let l: serde_json::Value = serde_json::from_str(l).expect("a JSON line");
+        assert_eq!(l["scan"], k);
+        let closures = l["closures"].as_array().expect("closures");
+        // The first two scans have no window of their own.
+        assert_eq!(closures.is_empty(), k < 2, "scan {k}");
+        for c in closures {
+            let p = &c["relative_pose"];
+            for key in ["x", "y", "z", "yaw", "roll", "pitch"] {
+                assert!(p[key].as_f64().is_some(), "{c}");
+            }
+            assert!(c["entry"].as_u64().is_some() && c["information"].is_array());
+            if c["accepted"] == true {
+                accepted += 1;
+                assert!(c["rejection"].is_null());
+            } else {
+                assert!(c["rejection"].is_string(), "{c}");
+            }
+        }
+    }
+    // The closures drawn over the traversal, counted as they were read.
+    let png = dir.join("closures.png");
+    let render = |file: &std::path::Path| {
+        run(&[
+            &os("render"),
+            &os("--dataset"),
+            data.as_os_str(),
+            &os("--sequence"),
+            &os("1-2"),
+            &os("--closures"),
+            file.as_os_str(),
+            &os("--out"),
+            png.as_os_str(),
+            &os("--size"),
+            &os("400"),
+        ])
+    };
+    let out = render(&jsonl);
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(std::fs::metadata(&png).expect("png").len() > 1000);
+    let lines = std::fs::read_to_string(&jsonl)
+        .expect("jsonl")
+        .lines()
+        .count();
+    assert!(said.contains(&format!("{lines} queries of 1-2")), "{said}");
+    // A file that is not the query's output: one line naming it.
+    let bad = dir.join("bad.jsonl");
+    std::fs::write(&bad, "{\"closures\": []}\nnot json\n").expect("write");
+    let out = render(&bad);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.jsonl line 2"), "{err}");
+    let text = std::fs::read_to_string(&g2o).expect("g2o");
+    let edges = text.lines().filter(|l| l.starts_with("EDGE_SE2 ")).count();
+    let vertices = text
+        .lines()
+        .filter(|l| l.starts_with("VERTEX_SE2 "))
+        .count();
+    // Every place and query scan, and the odometry between them.
+    assert_eq!(text.lines().count(), edges + vertices);
+    assert!(
+        edges >= accepted + vertices - 2,
+        "{edges} edges, {vertices} vertices"
+    );
+    assert!(
+        text.lines()
+            .filter(|l| l.starts_with("EDGE_SE2 "))
+            .all(|l| l.split_whitespace().count() == 12)
+    );
+    let python = std::env::var("TDFA_PYTHON").unwrap_or_else(|_| "python3".into());
+    let has_gtsam = Command::new(&python)
+        .args(["-c", "import gtsam"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !has_gtsam {
+        eprintln!("skipping the GTSAM check: `{python}` has no gtsam (set TDFA_PYTHON)");
+        return;
+    }
+    let script = r#"
+import sys, gtsam
+graph, initial = gtsam.readG2o(sys.argv[1], False)
+keys = sorted(initial.keys())
+graph.add(gtsam.PriorFactorPose2(keys[0], initial.atPose2(keys[0]),
+          gtsam.noiseModel.Diagonal.Sigmas([1e-3, 1e-3, 1e-4])))
+for k in keys:
+    graph.add(gtsam.PriorFactorPose2(k, initial.atPose2(k),
+              gtsam.noiseModel.Diagonal.Sigmas([100.0, 100.0, 10.0])))
+before = graph.error(initial)
+result = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
+print(graph.size(), initial.size(), before, graph.error(result))
+"#;
+    let out = Command::new(&python)
+        .args(["-c", script])
+        .arg(&g2o)
+        .output()
+        .expect("run python");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let said = String::from_utf8_lossy(&out.stdout);
+    let v: Vec<f64> = said
+        .split_whitespace()
+        .map(|x| x.parse().expect("a number"))
+        .collect();
+    eprintln!("GTSAM: {said}");
+    // Every edge and two priors a vertex read back, and the optimiser
+    // did not make it worse.
+    assert_eq!(v[0] as usize, edges + 1 + vertices);
+    assert_eq!(v[1] as usize, vertices);
+    assert!(v[3].is_finite() && v[3] <= v[2] + 1e-6, "{said}");
 }
 
 /// `configs/tiny.toml` on half the range, so that a test is quick.

@@ -267,7 +267,9 @@ impl SetClosures {
 /// the descriptor distance's curve is for the plain report; what the
 /// calibrated threshold (`cfg.min_score`) accepts is in [`SetClosures`].
 /// `poses` (each sequence's, as the plan's frames index them) give each
-/// accepted closure's true relative pose.
+/// accepted closure's true relative pose, that of its window's newest scan
+/// (a frame earlier than the `frames`-th of its sequence has the first
+/// whole window, as [`crate::window`] gives it).
 #[allow(clippy::too_many_arguments)]
 pub fn verified_report(
     title: &str,
@@ -275,6 +277,7 @@ pub fn verified_report(
     descriptors: &[f32],
     dim: usize,
     points: &[Points],
+    frames: usize,
     poses: &[&[tdfa_data::Pose]],
     verify: &VerifyConfig,
     cfg: &ClosureConfig,
@@ -290,7 +293,7 @@ pub fn verified_report(
     let pose_of = |f: &FrameRef| -> Result<Se2> {
         let p = poses
             .get(f.sequence)
-            .and_then(|s| s.get(f.scan))
+            .and_then(|s| s.get(f.scan.max(frames.max(1) - 1)))
             .ok_or_else(|| Error::Model(format!("no pose for frame {f:?}")))?;
         Ok(Se2 {
             x: p.position[0],

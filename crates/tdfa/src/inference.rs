@@ -127,6 +127,15 @@ pub fn describe_frames_cached(
     Ok(out)
 }
 
+/// Every frame of every sequence, in order.
+fn all_frames(fronts: &[Vec<FrontEnd>]) -> Vec<FrameRef> {
+    fronts
+        .iter()
+        .enumerate()
+        .flat_map(|(s, f)| (0..f.len()).map(move |scan| FrameRef { sequence: s, scan }))
+        .collect()
+}
+
 /// A trained model for inference: the network with a checkpoint's
 /// weights as plain tensors (no optimiser state, no variables: no forward
 /// pass records a gradient graph that would keep its intermediate maps
@@ -197,6 +206,38 @@ impl Describer {
         seed: u64,
         progress: &mut dyn Progress,
     ) -> Result<Vec<f32>> {
+        Ok(self
+            .describe_sequences_fronts(sequences, indices, seed, progress)?
+            .1)
+    }
+
+    /// [`Describer::describe_sequences`] with the window points of every
+    /// scan in the same order ([`crate::closure::window_points`]), for
+    /// verifying closures against them.
+    pub fn describe_sequences_with_points(
+        &self,
+        sequences: &[&Sequence],
+        indices: &[usize],
+        seed: u64,
+        progress: &mut dyn Progress,
+    ) -> Result<(Vec<f32>, Vec<tdfa_verify::Points>)> {
+        let (fronts, d) = self.describe_sequences_fronts(sequences, indices, seed, progress)?;
+        let k = self.net.config().frames;
+        let frames = all_frames(&fronts);
+        let points = frames
+            .par_iter()
+            .map(|f| Ok(crate::closure::window_points(window(&fronts, k, *f)?)))
+            .collect::<Result<Vec<_>>>()?;
+        Ok((d, points))
+    }
+
+    fn describe_sequences_fronts(
+        &self,
+        sequences: &[&Sequence],
+        indices: &[usize],
+        seed: u64,
+        progress: &mut dyn Progress,
+    ) -> Result<(Vec<Vec<FrontEnd>>, Vec<f32>)> {
         if sequences.len() != indices.len() {
             return Err(Error::Model(format!(
                 "{} sequences with {} indices",
@@ -209,12 +250,9 @@ impl Describer {
             .zip(indices)
             .map(|(s, &i)| front_ends(&self.net, s, i, seed))
             .collect();
-        let frames: Vec<FrameRef> = fronts
-            .iter()
-            .enumerate()
-            .flat_map(|(s, f)| (0..f.len()).map(move |scan| FrameRef { sequence: s, scan }))
-            .collect();
-        describe_frames(&self.net, &fronts, &frames, 8, progress)
+        let frames = all_frames(&fronts);
+        let d = describe_frames(&self.net, &fronts, &frames, 8, progress)?;
+        Ok((fronts, d))
     }
 
     /// The model scored by `plan`, built on `sequences` (a dataset's, in
@@ -267,6 +305,7 @@ impl Describer {
             &d,
             dim,
             &points,
+            k,
             &poses,
             verify,
             closures,

@@ -245,7 +245,8 @@ impl PlaceRecognizer {
             self.net.describe_cached(&kept, &motions)?
         } else {
             let frames = kept.into_iter().flatten().collect();
-            self.net.describe_maps(frames, std::slice::from_ref(&motions), None)?
+            self.net
+                .describe_maps(frames, std::slice::from_ref(&motions), None)?
         };
         let d: Vec<f32> = d.flatten_all()?.to_vec1()?;
         let candidates = if !self.index.is_empty() {
