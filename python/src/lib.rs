@@ -833,6 +833,60 @@ impl LoopCandidate {
     }
 }
 
+/// A verified candidate: the query's newest scan in the candidate's frame
+/// and whether it is a closure.
+#[pyclass(module = "tdfa", frozen, get_all)]
+struct LoopClosure {
+    /// The candidate's entry.
+    entry: usize,
+    /// Squared descriptor distance.
+    distance_sq: f32,
+    /// (x, y, yaw): metres and radians; z, roll and pitch are zero.
+    relative_pose: (f64, f64, f64),
+    /// Information matrix of (x, y, yaw), 3 x 3 rows.
+    information: [[f64; 3]; 3],
+    /// The query's and the candidate's inlier shares.
+    inlier_ratio: f64,
+    candidate_inlier_ratio: f64,
+    /// RMS residual of the inliers, m.
+    rmse_m: f64,
+    /// The score it was ranked and accepted by.
+    score: f64,
+    /// Whether it is a closure.
+    accepted: bool,
+    /// Why not, when not ("low_overlap", "low_score", "inconsistent", ...).
+    rejection: Option<String>,
+}
+
+#[pymethods]
+impl LoopClosure {
+    fn __repr__(&self) -> String {
+        let (x, y, yaw) = self.relative_pose;
+        format!(
+            "LoopClosure(entry={}, accepted={}, score={:.3}, relative_pose=({x:.3}, {y:.3}, {yaw:.4}), rejection={:?})",
+            self.entry, self.accepted, self.score, self.rejection
+        )
+    }
+}
+
+impl LoopClosure {
+    fn of(c: &tdfa::closure::LoopClosure) -> Self {
+        let r = c.relative_pose;
+        Self {
+            entry: c.entry,
+            distance_sq: c.distance_sq,
+            relative_pose: (r.x, r.y, r.yaw),
+            information: c.information,
+            inlier_ratio: c.inlier_ratio,
+            candidate_inlier_ratio: c.candidate_inlier_ratio,
+            rmse_m: c.rmse_m,
+            score: c.score,
+            accepted: c.accepted,
+            rejection: c.rejection.map(|r| r.name().to_string()),
+        }
+    }
+}
+
 /// What one scan gave: its new entry and the candidates, nearest first.
 #[pyclass(module = "tdfa", frozen, get_all)]
 struct Recognition {
@@ -843,6 +897,8 @@ struct Recognition {
     /// Scans of the window whose front end fell back (no ego-velocity):
     /// a caller may skip such windows.
     front_end_fallbacks: usize,
+    /// With `verify=True`: the verified candidates, accepted first.
+    closures: Vec<Py<LoopClosure>>,
 }
 
 /// Online loop-closure detection, one scan at a time.
@@ -856,8 +912,13 @@ impl PlaceRecognizer {
     #[new]
     /// Unset keywords take `tdfa::RecognizerConfig`'s defaults (top 5,
     /// 30 s excluded as recent, no distance bound, the exact pyramid, a
-    /// 0.5 s gap).
-    #[pyo3(signature = (model, *, top_k=None, exclude_recent_secs=None, max_distance_sq=None, cached_pyramid=None, max_gap_secs=None, seed=0))]
+    /// 0.5 s gap, no verification). `verify=True` registers each scan's
+    /// candidates (tdfa-verify's defaults) and returns their closures,
+    /// accepted at `min_score` (0: whatever the fit accepts; calibrate it
+    /// with `tdfa map build --verify` or `tdfa eval --verify`), held to
+    /// sequence consistency over the last `consistency` scans if given.
+    #[pyo3(signature = (model, *, top_k=None, exclude_recent_secs=None, max_distance_sq=None, cached_pyramid=None, max_gap_secs=None, verify=false, min_score=None, consistency=None, seed=0))]
+    #[allow(clippy::too_many_arguments)]
     fn new(
         model: &Model,
         top_k: Option<usize>,
@@ -865,6 +926,9 @@ impl PlaceRecognizer {
         max_distance_sq: Option<f32>,
         cached_pyramid: Option<bool>,
         max_gap_secs: Option<f64>,
+        verify: bool,
+        min_score: Option<f64>,
+        consistency: Option<usize>,
         seed: u64,
     ) -> PyResult<Self> {
         let d = tdfa::RecognizerConfig::default();
@@ -874,6 +938,12 @@ impl PlaceRecognizer {
             max_distance_sq: max_distance_sq.or(d.max_distance_sq),
             cached_pyramid: cached_pyramid.unwrap_or(d.cached_pyramid),
             max_gap_secs: max_gap_secs.unwrap_or(d.max_gap_secs),
+            verify: verify.then(tdfa::verify::VerifyConfig::default),
+            closures: tdfa::closure::ClosureConfig {
+                min_score: min_score.unwrap_or(d.closures.min_score),
+                ..d.closures
+            },
+            consistency,
             ..d
         };
         let inner = tdfa::PlaceRecognizer::new(model.inner.net().clone(), cfg, scan_rng(seed, 0))
@@ -913,10 +983,16 @@ impl PlaceRecognizer {
                 )
             })
             .collect::<PyResult<Vec<_>>>()?;
+        let closures = r
+            .closures
+            .iter()
+            .map(|c| Py::new(py, LoopClosure::of(c)))
+            .collect::<PyResult<Vec<_>>>()?;
         Ok(Some(Recognition {
             entry: r.entry,
             candidates,
             front_end_fallbacks: r.front_end_fallbacks,
+            closures,
         }))
     }
 
@@ -946,6 +1022,7 @@ fn _tdfa(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Dataset>()?;
     m.add_class::<Model>()?;
     m.add_class::<LoopCandidate>()?;
+    m.add_class::<LoopClosure>()?;
     m.add_class::<Recognition>()?;
     m.add_class::<PlaceRecognizer>()?;
     m.add_function(wrap_pyfunction!(remove_dynamic_points, m)?)?;

@@ -150,10 +150,23 @@ class LoopCandidate:
     timestamp: float
     position: Optional[Tuple[float, float, float]]
 
+class LoopClosure:
+    entry: int
+    distance_sq: float
+    relative_pose: Tuple[float, float, float]  # x, y (m), yaw (rad)
+    information: list[list[float]]  # 3 x 3, of (x, y, yaw)
+    inlier_ratio: float
+    candidate_inlier_ratio: float
+    rmse_m: float
+    score: float
+    accepted: bool
+    rejection: Optional[str]
+
 class Recognition:
     entry: int
     candidates: list[LoopCandidate]
     front_end_fallbacks: int
+    closures: list[LoopClosure]
 
 class PlaceRecognizer:
     def __init__(
@@ -165,6 +178,9 @@ class PlaceRecognizer:
         max_distance_sq: Optional[float] = None,
         cached_pyramid: Optional[bool] = None,  # False
         max_gap_secs: Optional[float] = None,  # 0.5
+        verify: bool = False,
+        min_score: Optional[float] = None,  # 0.0
+        consistency: Optional[int] = None,
         seed: int = 0,
     ) -> None: ...
     def add_scan(

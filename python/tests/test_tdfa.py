@@ -122,6 +122,36 @@ def test_the_model_describes_windows_and_the_recogniser_finds_the_revisit(tiny_w
     assert queried > 50 and hits / queried > 0.5, (hits, queried)
 
 
+def test_the_recogniser_verifies_its_candidates_into_closures(tiny_world, tiny_run):
+    model = tdfa.Model.load(tiny_run / "latest.json")
+    rec = tdfa.PlaceRecognizer(model, top_k=3, verify=True, consistency=2)
+    accepted = 0
+    for seq in ("1-1", "1-2"):
+        poses = tiny_world.poses(seq)
+        for k, scan in enumerate(tiny_world.scans(seq)[::2]):
+            pose = poses[2 * k]
+            r = rec.add_scan(scan, pose[0], pose[1:4].tolist())
+            if r is None:
+                continue
+            assert len(r.closures) == len(r.candidates)
+            for c in r.closures:
+                assert isinstance(c, tdfa.LoopClosure)
+                assert len(c.relative_pose) == 3 and len(c.information) == 3
+                assert (c.rejection is None) == c.accepted
+                accepted += c.accepted
+            # Accepted first.
+            flags = [c.accepted for c in r.closures]
+            assert flags == sorted(flags, reverse=True)
+    assert accepted > 0
+    # Without verification there are none.
+    plain = tdfa.PlaceRecognizer(model)
+    scans, t = tiny_world.scans("1-1"), tiny_world.timestamps("1-1")
+    outs = [plain.add_scan(scans[k], t[k]) for k in range(3)]
+    assert outs[-1].closures == []
+    with pytest.raises(tdfa.ConfigError):
+        tdfa.PlaceRecognizer(model, verify=True, min_score=2.0)
+
+
 def test_bad_arrays_and_inputs_raise_typed_errors(tiny_world, tiny_run, tmp_path):
     est = tdfa.EgoVelocityEstimator()
     good, _, _ = tdfa.synthetic_scan(points=100, seed=1)

@@ -64,6 +64,20 @@ pub enum ClosureRejection {
     Inconsistent,
 }
 
+impl ClosureRejection {
+    /// Its name as JSON spells it (`"low_score"`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::TooFewPoints => "too_few_points",
+            Self::LowOverlap => "low_overlap",
+            Self::LargeResidual => "large_residual",
+            Self::Degenerate => "degenerate",
+            Self::LowScore => "low_score",
+            Self::Inconsistent => "inconsistent",
+        }
+    }
+}
+
 impl From<Rejection> for ClosureRejection {
     fn from(r: Rejection) -> Self {
         match r {
@@ -394,5 +408,20 @@ mod tests {
         c.push(0.1, Some(12.0));
         assert!(!c.push(0.2, Some(10.0)));
         assert!(Consistency::new(0).is_err());
+    }
+
+    #[test]
+    fn rejection_names_are_the_json_ones() {
+        for r in [
+            ClosureRejection::TooFewPoints,
+            ClosureRejection::LowOverlap,
+            ClosureRejection::LargeResidual,
+            ClosureRejection::Degenerate,
+            ClosureRejection::LowScore,
+            ClosureRejection::Inconsistent,
+        ] {
+            let json = serde_json::to_value(r).unwrap_or_default();
+            assert_eq!(json.as_str(), Some(r.name()));
+        }
     }
 }
