@@ -54,6 +54,17 @@ pub struct WhiteningConfig {
     pub fit: bool,
     /// The eigenvalues' shrinkage towards the largest (at least 0).
     pub shrinkage: f64,
+    /// The fit describes at most this many training windows, evenly
+    /// spread over them, so that its cost at each epoch's end does not
+    /// grow with the training set (13 towns' 15 600 windows took over 8
+    /// minutes an epoch). Configs written before it take the default.
+    #[serde(default = "default_whitening_windows")]
+    pub max_windows: usize,
+}
+
+/// [`WhiteningConfig::max_windows`]'s default.
+fn default_whitening_windows() -> usize {
+    4096
 }
 
 impl Default for WhiteningConfig {
@@ -61,6 +72,7 @@ impl Default for WhiteningConfig {
         Self {
             fit: false,
             shrinkage: 1e-3,
+            max_windows: default_whitening_windows(),
         }
     }
 }
@@ -156,6 +168,12 @@ impl ModelConfig {
             return Err(Error::Config(format!(
                 "`whitening.shrinkage` = {} must be at least 0",
                 self.whitening.shrinkage
+            )));
+        }
+        if self.whitening.max_windows < 2 {
+            return Err(Error::Config(format!(
+                "`whitening.max_windows` = {} must be at least 2",
+                self.whitening.max_windows
             )));
         }
         if self.bev.channels != self.stpdfa.channels {

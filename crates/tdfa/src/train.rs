@@ -354,14 +354,15 @@ impl Trainer {
         self.fit_whitening(self.model_cfg.whitening.shrinkage, &mut NoProgress)
     }
 
-    /// Fits the whitening on every training frame's descriptor
-    /// (unwhitened, with the current weights) and sets it on the
+    /// Fits the whitening on the training frames' descriptors
+    /// (unwhitened, with the current weights; at most
+    /// `whitening.max_windows` of them, evenly spread) and sets it on the
     /// describing model, so that validation and [`Self::save`] use it.
     /// For a run trained without `whitening.fit`, `tdfa whiten` calls it
     /// once on a resumed checkpoint.
     pub fn fit_whitening(&mut self, shrinkage: f64, progress: &mut dyn Progress) -> Result<()> {
         self.frozen.set_whitening(None)?;
-        let frames = self.training_frames();
+        let frames = spread(self.training_frames(), self.model_cfg.whitening.max_windows);
         let descriptors = describe_frames(&self.frozen, &self.fronts, &frames, 8, progress)?;
         let dim = self.model_cfg.stpdfa.descriptor_dim;
         let w = Whitening::fit(dim, &descriptors, dim, shrinkage)
@@ -369,8 +370,8 @@ impl Trainer {
         self.frozen.set_whitening(Some(w))
     }
 
-    /// How many training frames there are (what mining and the whitening
-    /// describe).
+    /// How many training frames there are (what mining describes, and the
+    /// whitening up to its `max_windows`).
     pub fn training_frame_count(&self) -> usize {
         self.sampler.len()
     }
@@ -654,5 +655,43 @@ impl Trainer {
             }
         }
         Ok(checkpoint::fnv1a64(&bytes))
+    }
+}
+
+/// At most `max` of `items`, evenly spread (all of them when they fit).
+fn spread<T>(items: Vec<T>, max: usize) -> Vec<T> {
+    let n = items.len();
+    if n <= max || max == 0 {
+        return items;
+    }
+    // The k-th kept is item floor(k n / max): first to last, no repeats.
+    let mut keep = (0..max).map(|k| k * n / max).peekable();
+    items
+        .into_iter()
+        .enumerate()
+        .filter_map(|(i, t)| {
+            (keep.peek() == Some(&i)).then(|| {
+                keep.next();
+                t
+            })
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::spread;
+
+    #[test]
+    fn spread_keeps_at_most_max_evenly_and_all_when_they_fit() {
+        let v: Vec<usize> = (0..10).collect();
+        assert_eq!(spread(v.clone(), 20), v);
+        assert_eq!(spread(v.clone(), 10), v);
+        assert_eq!(spread(v.clone(), 5), vec![0, 2, 4, 6, 8]);
+        assert_eq!(spread(v.clone(), 3), vec![0, 3, 6]);
+        let many: Vec<usize> = (0..15_600).collect();
+        let kept = spread(many, 4096);
+        assert_eq!(kept.len(), 4096);
+        assert!(kept.windows(2).all(|w| w[0] < w[1] && w[1] - w[0] <= 4));
     }
 }
