@@ -211,33 +211,8 @@ enum MapCommand {
         /// A query sequence (repeat it; default: every sequence).
         #[arg(long = "sequence")]
         sequences: Vec<String>,
-        /// Places per query.
-        #[arg(long, default_value_t = 5)]
-        top: usize,
-        /// One JSON object a line: sequence, scan, x, y, matches [{entry,
-        /// sequence, scan, distance, x, y}], and with --verify closures
-        /// [{entry, sequence, scan, accepted, rejection, score, distance,
-        /// relative_pose {x, y, z, yaw, roll, pitch}, information, ...}]
-        /// (the query's newest scan in the place's frame).
-        #[arg(long)]
-        json: bool,
-        /// Verify each query's candidates against the map's points (a map
-        /// built with --verify), with its calibrated threshold.
-        #[arg(long)]
-        verify: bool,
-        /// Sequence consistency: a closure stands only when the last M
-        /// queries' best closures move along the map one way.
-        #[arg(long, value_name = "M", requires = "verify")]
-        consistency: Option<usize>,
-        /// Write the accepted closures as a g2o pose graph (VERTEX_SE2,
-        /// EDGE_SE2 from the place to the query scan).
-        #[arg(long, value_name = "FILE", requires = "verify")]
-        g2o: Option<PathBuf>,
-        /// With --g2o: every place and query scan as a vertex, and
-        /// odometry edges between consecutive scans from the poses (10 cm,
-        /// 1 deg).
-        #[arg(long, requires = "g2o")]
-        odometry: bool,
+        #[command(flatten)]
+        options: map::QueryOptions,
     },
 }
 
@@ -287,23 +262,8 @@ fn run(command: Command) -> Result<()> {
                 map,
                 dataset,
                 sequences,
-                top,
-                json,
-                verify,
-                consistency,
-                g2o,
-                odometry,
-            } => {
-                let o = map::QueryOptions {
-                    top,
-                    json,
-                    verify,
-                    consistency,
-                    g2o,
-                    odometry,
-                };
-                map::query(&map, &dataset, &sequences, &o)
-            }
+                options,
+            } => map::query(&map, &dataset, &sequences, &options),
         },
         Command::Bench(a) => bench::bench(&a),
         Command::Dataset { command } => match command {

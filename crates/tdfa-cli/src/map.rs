@@ -372,19 +372,34 @@ fn load_points(path: &Path, places: usize) -> Result<Vec<Points>> {
         .collect())
 }
 
-/// What `tdfa map query` does beyond the nearest places.
+/// What `tdfa map query` prints and writes.
+#[derive(clap::Args)]
 pub(crate) struct QueryOptions {
     /// Places per query.
+    #[arg(long, default_value_t = 5)]
     pub(crate) top: usize,
-    /// JSON lines instead of text.
+    /// One JSON object a line: sequence, scan, x, y, matches [{entry,
+    /// sequence, scan, distance, x, y}], and with --verify closures
+    /// [{entry, sequence, scan, place {x, y, yaw}, accepted, rejection,
+    /// score, distance, relative_pose {x, y, z, yaw, roll, pitch},
+    /// information, ...}] (the query's newest scan in the place's frame).
+    #[arg(long)]
     pub(crate) json: bool,
-    /// Verify the candidates with the map's settings.
+    /// Verify each query's candidates against the map's points (a map
+    /// built with --verify), with its calibrated threshold.
+    #[arg(long)]
     pub(crate) verify: bool,
-    /// Sequence consistency over the last M queries of a sequence.
+    /// Sequence consistency: a closure stands only when the last M
+    /// queries' best closures move along the map one way.
+    #[arg(long, value_name = "M", requires = "verify")]
     pub(crate) consistency: Option<usize>,
-    /// Write the accepted closures as a g2o pose graph.
+    /// Write the accepted closures as a g2o pose graph (VERTEX_SE2,
+    /// EDGE_SE2 from the place to the query scan).
+    #[arg(long, value_name = "FILE", requires = "verify")]
     pub(crate) g2o: Option<PathBuf>,
-    /// ... with odometry edges from the sequences' poses.
+    /// With --g2o: every place and query scan as a vertex, and odometry
+    /// edges between consecutive scans from the poses (10 cm, 1 deg).
+    #[arg(long, requires = "g2o")]
     pub(crate) odometry: bool,
 }
 

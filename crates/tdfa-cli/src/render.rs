@@ -235,15 +235,7 @@ pub(crate) fn closures_view(
     size: u32,
 ) -> Result<ClosureCounts> {
     use plotters::prelude::*;
-    static FONT: std::sync::Once = std::sync::Once::new();
-    FONT.call_once(|| {
-        // An embedded TTF registers; if it did not, only text is missing.
-        let _ = plotters::style::register_font(
-            "sans-serif",
-            FontStyle::Normal,
-            dejavu::sans::regular(),
-        );
-    });
+    tdfa::retrieval::register_embedded_font();
     let err = |e: &dyn std::fmt::Display| anyhow::anyhow!("drawing {}: {e}", path.display());
     let mut map: Vec<(f64, f64)> = Vec::new();
     for (i, scan) in seq.scans.iter().enumerate().step_by(3) {

@@ -26,6 +26,7 @@ mod error;
 mod eval;
 mod index;
 mod plot;
+pub use plot::register_embedded_font;
 mod store;
 mod whiten;
 

@@ -11,6 +11,20 @@ use crate::eval::Report;
 
 static FONT: Once = Once::new();
 
+/// Registers the embedded DejaVu Sans as plotters' "sans-serif" (once a
+/// process), so that text renders without a system font library.
+pub fn register_embedded_font() {
+    FONT.call_once(|| {
+        // Registering an embedded font cannot fail for a valid TTF; if it
+        // did, text would be missing from the picture, nothing worse.
+        let _ = plotters::style::register_font(
+            "sans-serif",
+            FontStyle::Normal,
+            dejavu::sans::regular(),
+        );
+    });
+}
+
 fn plot_error(path: &Path, e: impl std::fmt::Display) -> Error {
     Error::Io {
         path: path.to_path_buf(),
@@ -22,15 +36,7 @@ impl Report {
     /// Writes the Recall@N and precision/recall curves of every set to a
     /// PNG of `width x height` pixels.
     pub fn write_png(&self, path: &Path, width: u32, height: u32) -> Result<()> {
-        FONT.call_once(|| {
-            // Registering an embedded font cannot fail for a valid TTF; if it
-            // did, text would be missing from the picture, nothing worse.
-            let _ = plotters::style::register_font(
-                "sans-serif",
-                FontStyle::Normal,
-                dejavu::sans::regular(),
-            );
-        });
+        register_embedded_font();
         let err = |e| plot_error(path, e);
         let root = BitMapBackend::new(path, (width.max(400), height.max(250))).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
