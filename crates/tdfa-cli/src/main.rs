@@ -42,11 +42,17 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Simulate a dataset of 4D radar traversals (tiny, demo or paper).
+    /// Simulate a dataset of 4D radar traversals (tiny, demo, paper, or
+    /// train: a world of training-only towns to merge beside another).
+    ///
+    /// Example: tdfa simulate --preset train --towns 24 --out target/train-world
     Simulate {
-        /// The preset: tiny, demo or paper.
+        /// The preset: tiny, demo, paper or train.
         #[arg(long, default_value = "demo")]
         preset: String,
+        /// With `--preset train`: how many towns (default 12).
+        #[arg(long)]
+        towns: Option<u32>,
         /// The dataset folder to write.
         #[arg(long)]
         out: PathBuf,
@@ -275,10 +281,23 @@ fn run(command: Command) -> Result<()> {
             let which = experiment::Experiment::named(&name)?;
             experiment::run(which, &run)
         }
-        Command::Simulate { preset, out, seed } => {
+        Command::Simulate {
+            preset,
+            towns,
+            out,
+            seed,
+        } => {
             let Some(mut cfg) = SimConfig::preset(&preset) else {
-                bail!("unknown preset `{preset}` (tiny, demo, paper)");
+                bail!("unknown preset `{preset}` (tiny, demo, paper, train)");
             };
+            match (towns, preset.as_str()) {
+                (None, _) => {}
+                (Some(0), _) => bail!("--towns must be at least 1"),
+                (Some(n), "train") => cfg = SimConfig::train_world(n),
+                (Some(_), _) => {
+                    bail!("--towns is for --preset train (`{preset}` has its own towns)")
+                }
+            }
             if let Some(seed) = seed {
                 cfg.seed = seed;
             }

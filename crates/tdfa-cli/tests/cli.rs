@@ -53,6 +53,35 @@ fn simulate_then_render_writes_a_dataset_and_a_png() {
         .expect("run");
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("7-7"));
+
+    // A training world of two towns, all of them training-only; --towns
+    // is for that preset alone.
+    let train = dir.path().join("train-world");
+    let out = Command::new(exe)
+        .args(["simulate", "--preset", "train", "--towns", "2", "--out"])
+        .arg(&train)
+        .output()
+        .expect("run");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("6 sequences"));
+    let manifest = std::fs::read_to_string(train.join("manifest.toml")).expect("manifest");
+    let manifest: toml::Value = toml::from_str(&manifest).expect("a manifest");
+    assert_eq!(
+        manifest["train_only_scenarios"],
+        toml::Value::Array(vec![1.into(), 2.into()])
+    );
+    assert_eq!(manifest["train"].as_array().map(Vec::len), Some(6));
+    let out = Command::new(exe)
+        .args(["simulate", "--preset", "demo", "--towns", "3", "--out"])
+        .arg(dir.path().join("y"))
+        .output()
+        .expect("run");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--towns is for --preset train"));
 }
 
 #[test]

@@ -249,6 +249,9 @@ impl Default for TrafficConfig {
     }
 }
 
+/// Towns of the `train` preset by default.
+pub const TRAIN_WORLD_TOWNS: u32 = 12;
+
 fn traversals(specs: &[(Direction, u32)]) -> Vec<TraversalSpec> {
     specs
         .iter()
@@ -262,13 +265,55 @@ fn traversals(specs: &[(Direction, u32)]) -> Vec<TraversalSpec> {
 }
 
 impl SimConfig {
-    /// A preset by name: `tiny`, `demo` or `paper`.
+    /// A preset by name: `tiny`, `demo`, `paper` or `train` (its
+    /// [`TRAIN_WORLD_TOWNS`] towns; [`SimConfig::train_world`] for
+    /// another count).
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "tiny" => Some(Self::tiny()),
             "demo" => Some(Self::demo()),
             "paper" => Some(Self::paper()),
+            "train" => Some(Self::train_world(TRAIN_WORLD_TOWNS)),
             _ => None,
+        }
+    }
+
+    /// A world to train on, never to score: `towns` training-only towns
+    /// of the demo's streets and sensor, each driven three times forward
+    /// at three appearance epochs, from another seed than every other
+    /// preset (so none of its towns is a demo or paper town). Merge it
+    /// beside an evaluation world (`tdfa dataset merge OUT EVAL TRAIN
+    /// --renumber-scenarios`) to train on many towns while that world's
+    /// test towns stay unseen.
+    pub fn train_world(towns: u32) -> Self {
+        let three = traversals(&[
+            (Direction::Forward, 0),
+            (Direction::Forward, 1),
+            (Direction::Forward, 2),
+        ]);
+        let scenarios: Vec<ScenarioSpec> = (1..=towns)
+            .map(|s| ScenarioSpec {
+                scenario: s,
+                traversals: three.clone(),
+                train_only: true,
+            })
+            .collect();
+        let train = scenarios
+            .iter()
+            .flat_map(|s| {
+                s.traversals
+                    .iter()
+                    .map(move |t| format!("{}-{}", s.scenario, t.traversal))
+            })
+            .collect();
+        let demo = Self::demo();
+        Self {
+            name: "train".into(),
+            seed: 9001,
+            scenarios,
+            train,
+            validation: vec![],
+            ..demo
         }
     }
 

@@ -37,7 +37,7 @@ use tdfa_radar::random::scan_rng;
 
 pub use config::{
     ANGLE_NOISE_FACTOR_RANGE, Direction, DrivingConfig, ScenarioSpec, SensorConfig, SimConfig,
-    TrafficConfig, TraversalSpec, WorldConfig,
+    TRAIN_WORLD_TOWNS, TrafficConfig, TraversalSpec, WorldConfig,
 };
 pub use world::World;
 

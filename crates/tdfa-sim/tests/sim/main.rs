@@ -245,3 +245,30 @@ fn predicted_share(c: &[[f64; 3]; 3], r: f64, rng: &mut tdfa_radar::ChaCha8Rng) 
         .count();
     inside as f64 / draws as f64
 }
+
+#[test]
+fn the_train_world_is_many_training_only_towns_none_of_them_a_demo_or_paper_town() {
+    let cfg = SimConfig::train_world(5);
+    cfg.validate().expect("valid");
+    assert_eq!(cfg.scenarios.len(), 5);
+    assert!(cfg.scenarios.iter().all(|s| {
+        s.train_only
+            && s.traversals.len() == 3
+            && s.traversals
+                .iter()
+                .all(|t| t.direction == tdfa_sim::Direction::Forward)
+    }));
+    assert_eq!(cfg.train.len(), 15);
+    assert_eq!(cfg.train[0], "1-1");
+    assert_eq!(cfg.train[14], "5-3");
+    // The preset by name has the default count, and its towns are not
+    // the demo's or the paper's.
+    let named = SimConfig::preset("train").expect("train");
+    assert_eq!(named.scenarios.len(), tdfa_sim::TRAIN_WORLD_TOWNS as usize);
+    let town = |c: &SimConfig| tdfa_sim::generate_world(c, 1).nodes;
+    assert_ne!(town(&cfg), town(&SimConfig::demo()));
+    assert_ne!(town(&cfg), town(&SimConfig::paper()));
+    // Its streets and sensor are the demo's.
+    assert_eq!(cfg.world, SimConfig::demo().world);
+    assert_eq!(cfg.sensor, SimConfig::demo().sensor);
+}
