@@ -476,18 +476,13 @@ pub(crate) fn query(map: &Path, dataset: &Path, names: &[String], o: &QueryOptio
                         &v.closures(),
                     )?;
                     if let Some(con) = &mut consistency {
-                        let time = |p: &Place, i: usize| p.timestamp.unwrap_or(i as f64);
-                        let best = c
-                            .first()
-                            .filter(|c| c.accepted)
-                            .map(|c| time(&meta.places[c.entry], c.entry));
+                        // Without a time, a place's index and a scan's
+                        // position order them.
                         let now = s.scans[k].timestamp_secs();
-                        if !con.push(if now.is_finite() { now } else { k as f64 }, best) {
-                            for c in c.iter_mut().filter(|c| c.accepted) {
-                                c.accepted = false;
-                                c.rejection = Some(tdfa::closure::ClosureRejection::Inconsistent);
-                            }
-                        }
+                        let now = if now.is_finite() { now } else { k as f64 };
+                        con.hold(now, &mut c, |e| {
+                            meta.places[e].timestamp.unwrap_or(e as f64)
+                        });
                     }
                     c
                 }

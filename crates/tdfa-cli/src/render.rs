@@ -168,11 +168,12 @@ pub(crate) struct QueryClosure {
 /// query (the place's pose composed with the relative pose) within
 /// [`tdfa::closure::CORRECT_TRANSLATION_M`] of where it was.
 fn closure_is_right(query: [f64; 2], place: [f64; 3], rel: [f64; 3]) -> bool {
-    let (s, c) = place[2].sin_cos();
-    let at = [
-        place[0] + c * rel[0] - s * rel[1],
-        place[1] + s * rel[0] + c * rel[1],
-    ];
+    let place = tdfa::verify::Se2 {
+        x: place[0],
+        y: place[1],
+        yaw: place[2],
+    };
+    let at = place.apply([rel[0], rel[1]]);
     (at[0] - query[0]).hypot(at[1] - query[1]) <= tdfa::closure::CORRECT_TRANSLATION_M
 }
 

@@ -454,7 +454,8 @@ pub fn verify(query: &Points, candidate: &Points, cfg: &VerifyConfig) -> Result<
 fn overlap_back(query: &[[f64; 2]], candidate: &[[f64; 2]], pose: &Se2, cfg: &VerifyConfig) -> f64 {
     let moved = pose.applier();
     let moved: Vec<[f64; 2]> = query.iter().map(|&q| moved(q)).collect();
-    let Some(near) = Neighbours::new(&moved, cfg.inlier_distance_m) else {
+    // Only the nearest within the inlier distance: buckets, no tree.
+    let Some(near) = Buckets::new(&moved, cfg.inlier_distance_m) else {
         return 0.0;
     };
     let hits = candidate
@@ -684,12 +685,41 @@ fn align(pairs: &[([f64; 2], [f64; 2])]) -> Se2 {
 }
 
 /// The candidate's points for nearest-neighbour queries: a kiddo tree for
-/// the k nearest of a point (its local structure), and buckets on a square
-/// grid of the inlier distance for the nearest within it, the query of the
-/// settled ICP and of the fit (the 3 x 3 cells around the point); a larger
-/// bound (the first ICP iterations) asks the tree.
+/// the k nearest of a point (its local structure) and for the nearest
+/// within a bound wider than the buckets' cell (the first ICP
+/// iterations), and [`Buckets`] of the inlier distance for the nearest
+/// within it (the settled ICP and the fit).
 struct Neighbours {
     tree: ImmutableKdTree<f64, 2>,
+    buckets: Buckets,
+}
+
+impl Neighbours {
+    /// `None` for no points (or more than `u32` can count).
+    fn new(points: &[[f64; 2]], bound: f64) -> Option<Self> {
+        let buckets = Buckets::new(points, bound)?;
+        let tree = ImmutableKdTree::<f64, 2>::new_from_slice(points).ok()?;
+        Some(Self { tree, buckets })
+    }
+
+    /// The nearest point to `p` within `bound`, with its squared distance.
+    fn within(&self, p: [f64; 2], bound: f64) -> Option<(usize, f64)> {
+        if bound <= self.buckets.cell {
+            return self.buckets.within(p, bound);
+        }
+        let nn = self
+            .tree
+            .query(&p)
+            .nearest_one::<SquaredEuclidean<f64>>()
+            .execute();
+        (nn.distance <= bound * bound).then_some((nn.item as usize, nn.distance))
+    }
+}
+
+/// Points bucketed on a square grid: the nearest within a bound no larger
+/// than the cell reads the 3 x 3 cells around the point (about a quarter
+/// of the tree's time at these point counts).
+struct Buckets {
     origin: [f64; 2],
     cell: f64,
     size: [usize; 2],
@@ -699,13 +729,13 @@ struct Neighbours {
     items: Vec<(u32, [f64; 2])>,
 }
 
-impl Neighbours {
-    /// `None` for no points (or more than `u32` can count).
-    fn new(points: &[[f64; 2]], bound: f64) -> Option<Self> {
+impl Buckets {
+    /// Cells of `cell` (wider when the points span more than 1024 of
+    /// them); `None` for no points (or more than `u32` can count).
+    fn new(points: &[[f64; 2]], cell: f64) -> Option<Self> {
         if points.is_empty() || u32::try_from(points.len()).is_err() {
             return None;
         }
-        let tree = ImmutableKdTree::<f64, 2>::new_from_slice(points).ok()?;
         let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
         for p in points {
             for k in 0..2 {
@@ -713,9 +743,8 @@ impl Neighbours {
                 hi[k] = hi[k].max(p[k]);
             }
         }
-        // At most 1024 cells a side: wider extents get wider cells.
         let extent = (hi[0] - lo[0]).max(hi[1] - lo[1]);
-        let cell = bound.max(extent / 1024.0);
+        let cell = cell.max(extent / 1024.0);
         let size = [0, 1].map(|k| ((hi[k] - lo[k]) / cell).floor() as usize + 1);
         let cell_of = |p: &[f64; 2]| {
             let i = (((p[0] - lo[0]) / cell).floor() as usize).min(size[0] - 1);
@@ -737,7 +766,6 @@ impl Neighbours {
             fill[c] += 1;
         }
         Some(Self {
-            tree,
             origin: lo,
             cell,
             size,
@@ -746,18 +774,10 @@ impl Neighbours {
         })
     }
 
-    /// The nearest point to `p` within `bound` (at most the cell; a larger
-    /// bound asks the tree), with its squared distance.
+    /// The nearest point to `p` within `bound` (at most the cell), with
+    /// its squared distance.
     fn within(&self, p: [f64; 2], bound: f64) -> Option<(usize, f64)> {
-        let b2 = bound * bound;
-        if bound > self.cell {
-            let nn = self
-                .tree
-                .query(&p)
-                .nearest_one::<SquaredEuclidean<f64>>()
-                .execute();
-            return (nn.distance <= b2).then_some((nn.item as usize, nn.distance));
-        }
+        let b2 = bound.min(self.cell).powi(2);
         let fi = ((p[0] - self.origin[0]) / self.cell).floor();
         let fj = ((p[1] - self.origin[1]) / self.cell).floor();
         let (n0, n1) = (self.size[0] as f64, self.size[1] as f64);

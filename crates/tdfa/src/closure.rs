@@ -321,6 +321,28 @@ impl Consistency {
         self.recent.clear();
     }
 
+    /// [`Consistency::push`] for a query's re-ranked `closures` (accepted
+    /// first, as [`verify_candidates`] returns them), the database time
+    /// of an entry from `entry_secs`: when the best closure does not
+    /// stand, every accepted one becomes [`ClosureRejection::Inconsistent`].
+    pub fn hold(
+        &mut self,
+        query_secs: f64,
+        closures: &mut [LoopClosure],
+        entry_secs: impl Fn(usize) -> f64,
+    ) {
+        let best = closures
+            .first()
+            .filter(|c| c.accepted)
+            .map(|c| entry_secs(c.entry));
+        if !self.push(query_secs, best) {
+            for c in closures.iter_mut().filter(|c| c.accepted) {
+                c.accepted = false;
+                c.rejection = Some(ClosureRejection::Inconsistent);
+            }
+        }
+    }
+
     /// Records a query at `query_secs` whose best accepted closure's
     /// database entry is at `matched_secs` (`None`: no accepted closure),
     /// and says whether that closure stands.

@@ -352,18 +352,23 @@ pub fn verified_report(
         for (q, (_, verified)) in set.queries.iter().zip(&per_query) {
             // The query's town: its positives' (every query has one).
             let town = q.positives.first().map(|&p| set.database_scenario[p]);
-            let pose_right = |c: &LoopClosure| -> Result<bool> {
-                if Some(set.database_scenario[c.entry]) != town {
-                    return Ok(false);
-                }
+            // A closure's (translation, yaw) error against the poses.
+            let error = |c: &LoopClosure| -> Result<(f64, f64)> {
                 let truth = pose_of(&set.database[c.entry])?
                     .inverse()
                     .compose(&pose_of(&q.frame)?);
                 let p = c.relative_pose;
-                Ok(
-                    (p.x - truth.x).hypot(p.y - truth.y) <= CORRECT_TRANSLATION_M
-                        && tdfa_data::heading_difference(p.yaw, truth.yaw) <= CORRECT_YAW_RAD,
-                )
+                Ok((
+                    (p.x - truth.x).hypot(p.y - truth.y),
+                    tdfa_data::heading_difference(p.yaw, truth.yaw),
+                ))
+            };
+            let pose_right = |c: &LoopClosure| -> Result<bool> {
+                if Some(set.database_scenario[c.entry]) != town {
+                    return Ok(false);
+                }
+                let (t, yaw) = error(c)?;
+                Ok(t <= CORRECT_TRANSLATION_M && yaw <= CORRECT_YAW_RAD)
             };
             for c in verified {
                 let consistent = c.accepted || c.rejection == Some(ClosureRejection::LowScore);
@@ -382,16 +387,9 @@ pub fn verified_report(
             }
             if q.positives.contains(&best.entry) {
                 stats.accepted_correct += 1;
-                let truth = pose_of(&set.database[best.entry])?
-                    .inverse()
-                    .compose(&pose_of(&q.frame)?);
-                let p = best.relative_pose;
-                stats
-                    .translation_error_m
-                    .push((p.x - truth.x).hypot(p.y - truth.y));
-                stats
-                    .yaw_error_deg
-                    .push(tdfa_data::heading_difference(p.yaw, truth.yaw).to_degrees());
+                let (t, yaw) = error(best)?;
+                stats.translation_error_m.push(t);
+                stats.yaw_error_deg.push(yaw.to_degrees());
             }
         }
         stats.translation_error_m.sort_by(f64::total_cmp);

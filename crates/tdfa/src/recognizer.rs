@@ -8,9 +8,7 @@ use tdfa_radar::{ChaCha8Rng, RadarScan};
 use tdfa_retrieval::{Backend, DescriptorIndex, Exclude};
 use tdfa_verify::{Points, VerifyConfig};
 
-use crate::closure::{
-    ClosureConfig, ClosureRejection, Consistency, LoopClosure, verify_candidates,
-};
+use crate::closure::{ClosureConfig, Consistency, LoopClosure, verify_candidates};
 use crate::model::{MotionStatus, TdfaNet};
 use crate::{Error, Result};
 
@@ -224,7 +222,7 @@ impl PlaceRecognizer {
         if self.history.len() == k {
             self.history.pop_front();
         }
-        let points = self.cfg.verify.is_some().then(|| front.scan.clone());
+        let points = self.cfg.verify.is_some().then_some(front.scan);
         self.history.push_back(Scan {
             motion: front.motion,
             status: front.status,
@@ -317,16 +315,8 @@ impl PlaceRecognizer {
             &self.cfg.closures,
         )?;
         if let Some(consistency) = &mut self.consistency {
-            let best = closures
-                .first()
-                .filter(|c| c.accepted)
-                .map(|c| self.times[c.entry]);
-            if !consistency.push(now, best) {
-                for c in closures.iter_mut().filter(|c| c.accepted) {
-                    c.accepted = false;
-                    c.rejection = Some(ClosureRejection::Inconsistent);
-                }
-            }
+            let times = &self.times;
+            consistency.hold(now, &mut closures, |e| times[e]);
         }
         Ok(closures)
     }
