@@ -32,6 +32,7 @@ fn converted_vod_sample_loads_and_gives_ego_velocities() -> Result<()> {
         train: vec![],
         train_only_scenarios: vec![],
         validation: vec![],
+        reverse: vec![],
         sensor: SensorInfo {
             name: "ZF FRGen21".into(),
             azimuth_fov_deg: 100.0,

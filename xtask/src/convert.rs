@@ -769,6 +769,7 @@ pub(crate) struct Job {
     pub(crate) train: Vec<String>,
     pub(crate) train_only_scenarios: Vec<u32>,
     pub(crate) validation: Vec<String>,
+    pub(crate) reverse: Vec<String>,
     pub(crate) sensor: SensorArgs,
     /// The file whose roles these are, for errors.
     pub(crate) source: PathBuf,
@@ -795,6 +796,7 @@ pub(crate) fn run(args: &Args) -> Result<()> {
                 train: vec![],
                 train_only_scenarios: vec![],
                 validation: vec![],
+                reverse: vec![],
                 sensor: args.sensor.clone(),
                 source: PathBuf::from("the command line"),
             }
@@ -841,6 +843,7 @@ pub(crate) fn run(args: &Args) -> Result<()> {
             train: vec![],
             train_only_scenarios: vec![],
             validation: vec![],
+            reverse: vec![],
             sensor: unknown_sensor(String::new()),
             sequences: vec![],
         },
@@ -990,6 +993,7 @@ pub(crate) fn run(args: &Args) -> Result<()> {
 fn add_roles(manifest: &mut Manifest, job: &Job) {
     manifest.train.extend(job.train.iter().cloned());
     manifest.validation.extend(job.validation.iter().cloned());
+    manifest.reverse.extend(job.reverse.iter().cloned());
     for t in &job.train_only_scenarios {
         if !manifest.train_only_scenarios.contains(t) {
             manifest.train_only_scenarios.push(*t);
@@ -1027,7 +1031,7 @@ fn summarize(ds: &Dataset, converted: &[Converted], sensor: &str, append: bool) 
         }
     };
     println!(
-        "dataset {} ({}): {} sequences{}, {} scans; train: {}; validation: {}; train-only scenarios: {}",
+        "dataset {} ({}): {} sequences{}, {} scans; train: {}; validation: {}; reverse: {}; train-only scenarios: {}",
         ds.root().display(),
         m.name,
         m.sequences.len(),
@@ -1039,6 +1043,7 @@ fn summarize(ds: &Dataset, converted: &[Converted], sensor: &str, append: bool) 
         m.sequences.iter().map(|s| s.scans).sum::<usize>(),
         list(&m.train),
         list(&m.validation),
+        list(&m.reverse),
         if m.train_only_scenarios.is_empty() {
             "none".to_string()
         } else {

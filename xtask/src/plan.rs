@@ -8,6 +8,7 @@
 //! train = ["1-1"]                 # the manifest's roles
 //! train_only_scenarios = []
 //! validation = ["2-2"]
+//! reverse = ["1-3"]               # reversed traversals: their own column
 //!
 //! [sensor]                        # optional: replaces the format's (or the guess)
 //! azimuth_fov_deg = 100.0
@@ -47,6 +48,8 @@ struct PlanFile {
     train_only_scenarios: Vec<u32>,
     #[serde(default)]
     validation: Vec<String>,
+    #[serde(default)]
+    reverse: Vec<String>,
     #[serde(default)]
     sensor: SensorArgs,
     #[serde(default)]
@@ -166,6 +169,7 @@ pub(crate) fn read(path: &Path, sensor: &SensorArgs, options: &SeqOptions) -> Re
         train: plan.train,
         train_only_scenarios: plan.train_only_scenarios,
         validation: plan.validation,
+        reverse: plan.reverse,
         sensor: sensor_all,
         source: path.to_path_buf(),
     })

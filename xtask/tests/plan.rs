@@ -54,6 +54,7 @@ fn world() -> Vec<tdfa_sim::SimSequence> {
                     traversal: t,
                     direction: Direction::Forward,
                     epoch: t - 1,
+                    change: 1.0,
                 })
                 .collect(),
             train_only: false,
@@ -124,7 +125,7 @@ fn a_recording_tree_converts_trains_and_evaluates_in_one_command_each() {
     // times.txt was found beside the scans' folder, and the summary says so.
     assert!(text.contains("found beside the scans' folder"), "{text}");
     assert!(
-        text.contains("train: 3-1; validation: 3-2; train-only scenarios: 3"),
+        text.contains("train: 3-1; validation: 3-2; reverse: none; train-only scenarios: 3"),
         "{text}"
     );
     assert!(

@@ -125,7 +125,7 @@ pub(crate) fn merge_cmd(a: &MergeArgs) -> Result<()> {
     }
     let m = merged.dataset.manifest();
     println!(
-        "wrote {}: {} sequences ({}), {} scans; train: [{}], validation: [{}], train-only scenarios: {:?}",
+        "wrote {}: {} sequences ({}), {} scans; train: [{}], validation: [{}], reverse: [{}], train-only scenarios: {:?}",
         a.out.display(),
         m.sequences.len(),
         m.sequences
@@ -136,6 +136,7 @@ pub(crate) fn merge_cmd(a: &MergeArgs) -> Result<()> {
         m.sequences.iter().map(|s| s.scans).sum::<usize>(),
         m.train.join(", "),
         m.validation.join(", "),
+        m.reverse.join(", "),
         m.train_only_scenarios
     );
     Ok(())

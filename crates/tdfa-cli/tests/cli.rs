@@ -1097,7 +1097,12 @@ fn dataset_check_prints_the_demo_table_and_fails_on_a_query_without_a_database()
         out.contains("| 1-2 | test query | 339 |") && out.contains("339 of 339 |"),
         "{out}"
     );
-    assert!(out.contains("no validation split"), "{out}");
+    // The validation town and the reversed traversals have their roles,
+    // and the check has nothing to say of their directions.
+    assert!(out.contains("| 5-2 | validation query |"), "{out}");
+    assert!(out.contains("| 2-3 | reverse query |"), "{out}");
+    assert!(!out.contains("no validation split"), "{out}");
+    assert!(!out.contains("face the other way"), "{out}");
 
     // A merge of a dataset with a folder that is none names it.
     let (ok, out, err) = tdfa(&[
@@ -1114,6 +1119,8 @@ fn dataset_check_prints_the_demo_table_and_fails_on_a_query_without_a_database()
     let mut m = ds.manifest().clone();
     m.train.clear();
     m.train_only_scenarios.clear();
+    m.validation.clear();
+    m.reverse.clear();
     let broken = dir.path().join("broken");
     let seq = ds.read_sequence("3-2").expect("3-2");
     tdfa::data::Dataset::write(&broken, m, &[seq]).expect("write");

@@ -44,7 +44,8 @@ pub struct SequenceCheck {
     /// Its scenario.
     pub scenario: u32,
     /// What the protocol does with it: `train`, `database`, `test query`,
-    /// `validation query`, `train-only` (comma-joined where several hold).
+    /// `validation query`, `reverse query`, `train-only` (comma-joined
+    /// where several hold).
     pub role: String,
     /// Scans.
     pub scans: usize,
@@ -137,16 +138,11 @@ pub fn check(ds: &Dataset, opts: CheckOptions) -> CheckReport {
         positive_m: opts.radius_m,
         ..Radii::default()
     };
-    let mut sets = split_sets(
-        &views,
-        &m.train_only_scenarios,
-        Split::Test {
-            validation: &m.validation,
-        },
-        radii,
-    );
-    // "All" is the test sets' last.
-    let test_queries = sets.last().map_or(0, |all| all.queries.len());
+    let mut sets = split_sets(&views, &m.train_only_scenarios, m.test_split(), radii);
+    let test_queries = sets
+        .iter()
+        .find(|s| s.name == crate::ALL_SET)
+        .map_or(0, |all| all.queries.len());
     if !m.validation.is_empty() {
         sets.extend(split_sets(
             &views,
@@ -155,9 +151,26 @@ pub fn check(ds: &Dataset, opts: CheckOptions) -> CheckReport {
             radii,
         ));
     }
+    // A forward test set whose queries mostly face the other way is a
+    // reversed traversal that `reverse` does not list: it would drag
+    // "All" down with a set no forward radar can match.
+    for set in sets
+        .iter()
+        .filter(|s| s.name != crate::ALL_SET && s.name != crate::REVERSE_SET)
+    {
+        let against = set.queries.iter().filter(|q| !q.same_direction).count();
+        if !set.queries.is_empty() && 2 * against > set.queries.len() {
+            report.notes.push(format!(
+                "sequence {}: {} of its {} queries face the other way from their database; if it is a reversed traversal, list it in `reverse` (scored in its own column, never in \"All\")",
+                set.name,
+                against,
+                set.queries.len()
+            ));
+        }
+    }
     let counts: BTreeMap<String, (usize, usize)> = sets
         .iter()
-        .filter(|s| s.name != "All")
+        .filter(|s| s.name != crate::ALL_SET && s.name != crate::REVERSE_SET)
         .map(|s| {
             (
                 s.name.clone(),
@@ -203,6 +216,8 @@ pub fn check(ds: &Dataset, opts: CheckOptions) -> CheckReport {
             roles.push("database");
         } else if validation {
             roles.push("validation query");
+        } else if m.is_reverse(&info.name) {
+            roles.push("reverse query");
         } else {
             roles.push("test query");
         }

@@ -53,7 +53,8 @@ pub use merge::{MergeOptions, Merged, merge};
 pub use places::PositionIndex;
 pub use pose::{Pose, heading_difference};
 pub use split::{
-    EvalSet, FrameRef, Query, Radii, SequencePoses, Split, evaluation_sets, split_sets,
+    ALL_SET, EvalSet, FrameRef, Query, REVERSE_SET, Radii, SequencePoses, Split, evaluation_sets,
+    split_sets,
 };
 pub use tdfa_radar::PointLabel;
 pub use tuples::{NegativeMiner, Tuple, TupleConfig, TupleSampler};

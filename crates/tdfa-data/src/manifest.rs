@@ -69,6 +69,12 @@ pub struct Manifest {
     /// validates on the test queries (and says so).
     #[serde(default)]
     pub validation: Vec<String>,
+    /// Reversed traversals: query sequences that drive their database's
+    /// roads the other way. A forward-looking radar sees another scene
+    /// there, so they are a stress set, scored in their own column
+    /// (`reverse`) and never pooled into "All" (DESIGN.md).
+    #[serde(default)]
+    pub reverse: Vec<String>,
     /// The sensor.
     pub sensor: SensorInfo,
     /// The sequences.
@@ -133,6 +139,15 @@ impl Manifest {
                 )));
             }
         }
+        let mut reverse = std::collections::BTreeSet::new();
+        for r in &self.reverse {
+            if !names.contains(r.as_str()) {
+                return Err(bad(format!("reverse lists `{r}`, which is not a sequence")));
+            }
+            if !reverse.insert(r.as_str()) {
+                return Err(bad(format!("reverse lists `{r}` twice")));
+            }
+        }
         Ok(())
     }
 
@@ -159,6 +174,20 @@ impl Manifest {
     /// Whether `name` is in the validation split.
     pub fn is_validation(&self, name: &str) -> bool {
         self.validation.iter().any(|v| v == name)
+    }
+
+    /// Whether `name` is a reversed traversal (the `reverse` stress set).
+    pub fn is_reverse(&self, name: &str) -> bool {
+        self.reverse.iter().any(|r| r == name)
+    }
+
+    /// The test split of this manifest: every query sequence but the
+    /// validation split's, the reversed ones scored apart.
+    pub fn test_split(&self) -> crate::Split<'_> {
+        crate::Split::Test {
+            validation: &self.validation,
+            reverse: &self.reverse,
+        }
     }
 
     /// The sequence called `name`.

@@ -91,6 +91,7 @@ pub fn merge(out: &Path, inputs: &[Dataset], opts: &MergeOptions) -> Result<Merg
         train: vec![],
         train_only_scenarios: vec![],
         validation: vec![],
+        reverse: vec![],
         sensor: sensor.clone(),
         sequences: vec![],
     };
@@ -154,6 +155,9 @@ pub fn merge(out: &Path, inputs: &[Dataset], opts: &MergeOptions) -> Result<Merg
             }
             if m.is_validation(&s.name) {
                 manifest.validation.push(name.clone());
+            }
+            if m.is_reverse(&s.name) {
+                manifest.reverse.push(name.clone());
             }
             let src = ds.root().join("sequences").join(&s.name);
             let dst = out.join("sequences").join(&name);

@@ -3,13 +3,22 @@
 //! are queries, one set per query sequence (`1-2`, `3-3`, ... as in the
 //! paper's tables); a query's positives are the database frames of its
 //! scenario within a radius (5 m); queries with none are left out and
-//! counted. "All" mixes every scenario's database and every query. A
-//! manifest's validation split ([`Split`]) is scored apart from the test
-//! sets and never mixed into them.
+//! counted. "All" mixes every scenario's database and every forward
+//! query. Reversed traversals (the manifest's `reverse`) are pooled into
+//! a set of their own, [`REVERSE_SET`], against All's database, and never
+//! into "All". A manifest's validation split ([`Split`]) is scored apart
+//! from the test sets and never mixed into them.
 
 use crate::manifest::SequenceInfo;
 use crate::places::PositionIndex;
 use crate::pose::Pose;
+
+/// The name of the set that pools every test query and database.
+pub const ALL_SET: &str = "All";
+
+/// The name of the set that pools the reversed traversals' queries
+/// against All's database: the stress column.
+pub const REVERSE_SET: &str = "reverse";
 
 /// A frame of a dataset: a sequence (by position in the list given) and a
 /// scan in it.
@@ -65,7 +74,8 @@ pub struct Query {
 /// A database and its queries.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EvalSet {
-    /// What this set is: the query sequence's name, or "All".
+    /// What this set is: the query sequence's name, [`ALL_SET`] or
+    /// [`REVERSE_SET`].
     pub name: String,
     /// Database frames.
     pub database: Vec<FrameRef>,
@@ -87,6 +97,9 @@ pub enum Split<'a> {
     Test {
         /// The validation split (empty: every query sequence is a test set).
         validation: &'a [String],
+        /// Reversed traversals: scored together in [`REVERSE_SET`], not
+        /// one by one and not in "All".
+        reverse: &'a [String],
     },
     /// Only these sequences' queries, against their scenarios' databases;
     /// a train-only scenario's held-out traversal included.
@@ -95,11 +108,19 @@ pub enum Split<'a> {
 
 impl Split<'_> {
     /// The test sets of a dataset without a validation split.
-    pub const ALL_TESTS: Split<'static> = Split::Test { validation: &[] };
+    pub const ALL_TESTS: Split<'static> = Split::Test {
+        validation: &[],
+        reverse: &[],
+    };
+
+    /// Whether `info` is a reversed traversal of the test split.
+    fn reversed(&self, info: &SequenceInfo) -> bool {
+        matches!(self, Split::Test { reverse, .. } if reverse.contains(&info.name))
+    }
 
     fn queries(&self, info: &SequenceInfo, train_only_scenarios: &[u32]) -> bool {
         match self {
-            Split::Test { validation } => {
+            Split::Test { validation, .. } => {
                 !train_only_scenarios.contains(&info.scenario) && !validation.contains(&info.name)
             }
             Split::Validation(names) => names.contains(&info.name),
@@ -118,8 +139,9 @@ pub fn evaluation_sets(
     split_sets(sequences, train_only_scenarios, Split::ALL_TESTS, radii)
 }
 
-/// Builds one set per query sequence that `split` selects, and "All"
-/// over them. A scenario's database is its earliest traversal, whatever
+/// Builds one set per forward query sequence that `split` selects, "All"
+/// over them, and (when the split has reversed traversals)
+/// [`REVERSE_SET`] over those. A scenario's database is its earliest traversal, whatever
 /// the split; a scenario contributes to "All" when it has a selected
 /// query sequence, or (for the test split) when it has no later
 /// traversal at all and is not train-only (a database of distractors).
@@ -153,6 +175,7 @@ pub fn split_sets(
     let mut all_db = Vec::new();
     let mut all_db_scenario = Vec::new();
     let mut all_queries = Vec::new();
+    let mut reverse_queries = Vec::new();
     for &scenario in &scenarios {
         let Some(db) = database_of(scenario) else {
             continue;
@@ -168,10 +191,13 @@ pub fn split_sets(
             .collect();
         let scen = vec![scenario; database.len()];
         let index = position_index(sequences, &database);
-        // One set per query sequence, as the paper's tables report them.
-        for q in (0..sequences.len())
-            .filter(|&i| sequences[i].info.scenario == scenario && selected(i, db))
-        {
+        // One set per forward query sequence, as the paper's tables
+        // report them.
+        for q in (0..sequences.len()).filter(|&i| {
+            sequences[i].info.scenario == scenario
+                && selected(i, db)
+                && !split.reversed(sequences[i].info)
+        }) {
             let frames: Vec<FrameRef> = queries
                 .iter()
                 .copied()
@@ -187,16 +213,29 @@ pub fn split_sets(
         }
         all_db.extend(database);
         all_db_scenario.extend(scen);
-        all_queries.extend(queries);
+        let (reversed, forward): (Vec<FrameRef>, Vec<FrameRef>) = queries
+            .into_iter()
+            .partition(|f| split.reversed(sequences[f.sequence].info));
+        all_queries.extend(forward);
+        reverse_queries.extend(reversed);
     }
     let all_index = position_index(sequences, &all_db);
     sets.push(build_set(
-        "All".into(),
+        ALL_SET.into(),
         sequences,
-        (all_db, all_db_scenario, &all_index),
+        (all_db.clone(), all_db_scenario.clone(), &all_index),
         &all_queries,
         radii,
     ));
+    if !reverse_queries.is_empty() {
+        sets.push(build_set(
+            REVERSE_SET.into(),
+            sequences,
+            (all_db, all_db_scenario, &all_index),
+            &reverse_queries,
+            radii,
+        ));
+    }
     sets
 }
 

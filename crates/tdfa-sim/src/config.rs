@@ -29,6 +29,10 @@ pub struct WorldConfig {
     /// Fraction of parked cars that move between epochs (beyond the
     /// probability of any slot being taken).
     pub parked_car_change: f64,
+    /// Share of kerbside sites (one per parking slot, on the pavement)
+    /// that hold a temporary object (a skip, a barrier, a sign) in a later
+    /// epoch's scene; the database epoch (0) has none.
+    pub temporary_objects: f64,
 }
 
 /// The radar and how it sees.
@@ -123,6 +127,12 @@ pub struct TraversalSpec {
     /// Appearance epoch: traversals with different epochs see parked cars
     /// moved and vegetation changed.
     pub epoch: u32,
+    /// How much of the scene a later epoch changes, as a factor of the
+    /// world's rates (`vegetation_change`, `parked_car_change`,
+    /// `temporary_objects`, each clamped to 1): 1 for a drive at another
+    /// time, 2 or more for a revisit after a long interval. Epoch 0 (the
+    /// databases' scene) ignores it.
+    pub change: f64,
 }
 
 /// One scenario (a town) and its traversals.
@@ -156,7 +166,8 @@ pub struct SimConfig {
     /// Sequences that train (names `scenario-traversal`).
     pub train: Vec<String>,
     /// Sequences of the validation split (the dataset manifest's
-    /// `validation`); empty in every preset for now.
+    /// `validation`): they pick the best checkpoint and tuned settings,
+    /// and are never a test set.
     pub validation: Vec<String>,
 }
 
@@ -175,6 +186,7 @@ impl Default for WorldConfig {
             trees_per_100m: 10.0,
             vegetation_change: 0.35,
             parked_car_change: 0.4,
+            temporary_objects: 0.08,
         }
     }
 }
@@ -252,19 +264,40 @@ impl Default for TrafficConfig {
 /// Towns of the `train` preset by default.
 pub const TRAIN_WORLD_TOWNS: u32 = 12;
 
-fn traversals(specs: &[(Direction, u32)]) -> Vec<TraversalSpec> {
+/// The change of a revisit after a long interval (the `paper` world's
+/// 3-3): twice a drive at another time's.
+pub const LONG_INTERVAL_CHANGE: f64 = 2.0;
+
+/// Traversals numbered from 1, each `(direction, epoch, change)`.
+fn traversals(specs: &[(Direction, u32, f64)]) -> Vec<TraversalSpec> {
     specs
         .iter()
         .enumerate()
-        .map(|(i, &(direction, epoch))| TraversalSpec {
+        .map(|(i, &(direction, epoch, change))| TraversalSpec {
             traversal: i as u32 + 1,
             direction,
             epoch,
+            change,
         })
         .collect()
 }
 
 impl SimConfig {
+    /// `scenario-traversal` of every traversal that drives
+    /// [`Direction::Reverse`]: the dataset manifest's `reverse`, a stress
+    /// set scored in its own column and never in "All".
+    pub fn reverse(&self) -> Vec<String> {
+        self.scenarios
+            .iter()
+            .flat_map(|s| {
+                s.traversals
+                    .iter()
+                    .filter(|t| t.direction == Direction::Reverse)
+                    .map(move |t| format!("{}-{}", s.scenario, t.traversal))
+            })
+            .collect()
+    }
+
     /// A preset by name: `tiny`, `demo`, `paper` or `train` (its
     /// [`TRAIN_WORLD_TOWNS`] towns; [`SimConfig::train_world`] for
     /// another count).
@@ -287,9 +320,9 @@ impl SimConfig {
     /// test towns stay unseen.
     pub fn train_world(towns: u32) -> Self {
         let three = traversals(&[
-            (Direction::Forward, 0),
-            (Direction::Forward, 1),
-            (Direction::Forward, 2),
+            (Direction::Forward, 0, 1.0),
+            (Direction::Forward, 1, 1.0),
+            (Direction::Forward, 2, LONG_INTERVAL_CHANGE),
         ]);
         let scenarios: Vec<ScenarioSpec> = (1..=towns)
             .map(|s| ScenarioSpec {
@@ -333,7 +366,10 @@ impl SimConfig {
             traffic: TrafficConfig::default(),
             scenarios: vec![ScenarioSpec {
                 scenario: 1,
-                traversals: traversals(&[(Direction::Forward, 0), (Direction::Forward, 1)]),
+                traversals: traversals(&[
+                    (Direction::Forward, 0, 1.0),
+                    (Direction::Forward, 1, 1.0),
+                ]),
                 train_only: false,
             }],
             train: vec!["1-1".into()],
@@ -341,16 +377,20 @@ impl SimConfig {
         }
     }
 
-    /// The demo: three towns with three traversals each (the second at
-    /// another time, the third the other way round), plus a training town
-    /// (4) whose traversals are never queried, so that recall measures
-    /// places the model has never seen.
+    /// The demo: three test towns with three traversals each (the second
+    /// forward at another time: the test set; the third the other way
+    /// round: the reverse stress set), a training town (4) whose
+    /// traversals are never queried, and a validation town (5: 5-2
+    /// against 5-1) that picks the best checkpoint, so that recall
+    /// measures places the model has never seen and nothing is tuned on
+    /// them.
     pub fn demo() -> Self {
         let three = traversals(&[
-            (Direction::Forward, 0),
-            (Direction::Forward, 1),
-            (Direction::Reverse, 2),
+            (Direction::Forward, 0, 1.0),
+            (Direction::Forward, 1, 1.0),
+            (Direction::Reverse, 2, 1.0),
         ]);
+        let two = traversals(&[(Direction::Forward, 0, 1.0), (Direction::Forward, 1, 1.0)]);
         let mut scenarios: Vec<ScenarioSpec> = (1..=3)
             .map(|s| ScenarioSpec {
                 scenario: s,
@@ -362,6 +402,11 @@ impl SimConfig {
             scenario: 4,
             traversals: three,
             train_only: true,
+        });
+        scenarios.push(ScenarioSpec {
+            scenario: 5,
+            traversals: two,
+            train_only: false,
         });
         Self {
             name: "demo".into(),
@@ -376,20 +421,29 @@ impl SimConfig {
             traffic: TrafficConfig::default(),
             scenarios,
             train: vec!["4-1".into(), "4-2".into(), "4-3".into()],
-            validation: vec![],
+            validation: vec!["5-2".into()],
         }
     }
 
     /// The paper's split structure: seven sequences over three scenarios
     /// (1-1, 1-2, 2-1, 2-2, 3-1, 3-2, 3-3); 1-1 trains and is scenario 1's
-    /// database; 1-2, 2-2, 3-2 and 3-3 are the test queries.
+    /// database; 1-2, 2-2, 3-2 and 3-3 are the test queries, all driven
+    /// the database's way; 3-3 revisits after a long interval
+    /// ([`LONG_INTERVAL_CHANGE`] times 3-2's change). Beside them a
+    /// validation town (4: 4-2 against 4-1) that picks the best
+    /// checkpoint and is never scored.
     pub fn paper() -> Self {
-        let two = traversals(&[(Direction::Forward, 0), (Direction::Forward, 1)]);
+        let two = traversals(&[(Direction::Forward, 0, 1.0), (Direction::Forward, 1, 1.0)]);
         let three = traversals(&[
-            (Direction::Forward, 0),
-            (Direction::Forward, 1),
-            (Direction::Reverse, 2),
+            (Direction::Forward, 0, 1.0),
+            (Direction::Forward, 1, 1.0),
+            (Direction::Forward, 2, LONG_INTERVAL_CHANGE),
         ]);
+        let scenario = |scenario: u32, traversals: &[TraversalSpec]| ScenarioSpec {
+            scenario,
+            traversals: traversals.to_vec(),
+            train_only: false,
+        };
         Self {
             name: "paper".into(),
             seed: 1234,
@@ -401,24 +455,13 @@ impl SimConfig {
             driving: DrivingConfig::default(),
             traffic: TrafficConfig::default(),
             scenarios: vec![
-                ScenarioSpec {
-                    scenario: 1,
-                    traversals: two.clone(),
-                    train_only: false,
-                },
-                ScenarioSpec {
-                    scenario: 2,
-                    traversals: two,
-                    train_only: false,
-                },
-                ScenarioSpec {
-                    scenario: 3,
-                    traversals: three,
-                    train_only: false,
-                },
+                scenario(1, &two),
+                scenario(2, &two),
+                scenario(3, &three),
+                scenario(4, &two),
             ],
             train: vec!["1-1".into()],
-            validation: vec![],
+            validation: vec!["4-2".into()],
         }
     }
 
@@ -462,6 +505,16 @@ impl SimConfig {
         }
         if self.scenarios.is_empty() {
             return bad("scenarios", "at least one scenario");
+        }
+        if w.temporary_objects.is_nan() || !(0.0..=1.0).contains(&w.temporary_objects) {
+            return bad("world.temporary_objects", "must be a share in [0, 1]");
+        }
+        let traversals = || self.scenarios.iter().flat_map(|s| &s.traversals);
+        if traversals().any(|t| !(t.change.is_finite() && t.change >= 0.0)) {
+            return bad(
+                "scenarios.traversals.change",
+                "must be finite and not negative",
+            );
         }
         Ok(())
     }

@@ -36,8 +36,8 @@ use tdfa_radar::RadarScan;
 use tdfa_radar::random::scan_rng;
 
 pub use config::{
-    ANGLE_NOISE_FACTOR_RANGE, Direction, DrivingConfig, ScenarioSpec, SensorConfig, SimConfig,
-    TRAIN_WORLD_TOWNS, TrafficConfig, TraversalSpec, WorldConfig,
+    ANGLE_NOISE_FACTOR_RANGE, Direction, DrivingConfig, LONG_INTERVAL_CHANGE, ScenarioSpec,
+    SensorConfig, SimConfig, TRAIN_WORLD_TOWNS, TrafficConfig, TraversalSpec, WorldConfig,
 };
 pub use world::World;
 
@@ -128,7 +128,7 @@ pub fn simulate_traversal(
     };
     let track = motion::drive(&line, &stops, &cfg.driving, &mut rng, 0.02);
     let movers = motion::traffic(world, &cfg.traffic, &cfg.world, &mut rng);
-    let scene = sensor::SceneIndex::new(world.static_scatterers(spec.epoch), 10.0);
+    let scene = sensor::SceneIndex::new(world.static_scatterers(spec.epoch, spec.change), 10.0);
     let duration = track.last().map_or(0.0, |s| s.t);
     let period = 1.0 / cfg.sensor.frame_rate_hz;
     let count = (duration / period).floor() as usize;

@@ -1,7 +1,10 @@
 //! A town: a street grid with bent streets, and the static reflectors along
-//! them. Changeable things (parked cars, vegetation) depend on an appearance
-//! epoch through hashes of their ids, so every traversal of one epoch sees
-//! the same scene and another epoch sees it changed.
+//! them. Changeable things (parked cars, vegetation, temporary objects on
+//! the pavement) depend on an appearance epoch and a change factor
+//! through hashes of their ids, so every traversal of one epoch and
+//! factor sees the same scene, another epoch sees it changed, and a
+//! larger factor changes more of it (the objects changed at factor 1 are
+//! among those changed at factor 2).
 
 use rand_chacha::ChaCha8Rng;
 use tdfa_radar::random::uniform;
@@ -21,6 +24,8 @@ pub enum Kind {
     Fence,
     /// A tree or hedge (weak; changes between epochs).
     Vegetation,
+    /// A skip, barrier or sign on the pavement, there in one epoch only.
+    Temporary,
 }
 
 /// A point reflector.
@@ -117,6 +122,8 @@ struct Slot {
     id: u64,
     centre: [f64; 2],
     along: [f64; 2],
+    /// Away from the street, on the ground.
+    outward: [f64; 2],
 }
 
 /// A town.
@@ -140,6 +147,7 @@ pub struct World {
     parked_car_probability: f64,
     parked_car_change: f64,
     vegetation_change: f64,
+    temporary_objects: f64,
 }
 
 /// splitmix64: a fixed mixing of ids into well-spread bits.
@@ -273,6 +281,7 @@ impl World {
             parked_car_probability: cfg.parked_car_probability,
             parked_car_change: cfg.parked_car_change,
             vegetation_change: cfg.vegetation_change,
+            temporary_objects: cfg.temporary_objects,
         };
         let streets = world.streets.clone();
         let mut next_id = 0u64;
@@ -355,6 +364,7 @@ impl World {
                 id: *id,
                 centre: offset(p, n, side * (cfg.lane_width_m + 1.2)),
                 along: t,
+                outward: [side * n[0], side * n[1]],
             });
             s += 7.0;
         }
@@ -438,13 +448,26 @@ impl World {
         }
     }
 
-    /// The static scene as seen in appearance epoch `epoch`.
-    pub fn static_scatterers(&self, epoch: u32) -> Vec<Scatterer> {
+    /// The static scene as seen in appearance epoch `epoch` with change
+    /// factor `change` (see [`crate::TraversalSpec::change`]): epoch 0 is
+    /// the base scene whatever the factor; a later epoch moves a share
+    /// `min(1, rate * change)` of the parked cars and the vegetation, and
+    /// puts a temporary object on that share of the kerbside sites.
+    pub fn static_scatterers(&self, epoch: u32, change: f64) -> Vec<Scatterer> {
         let e = u64::from(epoch);
+        let changed = |id: u64, salt: u64, rate: f64| {
+            e != 0 && hash01(&[id, salt]) < (rate * change).min(1.0)
+        };
         let mut out = self.persistent.clone();
         for slot in &self.slots {
-            let moved = hash01(&[slot.id, 1]) < self.parked_car_change;
-            let key = if moved { e + 1 } else { 0 };
+            let key = if changed(slot.id, 1, self.parked_car_change) {
+                e
+            } else {
+                0
+            };
+            if changed(slot.id, 7, self.temporary_objects) {
+                self.push_temporary(slot, e, &mut out);
+            }
             if hash01(&[slot.id, 2, key]) >= self.parked_car_probability {
                 continue;
             }
@@ -474,8 +497,7 @@ impl World {
             }
         }
         for &(id, s) in &self.vegetation {
-            let changes = hash01(&[id, 4]) < self.vegetation_change;
-            if changes {
+            if changed(id, 4, self.vegetation_change) {
                 if hash01(&[id, 5, e]) < 0.4 {
                     continue;
                 }
@@ -489,5 +511,71 @@ impl World {
             }
         }
         out
+    }
+
+    /// A temporary object of epoch `e` at the pavement behind `slot`: a
+    /// skip, a barrier or a sign (by hash), strong and metal.
+    fn push_temporary(&self, slot: &Slot, e: u64, out: &mut Vec<Scatterer>) {
+        let t = slot.along;
+        let n = left_normal(t);
+        // 2.2 m further from the street than the car's slot, before the
+        // poles (6.5 m from the centre line).
+        let out_dir = slot.outward;
+        let along = (hash01(&[slot.id, 8, e]) - 0.5) * 4.0;
+        let c = [
+            slot.centre[0] + 2.2 * out_dir[0] + along * t[0],
+            slot.centre[1] + 2.2 * out_dir[1] + along * t[1],
+        ];
+        let shape: &[(f64, f64, f64, f64)] = match (hash01(&[slot.id, 9, e]) * 3.0) as u32 {
+            // A skip: four strong corners and a rim.
+            0 => &[
+                (1.5, 0.8, 0.6, 12.0),
+                (-1.5, 0.8, 0.6, 12.0),
+                (1.5, -0.8, 0.6, 12.0),
+                (-1.5, -0.8, 0.6, 12.0),
+                (0.0, 0.8, 1.1, 6.0),
+            ],
+            // A barrier along the kerb.
+            1 => &[
+                (-1.5, 0.0, 0.8, 5.0),
+                (-0.5, 0.0, 0.8, 5.0),
+                (0.5, 0.0, 0.8, 5.0),
+                (1.5, 0.0, 0.8, 5.0),
+            ],
+            // A sign on a post.
+            _ => &[(0.0, 0.0, 0.6, 3.0), (0.0, 0.0, 2.0, 10.0)],
+        };
+        for &(a, b, z, rcs) in shape {
+            out.push(Scatterer {
+                p: [c[0] + a * t[0] + b * n[0], c[1] + a * t[1] + b * n[1], z],
+                rcs_db: rcs,
+                normal: None,
+                kind: Kind::Temporary,
+                object: (slot.id as u32) ^ 0x8000_0000,
+            });
+        }
+    }
+
+    /// How much scene `b` differs from scene `a` (each an `(epoch,
+    /// change)` of [`Self::static_scatterers`]): the scatterers of either
+    /// that the other lacks, over `a`'s count.
+    pub fn appearance_change(&self, a: (u32, f64), b: (u32, f64)) -> f64 {
+        let key = |s: &Scatterer| {
+            (
+                s.p.map(f64::to_bits),
+                s.rcs_db.to_bits(),
+                s.kind as u8,
+                s.object,
+            )
+        };
+        let set = |(epoch, change): (u32, f64)| {
+            self.static_scatterers(epoch, change)
+                .iter()
+                .map(key)
+                .collect::<std::collections::HashSet<_>>()
+        };
+        let (sa, sb) = (set(a), set(b));
+        let differ = sa.symmetric_difference(&sb).count();
+        differ as f64 / sa.len().max(1) as f64
     }
 }

@@ -52,20 +52,18 @@ impl EvalPlan {
     }
 
     /// The test sets of a dataset: its train-only scenarios never queried,
-    /// its validation split left out.
+    /// its validation split left out, its reversed traversals pooled in
+    /// their own set ([`tdfa_data::REVERSE_SET`]) and not in "All".
     pub fn test_sets(
         sequences: &[Sequence],
         manifest: &tdfa_data::Manifest,
         radii: Radii,
         query_stride: usize,
     ) -> Self {
-        let split = Split::Test {
-            validation: &manifest.validation,
-        };
         Self::with_split(
             sequences,
             &manifest.train_only_scenarios,
-            split,
+            manifest.test_split(),
             radii,
             query_stride,
         )
@@ -134,7 +132,9 @@ impl EvalPlan {
         }
     }
 
-    /// Queries over all sets but "All" (each is also in "All").
+    /// Queries over every set but "All" (a forward query is in its
+    /// sequence's set and in "All", a reversed one in the reverse set
+    /// only).
     pub fn queries(&self) -> usize {
         self.sets
             .iter()

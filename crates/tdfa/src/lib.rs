@@ -156,6 +156,7 @@ pub fn manifest_for(cfg: &sim::SimConfig) -> Manifest {
             .map(|s| s.scenario)
             .collect(),
         validation: cfg.validation.clone(),
+        reverse: cfg.reverse(),
         sensor: SensorInfo {
             name: "tdfa-sim 4D radar".into(),
             azimuth_fov_deg: 2.0 * cfg.sensor.azimuth_half_fov_rad.to_degrees(),

@@ -24,6 +24,7 @@ pub fn manifest(name: &str) -> Manifest {
         train: vec![],
         train_only_scenarios: vec![],
         validation: vec![],
+        reverse: vec![],
         sensor: SensorInfo {
             name: "test".into(),
             azimuth_fov_deg: 112.0,

@@ -58,7 +58,13 @@ fn the_validation_split_is_scored_apart_and_never_in_the_test_sets() {
     let v = &ds.manifest().validation;
     // Test: 1-2 and 2-2 against their databases; All over both towns.
     assert_eq!(
-        set_names(&ds, Split::Test { validation: v }),
+        set_names(
+            &ds,
+            Split::Test {
+                validation: v,
+                reverse: &[]
+            }
+        ),
         ["1-2:20:20", "2-2:10:10", "All:30:30"]
     );
     // Validation: 1-3 against 1-1, 9-2 against 9-1 (a train-only town).
@@ -71,7 +77,13 @@ fn the_validation_split_is_scored_apart_and_never_in_the_test_sets() {
     let ds = roles_dataset(tmp2.path(), &["2-2"]);
     let v = &ds.manifest().validation;
     assert_eq!(
-        set_names(&ds, Split::Test { validation: v }),
+        set_names(
+            &ds,
+            Split::Test {
+                validation: v,
+                reverse: &[]
+            }
+        ),
         ["1-2:20:20", "1-3:20:20", "All:20:40"]
     );
     // No split: every query sequence is a test set, as before.
@@ -79,6 +91,72 @@ fn the_validation_split_is_scored_apart_and_never_in_the_test_sets() {
         set_names(&ds, Split::ALL_TESTS),
         ["1-2:20:20", "1-3:20:20", "2-2:10:10", "All:30:50"]
     );
+}
+
+#[test]
+fn reversed_traversals_are_pooled_in_their_own_set_and_never_in_all() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = roles_dataset(tmp.path(), &[]);
+    let mut m = ds.manifest().clone();
+    m.reverse = vec!["1-3".into()];
+    // 1-2 and 2-2 are the forward test sets and make "All"; 1-3's queries
+    // are scored against All's database in "reverse" alone.
+    assert_eq!(
+        set_names(&ds, m.test_split()),
+        ["1-2:20:20", "2-2:10:10", "All:30:30", "reverse:30:20"]
+    );
+    // The validation split knows no reverse set.
+    assert_eq!(
+        set_names(&ds, Split::Validation(&["1-3".to_string()])),
+        ["1-3:20:20", "All:20:20"]
+    );
+    let path = tmp.path().join("manifest.toml");
+    m.reverse = vec!["8-1".into()];
+    let e = m.validate(&path).unwrap_err().to_string();
+    assert!(e.contains("reverse lists `8-1`"), "{e}");
+    m.reverse = vec!["1-3".into(), "1-3".into()];
+    let e = m.validate(&path).unwrap_err().to_string();
+    assert!(e.contains("twice"), "{e}");
+}
+
+#[test]
+fn check_notes_a_query_sequence_that_faces_the_other_way_unlisted() {
+    let tmp = tempfile::tempdir().unwrap();
+    let seqs = vec![
+        sequence("1-1", 1, 1, 20, 0.0, 0.0, false),
+        sequence("1-2", 1, 2, 20, 0.5, 0.0, false),
+        sequence("1-3", 1, 3, 20, 19.5, std::f64::consts::PI, false),
+    ];
+    let mut m = manifest("reversed");
+    m.train = vec!["1-1".into()];
+    let ds = Dataset::write(tmp.path(), m.clone(), &seqs).unwrap();
+    let report = check(&ds, CheckOptions::default());
+    let note = report.notes.iter().find(|n| n.contains("1-3"));
+    assert!(
+        note.is_some_and(|n| n.contains("list it in `reverse`")),
+        "{:?}",
+        report.notes
+    );
+    assert!(!report.notes.iter().any(|n| n.contains("sequence 1-2")));
+    // Listed, it is a reverse query and the note goes.
+    let tmp2 = tempfile::tempdir().unwrap();
+    m.reverse = vec!["1-3".into()];
+    let ds = Dataset::write(tmp2.path(), m, &seqs).unwrap();
+    let report = check(&ds, CheckOptions::default());
+    assert!(
+        !report.notes.iter().any(|n| n.contains("`reverse`")),
+        "{:?}",
+        report.notes
+    );
+    let role = |name: &str| {
+        report
+            .sequences
+            .iter()
+            .find(|s| s.name == name)
+            .map(|s| s.role.clone())
+    };
+    assert_eq!(role("1-3").as_deref(), Some("reverse query"));
+    assert_eq!(role("1-2").as_deref(), Some("test query"));
 }
 
 #[test]

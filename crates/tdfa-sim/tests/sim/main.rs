@@ -79,7 +79,7 @@ fn simulated_radar_looks_like_radar_on_the_demo_preset() {
         frac(Label::Ghost),
         frac(Label::Clutter)
     );
-    assert_eq!(seqs.len(), 12);
+    assert_eq!(seqs.len(), 14);
     assert!(counts.len() > 2000, "{} scans", counts.len());
     // Typical scans hold 200-1000 points; the few at the town's edge that
     // look out into open country hold fewer.
@@ -271,4 +271,46 @@ fn the_train_world_is_many_training_only_towns_none_of_them_a_demo_or_paper_town
     // Its streets and sensor are the demo's.
     assert_eq!(cfg.world, SimConfig::demo().world);
     assert_eq!(cfg.sensor, SimConfig::demo().sensor);
+}
+
+#[test]
+fn the_paper_worlds_3_3_is_a_forward_revisit_with_at_least_twice_3_2s_change() {
+    let cfg = SimConfig::paper();
+    cfg.validate().expect("valid");
+    let town = &cfg.scenarios[2];
+    assert_eq!(town.scenario, 3);
+    let spec = |t: u32| town.traversals.iter().find(|s| s.traversal == t).unwrap();
+    let (db, second, third) = (spec(1), spec(2), spec(3));
+    assert!(
+        [db, second, third]
+            .iter()
+            .all(|t| t.direction == tdfa_sim::Direction::Forward)
+    );
+    let world = tdfa_sim::generate_world(&cfg, 3);
+    let scene = |t: &tdfa_sim::TraversalSpec| (t.epoch, t.change);
+    let c2 = world.appearance_change(scene(db), scene(second));
+    let c3 = world.appearance_change(scene(db), scene(third));
+    assert!(c2 > 0.02, "3-2 changes the scene: {c2}");
+    assert!(
+        c3 >= 2.0 * c2,
+        "3-3's change {c3} is under twice 3-2's {c2}"
+    );
+    // The same epoch and factor is the same scene; epoch 0 ignores the factor.
+    assert_eq!(world.appearance_change(scene(second), scene(second)), 0.0);
+    assert_eq!(world.appearance_change((0, 1.0), (0, 3.0)), 0.0);
+    // Nothing reversed, and a validation town that is never a test set.
+    assert!(cfg.reverse().is_empty());
+    assert_eq!(cfg.validation, ["4-2"]);
+    assert_eq!(cfg.train, ["1-1"]);
+}
+
+#[test]
+fn the_demo_lists_its_reversed_traversals_and_validates_on_a_town_of_its_own() {
+    let cfg = SimConfig::demo();
+    cfg.validate().expect("valid");
+    assert_eq!(cfg.reverse(), ["1-3", "2-3", "3-3", "4-3"]);
+    assert_eq!(cfg.validation, ["5-2"]);
+    let validation_town = cfg.scenarios.iter().find(|s| s.scenario == 5).unwrap();
+    assert!(!validation_town.train_only);
+    assert!(cfg.train.iter().all(|t| t.starts_with("4-")));
 }
