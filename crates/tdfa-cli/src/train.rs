@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use tdfa::data::{Dataset, Sequence, TupleConfig};
-use tdfa::{Augment, DescribePath, Describer, FitData, ModelConfig, TrainConfig, Trainer};
+use tdfa::{Augment, DescribePath, Describer, FitData, Loss, ModelConfig, TrainConfig, Trainer};
 
 /// The dataset's sequences, in manifest order.
 pub(crate) fn load(dataset: &Path) -> Result<(Dataset, Vec<Sequence>)> {
@@ -163,6 +163,11 @@ pub(crate) struct TrainArgs {
     /// negatives (default: random negatives).
     #[arg(long)]
     pub(crate) mine_every: Option<usize>,
+    /// With `--mine-every`: the most training frames a refresh describes
+    /// (an even spread, shifted each refresh), so that its cost does not
+    /// grow with the training set.
+    #[arg(long, default_value_t = 4096)]
+    pub(crate) mine_windows: usize,
     /// Augmentation (beyond the paper): turn each training window about z
     /// by a uniform angle in +-this many degrees (0: off).
     #[arg(long, default_value_t = 0.0)]
@@ -175,6 +180,40 @@ pub(crate) struct TrainArgs {
     /// probability (0: off).
     #[arg(long, default_value_t = 0.0)]
     pub(crate) augment_drop: f64,
+    /// The loss: `quadruplet` (the paper's lazy quadruplet on one tuple a
+    /// step) or `in-batch` (beyond the paper: `--places` places a step,
+    /// every other window of the batch a negative, InfoNCE).
+    #[arg(long, value_enum, default_value_t = LossArg::Quadruplet)]
+    pub(crate) loss: LossArg,
+    /// Places a step with `--loss in-batch` (a step describes twice as many
+    /// windows).
+    #[arg(long, default_value_t = 8)]
+    pub(crate) places: usize,
+    /// The softmax temperature of `--loss in-batch`, on cosine similarities.
+    #[arg(long, default_value_t = 0.1)]
+    pub(crate) temperature: f64,
+}
+
+/// `--loss`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum LossArg {
+    /// The paper's lazy quadruplet loss on one tuple a step.
+    Quadruplet,
+    /// Several places a step, in-batch negatives, InfoNCE.
+    InBatch,
+}
+
+impl TrainArgs {
+    /// The loss these flags ask for.
+    fn loss(&self) -> Loss {
+        match self.loss {
+            LossArg::Quadruplet => Loss::LazyQuadruplet,
+            LossArg::InBatch => Loss::InBatch {
+                places: self.places,
+                temperature: self.temperature,
+            },
+        }
+    }
 }
 
 /// What `--run` (and `tdfa train --out`) takes, for error messages.
@@ -190,11 +229,13 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         seed: a.seed,
         tuple: TupleConfig::tiny(),
         mining_every_epochs: a.mine_every,
+        mining_windows: a.mine_windows,
         augment: Augment {
             yaw_deg: a.augment_yaw_deg,
             shift_m: a.augment_shift_m,
             drop: a.augment_drop,
         },
+        loss: a.loss(),
         ..Default::default()
     };
     let model = || model_config(&a.config);

@@ -169,6 +169,42 @@ impl TupleSampler {
         a.scenario != b.scenario || (dx * dx + dy * dy).sqrt() > self.cfg.radii.negative_m
     }
 
+    /// Draws `places` `[query, positive]` pairs for a batch whose every
+    /// other window is a negative (in-batch negatives): queries uniform
+    /// over the training frames with a positive, one positive each (as
+    /// [`Self::positives_of`] gives them), and every query a negative of
+    /// every other pair's query and positive. `None` when 64 draws a
+    /// place cannot find one that fits.
+    pub fn sample_pairs(&self, places: usize, rng: &mut ChaCha8Rng) -> Option<Vec<[FrameRef; 2]>> {
+        let n = self.frames.len();
+        let mut taken: Vec<(usize, usize)> = Vec::with_capacity(places);
+        for _ in 0..places {
+            let pair = (0..64).find_map(|_| {
+                let i = uniform_index(rng, n);
+                let (q, f) = (&self.frames[i], |k: usize| &self.frames[k]);
+                let apart = taken
+                    .iter()
+                    .all(|&(a, p)| self.is_negative(q, f(a)) && self.is_negative(q, f(p)));
+                if !apart {
+                    return None;
+                }
+                let pos = self.positives_of(i);
+                let p = *pos.get(uniform_index(rng, pos.len().max(1)))?;
+                let fits = taken
+                    .iter()
+                    .all(|&(a, b)| self.is_negative(f(p), f(a)) && self.is_negative(f(p), f(b)));
+                fits.then_some((i, p))
+            })?;
+            taken.push(pair);
+        }
+        Some(
+            taken
+                .into_iter()
+                .map(|(i, p)| [self.frames[i].frame, self.frames[p].frame])
+                .collect(),
+        )
+    }
+
     /// Draws a tuple for training frame `i`; `None` when it has no positive
     /// or the frames cannot supply enough negatives.
     pub fn sample(

@@ -9,9 +9,10 @@
 //! [`TdfaNet`] wires the model from a [`ModelConfig`] (presets and
 //! `configs/*.toml`): [`TdfaNet::front_end`] per scan (ego-velocity, DPR),
 //! [`TdfaNet::describe`] per batch of windows (BEV, alignment, aggregation,
-//! head), and [`lazy_quadruplet_loss`] to train it. Training loops,
-//! checkpoints and the online recogniser arrive with their issue. The
-//! facade also turns a simulation into a dataset.
+//! head), and [`lazy_quadruplet_loss`] (the paper's) or [`in_batch_loss`]
+//! to train it; [`Trainer`] runs training with checkpoints, and
+//! [`PlaceRecognizer`] recognises online. The facade also turns a
+//! simulation into a dataset.
 //!
 //! ```
 //! let dir = tempfile::tempdir()?;
@@ -50,7 +51,8 @@ pub use inference::{
 };
 pub use init::seeded_var_builder;
 pub use model::{
-    FrontEnd, ModelConfig, MotionStatus, TdfaNet, WhiteningConfig, lazy_quadruplet_loss,
+    FrontEnd, ModelConfig, MotionStatus, TdfaNet, WhiteningConfig, in_batch_loss,
+    lazy_quadruplet_loss,
 };
 pub use optim::{Adam, AdamConfig};
 pub use progress::{NoProgress, Progress};
@@ -61,7 +63,7 @@ pub use tdfa_bev as bev;
 pub use tdfa_retrieval as retrieval;
 pub use tdfa_stpdfa as stpdfa;
 pub use tdfa_verify as verify;
-pub use train::{Augment, FitData, StepLog, TrainConfig, Trainer};
+pub use train::{Augment, FitData, Loss, StepLog, TrainConfig, Trainer};
 
 /// Errors of the facade.
 #[derive(Debug, thiserror::Error)]

@@ -540,3 +540,30 @@ pub fn lazy_quadruplet_loss(
     let second = ((other_neg.neg()?.broadcast_add(&pos)? + beta)?.relu()?).max(0)?;
     Ok((first + second)?)
 }
+
+/// The in-batch loss (beyond the paper; symmetric InfoNCE, as CLIP and
+/// contrastive place recognition use it): row `i` of `queries` `[B, d]`
+/// and row `i` of `positives` `[B, d]` show one place, every other row a
+/// place beyond the negative radius. With cosine similarities `s_ij =
+/// q_i . p_j / temperature` of unit descriptors, the mean over rows and
+/// over columns of `logsumexp_j s_ij - s_ii`: one window computed serves
+/// `2B - 1` pairs.
+pub fn in_batch_loss(queries: &Tensor, positives: &Tensor, temperature: f64) -> Result<Tensor> {
+    let logits = (queries.matmul(&positives.t()?)? / temperature)?;
+    let b = logits.dim(0)?;
+    let diagonal = ((queries * positives)?.sum(1)? / temperature)?;
+    // logsumexp with the (constant) row maximum taken out, from primitive
+    // ops that all have a backward.
+    let logsumexp = |x: &Tensor| -> candle::Result<Tensor> {
+        let m = x.max_keepdim(1)?.detach();
+        x.broadcast_sub(&m)?
+            .exp()?
+            .sum_keepdim(1)?
+            .log()?
+            .add(&m)?
+            .squeeze(1)
+    };
+    let rows = (logsumexp(&logits)? - &diagonal)?;
+    let columns = (logsumexp(&logits.t()?.contiguous()?)? - &diagonal)?;
+    Ok(((rows + columns)?.sum_all()? / (2 * b) as f64)?)
+}

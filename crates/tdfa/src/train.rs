@@ -16,7 +16,7 @@ use crate::checkpoint::{self, CheckpointMeta, RngState};
 use crate::eval::{EvalPlan, descriptor_report};
 use crate::inference::{describe_frames, front_ends, window};
 use crate::init::seeded_var_builder;
-use crate::model::{FrontEnd, ModelConfig, TdfaNet, lazy_quadruplet_loss};
+use crate::model::{FrontEnd, ModelConfig, TdfaNet, in_batch_loss, lazy_quadruplet_loss};
 use crate::optim::{Adam, AdamConfig};
 use crate::progress::{NoProgress, Progress};
 use crate::{Error, Result};
@@ -39,13 +39,43 @@ pub struct TrainConfig {
     /// Tuple shape and the protocol's radii.
     pub tuple: TupleConfig,
     /// Hard-negative mining: every this many epochs (at the epoch's start)
-    /// every training frame is described with the current weights, and
-    /// each tuple's negatives are the nearest of `tuple.mining_pool` drawn
-    /// candidates. `None`: random negatives.
+    /// the training frames are described with the current weights (at
+    /// most `mining_windows` of them), and each tuple's negatives are the
+    /// nearest of `tuple.mining_pool` drawn candidates. `None`: random
+    /// negatives.
     pub mining_every_epochs: Option<usize>,
+    /// The most training frames a mining refresh describes: an even
+    /// spread, shifted at each refresh so that every frame takes its
+    /// turn. A mined tuple's query is one of them, and candidates without
+    /// a descriptor rank last. So the refresh costs the same however
+    /// many towns train.
+    pub mining_windows: usize,
     /// Random rigid transforms and point dropout of the training windows
     /// (off by default).
     pub augment: Augment,
+    /// What a step optimises: the paper's loss on one tuple (the
+    /// default), or the in-batch loss on several places.
+    pub loss: Loss,
+}
+
+/// The loss a training step optimises.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum Loss {
+    /// The paper's lazy quadruplet loss (eq. 12) on one tuple a step: the
+    /// config's `tuple` shape, margins `alpha` and `beta`, negatives
+    /// random or mined.
+    #[default]
+    LazyQuadruplet,
+    /// Beyond the paper: `places` (query, positive) pairs a step
+    /// ([`tdfa_data::TupleSampler::sample_pairs`]), every other window of
+    /// the batch a negative, [`crate::model::in_batch_loss`] at
+    /// `temperature`. A step describes `2 places` windows.
+    InBatch {
+        /// Places a step (at least 2).
+        places: usize,
+        /// The softmax temperature on cosine similarities.
+        temperature: f64,
+    },
 }
 
 /// Training-time augmentation, beyond the paper (which is silent on it):
@@ -147,32 +177,38 @@ impl Default for TrainConfig {
             seed: 0,
             tuple: TupleConfig::default(),
             mining_every_epochs: None,
+            mining_windows: 4096,
             augment: Augment::default(),
+            loss: Loss::default(),
         }
     }
 }
 
-/// The descriptor of every training frame (in the sampler's order) at the
-/// start of `epoch`.
+/// The descriptors of some training frames (sampler indices `rows`, in
+/// that order) at the start of `epoch`.
 #[derive(Debug, Clone)]
 struct MiningCache {
     epoch: usize,
     dim: usize,
+    rows: Vec<usize>,
     descriptors: Vec<f32>,
     row: std::collections::HashMap<tdfa_data::FrameRef, usize>,
 }
 
 impl MiningCache {
-    /// The cache of `descriptors`, one row of `dim` per frame of `frames`.
+    /// The cache of `descriptors`, one row of `dim` per frame of `frames`
+    /// (the training frames at sampler indices `rows`).
     fn new(
         epoch: usize,
         dim: usize,
+        rows: Vec<usize>,
         frames: &[tdfa_data::FrameRef],
         descriptors: Vec<f32>,
     ) -> Self {
         Self {
             epoch,
             dim,
+            rows,
             descriptors,
             row: frames.iter().enumerate().map(|(k, f)| (*f, k)).collect(),
         }
@@ -261,6 +297,23 @@ impl Trainer {
             )));
         }
         cfg.augment.validate()?;
+        if let Loss::InBatch {
+            places,
+            temperature,
+        } = cfg.loss
+        {
+            if places < 2 || !(temperature.is_finite() && temperature > 0.0) {
+                return Err(Error::Config(format!(
+                    "the in-batch loss needs at least 2 places and a positive temperature: {:?}",
+                    cfg.loss
+                )));
+            }
+            if cfg.mining_every_epochs.is_some() {
+                return Err(Error::Config(
+                    "mining picks a tuple's negatives; the in-batch loss's negatives are the batch's other places: drop one of them".into(),
+                ));
+            }
+        }
         let vars = VarMap::new();
         let vb = seeded_var_builder(&vars, cfg.seed, DType::F32, &Device::Cpu);
         let net = TdfaNet::new(model_cfg.clone(), vb)?;
@@ -370,8 +423,8 @@ impl Trainer {
         self.frozen.set_whitening(Some(w))
     }
 
-    /// How many training frames there are (what mining describes, and the
-    /// whitening up to its `max_windows`).
+    /// How many training frames there are (what mining describes up to
+    /// its `mining_windows`, and the whitening up to its `max_windows`).
     pub fn training_frame_count(&self) -> usize {
         self.sampler.len()
     }
@@ -383,8 +436,15 @@ impl Trainer {
             .collect()
     }
 
-    /// With mining on, describes every training frame when the cache is
-    /// missing or `mining_every_epochs` old.
+    /// The sampler indices a mining cache made at `epoch` describes: at
+    /// most `mining_windows`, evenly spread, shifted by the epoch.
+    fn mining_rows(&self, epoch: usize) -> Vec<usize> {
+        spread_turned(self.sampler.len(), self.cfg.mining_windows, epoch)
+    }
+
+    /// With mining on, describes the training frames of
+    /// [`Self::mining_rows`] when the cache is missing or
+    /// `mining_every_epochs` old.
     fn refresh_mining(&mut self) -> Result<()> {
         let Some(every) = self.cfg.mining_every_epochs else {
             return Ok(());
@@ -397,17 +457,27 @@ impl Trainer {
         {
             return Ok(());
         }
-        let frames = self.training_frames();
+        let rows = self.mining_rows(epoch);
+        let frames = self.frames_at(&rows);
         let descriptors = describe_frames(&self.frozen, &self.fronts, &frames, 8, &mut NoProgress)?;
         let dim = self.model_cfg.stpdfa.descriptor_dim;
-        self.mining = Some(MiningCache::new(epoch, dim, &frames, descriptors));
+        self.mining = Some(MiningCache::new(epoch, dim, rows, &frames, descriptors));
         Ok(())
+    }
+
+    /// The training frames at sampler indices `rows`.
+    fn frames_at(&self, rows: &[usize]) -> Vec<tdfa_data::FrameRef> {
+        rows.iter().filter_map(|&i| self.sampler.frame(i)).collect()
     }
 
     fn sample(&mut self) -> Result<Tuple> {
         self.refresh_mining()?;
         for _ in 0..100 {
-            let i = uniform_index(&mut self.rng, self.sampler.len());
+            // A mined tuple's query has a descriptor in the cache.
+            let i = match &self.mining {
+                Some(m) => m.rows[uniform_index(&mut self.rng, m.rows.len())],
+                None => uniform_index(&mut self.rng, self.sampler.len()),
+            };
             let miner = self
                 .mining
                 .as_ref()
@@ -419,37 +489,71 @@ impl Trainer {
         Err(Error::Model("100 draws found no complete tuple".into()))
     }
 
-    /// One step on one sampled tuple.
-    pub fn step(&mut self) -> Result<StepLog> {
+    /// The training descriptors `[frames, d]` of `frames`' windows, each
+    /// augmented when augmentation is on.
+    fn describe_training(&mut self, frames: &[tdfa_data::FrameRef]) -> Result<candle::Tensor> {
+        let windows = frames
+            .iter()
+            .map(|f| window(&self.fronts, self.model_cfg.frames, *f))
+            .collect::<Result<Vec<&[FrontEnd]>>>()?;
+        if self.cfg.augment.is_off() {
+            return self.net.describe(&windows, Some(&mut self.rng));
+        }
+        let augment = self.cfg.augment;
+        let turned = windows
+            .iter()
+            .map(|w| augment.apply(w, &mut self.rng))
+            .collect::<Result<Vec<_>>>()?;
+        self.net.describe(&turned, Some(&mut self.rng))
+    }
+
+    /// This step's loss: on one sampled tuple, or on a batch of places.
+    fn loss(&mut self) -> Result<candle::Tensor> {
+        if let Loss::InBatch {
+            places,
+            temperature,
+        } = self.cfg.loss
+        {
+            let pairs = (0..100)
+                .find_map(|_| self.sampler.sample_pairs(places, &mut self.rng))
+                .ok_or_else(|| {
+                    Error::Model(format!(
+                        "100 draws found no batch of {places} places {} m apart: the training frames cover too little ground for this many",
+                        self.cfg.tuple.radii.negative_m
+                    ))
+                })?;
+            // Queries first, then their positives in the same order.
+            let frames: Vec<tdfa_data::FrameRef> = pairs
+                .iter()
+                .map(|p| p[0])
+                .chain(pairs.iter().map(|p| p[1]))
+                .collect();
+            let d = self.describe_training(&frames)?;
+            let b = pairs.len();
+            return in_batch_loss(&d.narrow(0, 0, b)?, &d.narrow(0, b, b)?, temperature);
+        }
         let tuple = self.sample()?;
         let frames: Vec<tdfa_data::FrameRef> = std::iter::once(tuple.query)
             .chain(tuple.positives.iter().copied())
             .chain(tuple.negatives.iter().copied())
             .chain(std::iter::once(tuple.other_negative))
             .collect();
-        let windows = frames
-            .iter()
-            .map(|f| window(&self.fronts, self.model_cfg.frames, *f))
-            .collect::<Result<Vec<&[FrontEnd]>>>()?;
-        let d = if self.cfg.augment.is_off() {
-            self.net.describe(&windows, Some(&mut self.rng))?
-        } else {
-            let augment = self.cfg.augment;
-            let turned = windows
-                .iter()
-                .map(|w| augment.apply(w, &mut self.rng))
-                .collect::<Result<Vec<_>>>()?;
-            self.net.describe(&turned, Some(&mut self.rng))?
-        };
+        let d = self.describe_training(&frames)?;
         let (p, n) = (tuple.positives.len(), tuple.negatives.len());
-        let loss = lazy_quadruplet_loss(
+        lazy_quadruplet_loss(
             &d.narrow(0, 0, 1)?,
             &d.narrow(0, 1, p)?,
             &d.narrow(0, 1 + p, n)?,
             &d.narrow(0, 1 + p + n, 1)?,
             self.cfg.alpha,
             self.cfg.beta,
-        )?;
+        )
+    }
+
+    /// One step: on one sampled tuple, or on a batch of places
+    /// ([`TrainConfig::loss`]).
+    pub fn step(&mut self) -> Result<StepLog> {
+        let loss = self.loss()?;
         let (epoch, lr) = (self.epoch(), self.lr());
         self.adam.set_lr(lr);
         self.adam.step(&loss.backward()?)?;
@@ -518,16 +622,17 @@ impl Trainer {
         if let (true, Some(epoch), Some(t)) =
             (mining, loaded.meta.mining_epoch, loaded.state.get("mining"))
         {
-            let frames = trainer.training_frames();
+            let rows = trainer.mining_rows(epoch);
+            let frames = trainer.frames_at(&rows);
             let (n, dim) = t.dims2()?;
             if n != frames.len() || dim != trainer.model_cfg.stpdfa.descriptor_dim {
                 return Err(Error::Checkpoint(format!(
-                    "the mining cache is {n} x {dim}, the data has {} training frames",
+                    "the mining cache is {n} x {dim}; on this data and mining_windows its epoch-{epoch} refresh describes {} training frames",
                     frames.len()
                 )));
             }
             let descriptors = t.flatten_all()?.to_vec1::<f32>()?;
-            trainer.mining = Some(MiningCache::new(epoch, dim, &frames, descriptors));
+            trainer.mining = Some(MiningCache::new(epoch, dim, rows, &frames, descriptors));
         }
         Ok(trainer)
     }
@@ -658,6 +763,19 @@ impl Trainer {
     }
 }
 
+/// At most `max` of the indices `0..n`, evenly spread and shifted by
+/// `turn` within their stride (all of them when they fit), so that
+/// successive turns cover every index.
+fn spread_turned(n: usize, max: usize, turn: usize) -> Vec<usize> {
+    if n <= max || max == 0 {
+        return (0..n).collect();
+    }
+    // floor(k n / max) steps by at least floor(n / max): a shift below
+    // that keeps the indices increasing and under n.
+    let shift = turn % (n / max);
+    (0..max).map(|k| k * n / max + shift).collect()
+}
+
 /// At most `max` of `items`, evenly spread (all of them when they fit).
 fn spread<T>(items: Vec<T>, max: usize) -> Vec<T> {
     let n = items.len();
@@ -680,7 +798,28 @@ fn spread<T>(items: Vec<T>, max: usize) -> Vec<T> {
 
 #[cfg(test)]
 mod tests {
-    use super::spread;
+    use super::{spread, spread_turned};
+
+    #[test]
+    fn spread_turned_covers_every_index_over_its_turns() {
+        assert_eq!(spread_turned(5, 10, 3), vec![0, 1, 2, 3, 4]);
+        assert_eq!(spread_turned(10, 5, 0), vec![0, 2, 4, 6, 8]);
+        assert_eq!(spread_turned(10, 5, 1), vec![1, 3, 5, 7, 9]);
+        assert_eq!(spread_turned(10, 5, 2), spread_turned(10, 5, 0));
+        let n = 15_600;
+        let mut seen = vec![false; n];
+        for turn in 0..3 {
+            let rows = spread_turned(n, 4096, turn);
+            assert_eq!(rows.len(), 4096);
+            assert!(rows.windows(2).all(|w| w[0] < w[1]) && rows[4095] < n);
+            for r in rows {
+                seen[r] = true;
+            }
+        }
+        // Three turns of a stride of 3 (n / max = 3.8) reach 3 of every
+        // 3-4 indices.
+        assert!(seen.iter().filter(|&&s| s).count() >= 3 * 4096);
+    }
 
     #[test]
     fn spread_keeps_at_most_max_evenly_and_all_when_they_fit() {

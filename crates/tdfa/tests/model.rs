@@ -5,7 +5,9 @@
 
 use candle::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
-use tdfa::{Error, FrontEnd, ModelConfig, MotionStatus, TdfaNet, lazy_quadruplet_loss};
+use tdfa::{
+    Error, FrontEnd, ModelConfig, MotionStatus, TdfaNet, in_batch_loss, lazy_quadruplet_loss,
+};
 
 fn repo(path: &str) -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -137,19 +139,14 @@ fn the_lazy_quadruplet_loss_matches_its_definition() {
     assert!((v - 0.3).abs() < 1e-5, "{v}");
 }
 
-#[test]
-fn the_loss_reaches_every_variable_of_the_model() {
+/// After four steps of `loss` (of the descriptors of the windows ending
+/// at `at`), a non-zero gradient reaches every trainable variable.
+fn every_variable_gets_a_gradient(at: &[usize], loss: impl Fn(&Tensor) -> Tensor) {
     let (vars, model) = net(ModelConfig::tiny());
     let fronts = front_ends(&model);
-    // A tuple: query, 2 positives (nearby windows), 2 negatives, 1 other.
-    let at = [40usize, 41, 42, 120, 160, 200];
     let windows: Vec<&[FrontEnd]> = at.iter().map(|&t| &fronts[t - 2..=t]).collect();
     let mut rng = tdfa::radar::scan_rng(4, 0);
-    let mut loss = || {
-        let d = model.describe(&windows, Some(&mut rng)).unwrap();
-        let part = |a, n| d.narrow(0, a, n).unwrap();
-        lazy_quadruplet_loss(&part(0, 1), &part(1, 2), &part(3, 2), &part(5, 1), 0.2, 0.1).unwrap()
-    };
+    let mut loss = || loss(&model.describe(&windows, Some(&mut rng)).unwrap());
     let trainable: Vec<Var> = {
         let data = vars.data().lock().unwrap();
         data.iter()
@@ -194,6 +191,64 @@ fn the_loss_reaches_every_variable_of_the_model() {
     assert!(missing.is_empty(), "no gradient: {missing:?}");
     assert!(data.keys().any(|k| k.starts_with("bev.")));
     assert!(data.keys().any(|k| k.starts_with("stpdfa.dfa0.attention")));
+}
+
+#[test]
+fn the_loss_reaches_every_variable_of_the_model() {
+    // A tuple: query, 2 positives (nearby windows), 2 negatives, 1 other.
+    every_variable_gets_a_gradient(&[40, 41, 42, 120, 160, 200], |d| {
+        let part = |a, n| d.narrow(0, a, n).unwrap();
+        lazy_quadruplet_loss(&part(0, 1), &part(1, 2), &part(3, 2), &part(5, 1), 0.2, 0.1).unwrap()
+    });
+}
+
+#[test]
+fn the_in_batch_loss_reaches_every_variable_of_the_model() {
+    // Three places, each a query and a nearby positive window.
+    every_variable_gets_a_gradient(&[40, 120, 200, 42, 122, 202], |d| {
+        in_batch_loss(
+            &d.narrow(0, 0, 3).unwrap(),
+            &d.narrow(0, 3, 3).unwrap(),
+            0.1,
+        )
+        .unwrap()
+    });
+}
+
+#[test]
+fn the_in_batch_loss_matches_its_definition_and_its_gradient_finite_differences() {
+    let dev = &Device::Cpu;
+    let q = [[1.0, 0.0], [0.0, 1.0]];
+    let p = [[1.0, 0.0], [0.6, 0.8]];
+    let tau = 0.5;
+    let lse = |v: [f64; 2]| (v[0].exp() + v[1].exp()).ln();
+    let expect = |q: [[f64; 2]; 2]| {
+        let s = |i: usize, j: usize| (q[i][0] * p[j][0] + q[i][1] * p[j][1]) / tau;
+        let rows = lse([s(0, 0), s(0, 1)]) - s(0, 0) + lse([s(1, 0), s(1, 1)]) - s(1, 1);
+        let cols = lse([s(0, 0), s(1, 0)]) - s(0, 0) + lse([s(0, 1), s(1, 1)]) - s(1, 1);
+        (rows + cols) / 4.0
+    };
+    let qv = candle::Var::from_slice(&[1.0f64, 0.0, 0.0, 1.0], (2, 2), dev).unwrap();
+    let pt = Tensor::from_slice(&[1.0f64, 0.0, 0.6, 0.8], (2, 2), dev).unwrap();
+    let loss = in_batch_loss(qv.as_tensor(), &pt, tau).unwrap();
+    let v = loss.to_scalar::<f64>().unwrap();
+    assert!((v - expect(q)).abs() < 1e-12, "{v} {}", expect(q));
+    let grad = loss.backward().unwrap();
+    let g = grad.get(qv.as_tensor()).unwrap().flatten_all().unwrap();
+    let g = g.to_vec1::<f64>().unwrap();
+    for k in 0..4 {
+        let (i, j) = (k / 2, k % 2);
+        let h = 1e-6;
+        let (mut up, mut down) = (q, q);
+        up[i][j] += h;
+        down[i][j] -= h;
+        let fd = (expect(up) - expect(down)) / (2.0 * h);
+        assert!(
+            (g[k] - fd).abs() < 1e-7,
+            "d/dq[{i}][{j}]: {} against {fd}",
+            g[k]
+        );
+    }
 }
 
 #[test]

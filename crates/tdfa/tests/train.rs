@@ -137,12 +137,15 @@ fn fit_logs_every_step_and_epoch_and_keeps_latest_and_best() {
 #[test]
 fn hard_negative_mining_changes_training_and_resumes_exactly() {
     let seqs = sequences();
-    // One traversal: each refresh describes fewer frames.
+    // One traversal, and at most 60 of its ~200 frames a refresh (each
+    // refresh another third of them): quick, and the bounded cache is
+    // what resumes.
     let train = [0];
     let dir = tempfile::tempdir().unwrap();
     let mined = TrainConfig {
         steps_per_epoch: 2,
         mining_every_epochs: Some(1),
+        mining_windows: 60,
         ..train_cfg()
     };
     let random = TrainConfig {
@@ -171,6 +174,17 @@ fn hard_negative_mining_changes_training_and_resumes_exactly() {
     let meta = tdfa::checkpoint::read_meta(dir.path(), "latest").unwrap();
     assert_eq!(meta.mining_epoch, Some(1));
     drop(first);
+    // The cache is that of epoch 1's 60 frames: another bound does not
+    // describe the same frames, and is refused.
+    let other_bound = TrainConfig {
+        mining_windows: 50,
+        ..mined.clone()
+    };
+    let e = Trainer::resume(dir.path(), "latest", other_bound, &seqs, &train)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(e.contains("the mining cache is 60 x 256"), "{e}");
     let mut resumed = Trainer::resume(dir.path(), "latest", mined, &seqs, &train).unwrap();
     let last = resumed.step().unwrap();
     assert_eq!(last, logs[3]);
@@ -346,4 +360,57 @@ fn a_fitted_whitening_is_kept_in_the_checkpoint_and_whitens_what_the_describer_g
     // A resumed trainer describes with the checkpoint's whitening.
     let resumed = Trainer::resume(dir.path(), "latest", cfg, &seqs, &[0]).unwrap();
     assert_eq!(resumed.net_for_describing().whitening(), Some(&fitted));
+}
+
+#[test]
+fn in_batch_training_resumes_exactly_and_refuses_bad_settings() {
+    let seqs = sequences();
+    let train = [0, 1];
+    let cfg = TrainConfig {
+        loss: tdfa::Loss::InBatch {
+            places: 4,
+            temperature: 0.1,
+        },
+        ..train_cfg()
+    };
+    let mut whole = Trainer::new(small_model(), cfg.clone(), &seqs, &train).unwrap();
+    let logs: Vec<_> = (0..4).map(|_| whole.step().unwrap()).collect();
+    // A cross-entropy: finite, positive.
+    assert!(
+        logs.iter().all(|l| l.loss.is_finite() && l.loss > 0.0),
+        "{logs:?}"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let mut first = Trainer::new(small_model(), cfg.clone(), &seqs, &train).unwrap();
+    for _ in 0..2 {
+        first.step().unwrap();
+    }
+    first.save(dir.path(), "latest", BTreeMap::new()).unwrap();
+    let mut resumed = Trainer::resume(dir.path(), "latest", cfg.clone(), &seqs, &train).unwrap();
+    let rest: Vec<_> = (0..2).map(|_| resumed.step().unwrap()).collect();
+    assert_eq!(rest, logs[2..].to_vec(), "the same losses, step for step");
+    assert_eq!(
+        resumed.weights_hash().unwrap(),
+        whole.weights_hash().unwrap()
+    );
+    // One place has no negative; mining has nothing to pick; a town of
+    // 200 m holds no 100 places 10 m apart.
+    let with = |loss, mining| TrainConfig {
+        loss,
+        mining_every_epochs: mining,
+        ..train_cfg()
+    };
+    let one = tdfa::Loss::InBatch {
+        places: 1,
+        temperature: 0.1,
+    };
+    assert!(Trainer::new(small_model(), with(one, None), &seqs, &train).is_err());
+    assert!(Trainer::new(small_model(), with(cfg.loss, Some(1)), &seqs, &train).is_err());
+    let many = tdfa::Loss::InBatch {
+        places: 100,
+        temperature: 0.1,
+    };
+    let mut crowded = Trainer::new(small_model(), with(many, None), &seqs, &train).unwrap();
+    let e = crowded.step().unwrap_err().to_string();
+    assert!(e.contains("no batch of 100 places"), "{e}");
 }

@@ -175,3 +175,43 @@ fn tuples_respect_radii_headings_and_determinism() {
         .collect();
     assert!(hardness.windows(2).all(|w| w[0] >= w[1]), "{hardness:?}");
 }
+
+#[test]
+fn pairs_for_in_batch_negatives_are_positives_and_every_other_pair_is_a_negative() {
+    let seqs = [
+        sequence("1-1", 1, 1, 200, 0.0, 0.0, false),
+        sequence("1-2", 1, 2, 200, 0.5, 0.0, false),
+        sequence("9-1", 9, 1, 100, 0.0, 0.0, false),
+        sequence("9-2", 9, 2, 100, 0.3, 0.0, false),
+    ];
+    let views = views_of(&seqs);
+    let sampler = TupleSampler::new(&views, &[0, 1, 2, 3], TupleConfig::tiny());
+    let pose = |f: FrameRef| &seqs[f.sequence].poses[f.scan];
+    let scenario = |f: FrameRef| seqs[f.sequence].info.scenario;
+    let negative = |a: FrameRef, b: FrameRef| {
+        scenario(a) != scenario(b) || pose(a).planar_distance(pose(b)) > 10.0
+    };
+    let mut rng = scan_rng(3, 0);
+    for _ in 0..50 {
+        let pairs = sampler
+            .sample_pairs(6, &mut rng)
+            .expect("room for 6 places");
+        assert_eq!(pairs.len(), 6);
+        for (k, &[q, p]) in pairs.iter().enumerate() {
+            assert_eq!(scenario(q), scenario(p));
+            assert!(pose(p).planar_distance(pose(q)) <= 5.0);
+            // Another traversal of the place exists, so the positive is from it.
+            assert_ne!(p.sequence, q.sequence);
+            for &[a, b] in &pairs[k + 1..] {
+                for (x, y) in [(q, a), (q, b), (p, a), (p, b)] {
+                    assert!(negative(x, y), "{x:?} {y:?}");
+                }
+            }
+        }
+    }
+    // Asking for many more finds no batch.
+    assert!(sampler.sample_pairs(100, &mut rng).is_none());
+    // Same seed, same batch.
+    let a = sampler.sample_pairs(4, &mut scan_rng(9, 0));
+    assert_eq!(a, sampler.sample_pairs(4, &mut scan_rng(9, 0)));
+}
