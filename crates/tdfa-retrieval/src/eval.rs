@@ -154,7 +154,9 @@ impl Report {
             "## {}\n\nProtocol: for each scenario the earliest traversal is the database and later traversals \
              are queries; a query is correct at N when any of its top-N database entries lies within {r} m of it; \
              queries with no database entry within {r} m are left out and counted. \"All\" mixes every \
-             scenario's database. Same/opposite: whether the query faces the way of its nearest true match.\n\n",
+             scenario's database and pools the forward query sets; \"reverse\", where there is one, pools the \
+             reversed traversals against the same database and is never in \"All\". Same/opposite: whether \
+             the query faces the way of its nearest true match.\n\n",
             self.title
         );
         s.push_str("| set | queries | left out | R@1 | R@5 | R@10 | same: n, R@1, R@5, R@10 | opposite: n, R@1, R@5, R@10 | max F1 | R at 100 % P |\n");
