@@ -653,7 +653,10 @@ impl Trainer {
     /// Trains until `epochs` epochs are complete (continuing a resumed
     /// run where it stopped), writing one JSON object a line to `log`: a
     /// `step` record per step (step, epoch, lr, loss) and an `epoch` record
-    /// per epoch (mean loss and, with `validate`, Recall@1 of the "All" set
+    /// per epoch (mean loss, the seconds its steps took (`train_secs`: of
+    /// this process, so a resumed epoch counts from the resume) and its
+    /// end's whitening and validation (`end_secs`), and, with `validate`,
+    /// Recall@1 of the "All" set
     /// on every `query_stride`-th query of the validation split, or of the
     /// test queries where the dataset has none). After each epoch it saves the
     /// `latest` checkpoint in `dir`, and `best` when Recall@1 improved.
@@ -676,6 +679,7 @@ impl Trainer {
         while self.epoch() < epochs {
             let epoch = self.epoch();
             let mut losses = Vec::new();
+            let started = std::time::Instant::now();
             progress.start("training", self.step, total);
             while self.epoch() == epoch {
                 let s = self.step()?;
@@ -687,6 +691,7 @@ impl Trainer {
                 writeln!(log, "{line}").map_err(io)?;
             }
             progress.finish();
+            let train_secs = started.elapsed().as_secs_f64();
             self.refit_whitening()?;
             let mean = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
             let mut metrics = std::collections::BTreeMap::from([("loss".to_string(), mean)]);
@@ -723,7 +728,8 @@ impl Trainer {
             };
             let line = serde_json::json!({
                 "kind": "epoch", "epoch": epoch, "loss": mean, "recall@1": recall,
-                "validated_on": validated_on,
+                "validated_on": validated_on, "train_secs": train_secs,
+                "end_secs": started.elapsed().as_secs_f64() - train_secs,
             });
             writeln!(log, "{line}").map_err(io)?;
             self.save(dir, "latest", metrics.clone())?;

@@ -119,6 +119,11 @@ fn fit_logs_every_step_and_epoch_and_keeps_latest_and_best() {
     let kinds: Vec<&str> = lines.iter().map(|l| l["kind"].as_str().unwrap()).collect();
     assert_eq!(kinds, ["step", "step", "epoch", "step", "step", "epoch"]);
     assert_eq!(lines[3]["step"], 3);
+    // Each epoch record says how long its steps and its end took.
+    for e in [&lines[2], &lines[5]] {
+        assert!(e["train_secs"].as_f64().unwrap() > 0.0, "{e}");
+        assert!(e["end_secs"].as_f64().unwrap() >= 0.0, "{e}");
+    }
     let recall = lines[5]["recall@1"].as_f64().unwrap();
     assert!((0.0..=100.0).contains(&recall));
     assert!(best.unwrap() >= recall);
