@@ -53,7 +53,16 @@ pub(crate) struct DemoArgs {
     /// the main one).
     #[arg(long)]
     pub(crate) held_out: bool,
+    /// The demo also scores the shipped model: the `best` checkpoint of
+    /// this run folder (trained on many towns, docs/results.md), skipped
+    /// with a message when it is not there.
+    #[arg(long, default_value = SHIPPED_MODEL)]
+    pub(crate) shipped: PathBuf,
 }
+
+/// Where the repository keeps its shipped model (a run folder), relative
+/// to the repository root.
+pub(crate) const SHIPPED_MODEL: &str = "models/tiny-towns";
 
 /// The "All" row of a report: (R@1, R@5, R@10, queries).
 fn all_row(report: &Report) -> (f64, f64, f64, usize) {
@@ -344,6 +353,16 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
         }
         reports.push((method, report, t.elapsed().as_secs_f64()));
     }
+    if experiment == Experiment::Demo {
+        shipped(
+            a,
+            &seqs,
+            &plan,
+            held.as_ref(),
+            &mut reports,
+            &mut held_reports,
+        )?;
+    }
     let secs = started.elapsed().as_secs_f64();
     let report_dir = experiment.report_dir(&out);
     write_outputs(experiment, a, &report_dir, &reports, secs)?;
@@ -356,6 +375,52 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
             secs,
         )?;
     }
+    Ok(())
+}
+
+/// The shipped model of `a.shipped` scored by the demo's plan (and the
+/// held-out world's), its rows first; a message and nothing else when
+/// the folder holds no `best` checkpoint.
+fn shipped(
+    a: &DemoArgs,
+    seqs: &[tdfa::data::Sequence],
+    plan: &EvalPlan,
+    held: Option<&(Vec<tdfa::data::Sequence>, EvalPlan)>,
+    reports: &mut Vec<(String, Report, f64)>,
+    held_reports: &mut Vec<(String, Report, f64)>,
+) -> Result<()> {
+    let Ok(meta) = checkpoint::read_meta(&a.shipped, "best") else {
+        println!(
+            "shipped model: no `best` checkpoint in {} (run from the repository root, or give --shipped DIR): skipped",
+            a.shipped.display()
+        );
+        return Ok(());
+    };
+    let t = Instant::now();
+    let model = Describer::from_checkpoint(&a.shipped, "best")
+        .with_context(|| format!("loading the shipped model of {}", a.shipped.display()))?;
+    let method = format!("TDFANet shipped (step {})", meta.step);
+    let mut bars = Bars::new(&method);
+    let report = model.evaluate(seqs, plan, &method, a.seed, DescribePath::Exact, &mut bars)?;
+    let (r1, r5, r10, _) = all_row(&report);
+    println!(
+        "{method}: {} evaluated in {:.0} s; All: R@1 {r1:.1}, R@5 {r5:.1}, R@10 {r10:.1}",
+        a.shipped.display(),
+        t.elapsed().as_secs_f64()
+    );
+    if let Some((hseqs, hplan)) = held {
+        let t = Instant::now();
+        let hr = model.evaluate(
+            hseqs,
+            hplan,
+            &method,
+            a.seed,
+            DescribePath::Exact,
+            &mut bars,
+        )?;
+        held_reports.insert(0, (method.clone(), hr, t.elapsed().as_secs_f64()));
+    }
+    reports.insert(0, (method, report, t.elapsed().as_secs_f64()));
     Ok(())
 }
 

@@ -1,5 +1,6 @@
 //! The `tdfa` binary end to end: simulate a tiny dataset, render a picture.
 
+use std::path::Path;
 use std::process::Command;
 
 #[test]
@@ -576,7 +577,8 @@ fn demo_on_the_tiny_world_writes_a_summary_per_method_and_reuses_its_folder() {
     let exe = env!("CARGO_BIN_EXE_tdfa");
     let model = small_config(dir.path());
     let out_dir = dir.path().join("demo");
-    let demo = |world: &str| {
+    let shipped = dir.path().join("shipped");
+    let demo_with = |world: &str, shipped: &Path| {
         Command::new(exe)
             .args([
                 "demo",
@@ -591,9 +593,12 @@ fn demo_on_the_tiny_world_writes_a_summary_per_method_and_reuses_its_folder() {
             .arg(&model)
             .arg("--out")
             .arg(&out_dir)
+            .arg("--shipped")
+            .arg(shipped)
             .output()
             .expect("run tdfa")
     };
+    let demo = |world: &str| demo_with(world, &shipped);
     let out = demo("tiny");
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
     assert!(
@@ -602,6 +607,11 @@ fn demo_on_the_tiny_world_writes_a_summary_per_method_and_reuses_its_folder() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(stdout.contains("world: simulated `tiny`"), "{stdout}");
+    // No shipped model in that folder: said, and left out.
+    assert!(
+        stdout.contains("shipped model: no `best` checkpoint"),
+        "{stdout}"
+    );
     let summary: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(out_dir.join("summary.json")).expect("summary.json"),
     )
@@ -648,6 +658,37 @@ fn demo_on_the_tiny_world_writes_a_summary_per_method_and_reuses_its_folder() {
     assert!(out.status.success(), "{stdout}");
     assert!(stdout.contains("world: reusing"), "{stdout}");
     assert!(stdout.contains("1 steps (0 in this run)"), "{stdout}");
+
+    // A run folder with a `best` checkpoint is scored as the shipped
+    // model, its row first and named so.
+    let run = out_dir.join("runs/tdfanet");
+    std::fs::create_dir_all(&shipped).expect("mkdir");
+    for entry in std::fs::read_dir(&run).expect("run folder") {
+        let path = entry.expect("entry").path();
+        let name = path
+            .file_name()
+            .expect("name")
+            .to_string_lossy()
+            .to_string();
+        if name.starts_with("latest") {
+            std::fs::copy(&path, shipped.join(&name)).expect("copy");
+        }
+    }
+    std::fs::copy(run.join("latest.json"), shipped.join("best.json")).expect("copy");
+    let out = demo("tiny");
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out_dir.join("summary.json")).expect("summary.json"),
+    )
+    .expect("JSON");
+    let first = summary[0]["method"].as_str().expect("method");
+    assert_eq!(first, "TDFANet shipped (step 1)", "{summary}");
+    assert_eq!(summary.as_array().expect("array").len(), 4);
 
     // Another world in the same folder, an unknown world: one-line errors.
     for (world, says) in [
