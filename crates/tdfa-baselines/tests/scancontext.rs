@@ -4,7 +4,7 @@
 //! (its numbers are printed; the assertions are tiny's).
 
 use tdfa_baselines::{ScanContextConfig, ScanContextDatabase};
-use tdfa_data::{Pose, Radii, SequenceInfo, SequencePoses, evaluation_sets};
+use tdfa_data::{Pose, Radii, SequenceInfo, SequencePoses, Split, split_sets};
 use tdfa_radar::{EgoVelocityEstimator, remove_dynamic_points, scan_rng};
 use tdfa_retrieval::{QueryResult, Report, SetReport, evaluate};
 use tdfa_sim::{SimConfig, simulate};
@@ -62,7 +62,14 @@ fn scancontext_recall_on_the_tiny_world() {
         .filter(|s| s.train_only)
         .map(|s| s.scenario)
         .collect();
-    let sets = evaluation_sets(&views, &train_only, Radii::default());
+    // The preset's test split: its validation town left out, its
+    // reversed traversals pooled apart.
+    let reverse = cfg.reverse();
+    let split = Split::Test {
+        validation: &cfg.validation,
+        reverse: &reverse,
+    };
+    let sets = split_sets(&views, &train_only, split, Radii::default());
     let mut report = Report {
         title: format!("ScanContext on the `{preset}` world"),
         positive_radius_m: Radii::default().positive_m,
