@@ -338,20 +338,9 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
             trainer.steps() - before,
             t.elapsed().as_secs_f64()
         );
-        if let Some((hseqs, hplan)) = &held {
-            let t = Instant::now();
+        if let Some(h) = &held {
             let model = Describer::from_checkpoint(&dir, "latest")?;
-            let hr = model.evaluate(
-                hseqs,
-                hplan,
-                &method,
-                a.seed,
-                DescribePath::Exact,
-                &mut bars,
-            )?;
-            let (r1, _, _, _) = all_row(&hr);
-            println!("{method} on the held-out world: All R@1 {r1:.1}");
-            held_reports.push((method.clone(), hr, t.elapsed().as_secs_f64()));
+            held_reports.push(held_out(&model, h, &method, a.seed, &mut bars)?);
         }
         reports.push((method, report, t.elapsed().as_secs_f64()));
     }
@@ -378,6 +367,22 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// `model` scored on the held-out world `(sequences, plan)` as `method`,
+/// its All Recall@1 printed: the report's row and seconds.
+fn held_out(
+    model: &Describer,
+    (seqs, plan): &(Vec<tdfa::data::Sequence>, EvalPlan),
+    method: &str,
+    seed: u64,
+    bars: &mut Bars,
+) -> Result<(String, Report, f64)> {
+    let t = Instant::now();
+    let report = model.evaluate(seqs, plan, method, seed, DescribePath::Exact, bars)?;
+    let (r1, _, _, _) = all_row(&report);
+    println!("{method} on the held-out world: All R@1 {r1:.1}");
+    Ok((method.to_string(), report, t.elapsed().as_secs_f64()))
 }
 
 /// The shipped model of `a.shipped` scored by the demo's plan (and the
@@ -410,17 +415,8 @@ fn shipped(
         a.shipped.display(),
         t.elapsed().as_secs_f64()
     );
-    if let Some((hseqs, hplan)) = held {
-        let t = Instant::now();
-        let hr = model.evaluate(
-            hseqs,
-            hplan,
-            &method,
-            a.seed,
-            DescribePath::Exact,
-            &mut bars,
-        )?;
-        held_reports.insert(0, (method.clone(), hr, t.elapsed().as_secs_f64()));
+    if let Some(h) = held {
+        held_reports.insert(0, held_out(&model, h, &method, a.seed, &mut bars)?);
     }
     reports.insert(0, (method, report, t.elapsed().as_secs_f64()));
     Ok(())
