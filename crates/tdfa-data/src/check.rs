@@ -154,10 +154,7 @@ pub fn check(ds: &Dataset, opts: CheckOptions) -> CheckReport {
     // A forward test set whose queries mostly face the other way is a
     // reversed traversal that `reverse` does not list: it would drag
     // "All" down with a set no forward radar can match.
-    for set in sets
-        .iter()
-        .filter(|s| s.name != crate::ALL_SET && s.name != crate::REVERSE_SET)
-    {
+    for set in sets.iter().filter(|s| !s.is_pool()) {
         let against = set.queries.iter().filter(|q| !q.same_direction).count();
         if !set.queries.is_empty() && 2 * against > set.queries.len() {
             report.notes.push(format!(
@@ -170,7 +167,7 @@ pub fn check(ds: &Dataset, opts: CheckOptions) -> CheckReport {
     }
     let counts: BTreeMap<String, (usize, usize)> = sets
         .iter()
-        .filter(|s| s.name != crate::ALL_SET && s.name != crate::REVERSE_SET)
+        .filter(|s| !s.is_pool())
         .map(|s| {
             (
                 s.name.clone(),

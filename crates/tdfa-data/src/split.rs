@@ -87,6 +87,14 @@ pub struct EvalSet {
     pub left_out: usize,
 }
 
+impl EvalSet {
+    /// Whether it pools several query sequences ([`ALL_SET`],
+    /// [`REVERSE_SET`]) rather than scoring one.
+    pub fn is_pool(&self) -> bool {
+        self.name == ALL_SET || self.name == REVERSE_SET
+    }
+}
+
 /// Which query sequences a set of evaluation sets scores: the test sets
 /// or the validation split of a manifest (its `validation` list).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -183,26 +191,21 @@ pub fn split_sets(
         let database: Vec<FrameRef> = (0..sequences[db].poses.len())
             .map(|scan| FrameRef { sequence: db, scan })
             .collect();
-        let queries: Vec<FrameRef> = (0..sequences.len())
-            .filter(|&i| sequences[i].info.scenario == scenario && selected(i, db))
-            .flat_map(|i| {
-                (0..sequences[i].poses.len()).map(move |scan| FrameRef { sequence: i, scan })
-            })
-            .collect();
         let scen = vec![scenario; database.len()];
         let index = position_index(sequences, &database);
         // One set per forward query sequence, as the paper's tables
-        // report them.
-        for q in (0..sequences.len()).filter(|&i| {
-            sequences[i].info.scenario == scenario
-                && selected(i, db)
-                && !split.reversed(sequences[i].info)
-        }) {
-            let frames: Vec<FrameRef> = queries
-                .iter()
-                .copied()
-                .filter(|f| f.sequence == q)
+        // report them, each also in "All"; a reversed one only in the
+        // reverse pool.
+        for q in (0..sequences.len())
+            .filter(|&i| sequences[i].info.scenario == scenario && selected(i, db))
+        {
+            let frames: Vec<FrameRef> = (0..sequences[q].poses.len())
+                .map(|scan| FrameRef { sequence: q, scan })
                 .collect();
+            if split.reversed(sequences[q].info) {
+                reverse_queries.extend(frames);
+                continue;
+            }
             sets.push(build_set(
                 sequences[q].info.name.clone(),
                 sequences,
@@ -210,32 +213,29 @@ pub fn split_sets(
                 &frames,
                 radii,
             ));
+            all_queries.extend(frames);
         }
         all_db.extend(database);
         all_db_scenario.extend(scen);
-        let (reversed, forward): (Vec<FrameRef>, Vec<FrameRef>) = queries
-            .into_iter()
-            .partition(|f| split.reversed(sequences[f.sequence].info));
-        all_queries.extend(forward);
-        reverse_queries.extend(reversed);
     }
     let all_index = position_index(sequences, &all_db);
+    let reverse = (!reverse_queries.is_empty()).then(|| {
+        build_set(
+            REVERSE_SET.into(),
+            sequences,
+            (all_db.clone(), all_db_scenario.clone(), &all_index),
+            &reverse_queries,
+            radii,
+        )
+    });
     sets.push(build_set(
         ALL_SET.into(),
         sequences,
-        (all_db.clone(), all_db_scenario.clone(), &all_index),
+        (all_db, all_db_scenario, &all_index),
         &all_queries,
         radii,
     ));
-    if !reverse_queries.is_empty() {
-        sets.push(build_set(
-            REVERSE_SET.into(),
-            sequences,
-            (all_db, all_db_scenario, &all_index),
-            &reverse_queries,
-            radii,
-        ));
-    }
+    sets.extend(reverse);
     sets
 }
 

@@ -24,7 +24,8 @@ pub enum Kind {
     Fence,
     /// A tree or hedge (weak; changes between epochs).
     Vegetation,
-    /// A skip, barrier or sign on the pavement, there in one epoch only.
+    /// A skip, barrier or sign on the pavement: never in the databases'
+    /// epoch 0, drawn anew (shape, place) in each later epoch.
     Temporary,
 }
 
@@ -520,11 +521,10 @@ impl World {
         let n = left_normal(t);
         // 2.2 m further from the street than the car's slot, before the
         // poles (6.5 m from the centre line).
-        let out_dir = slot.outward;
         let along = (hash01(&[slot.id, 8, e]) - 0.5) * 4.0;
         let c = [
-            slot.centre[0] + 2.2 * out_dir[0] + along * t[0],
-            slot.centre[1] + 2.2 * out_dir[1] + along * t[1],
+            slot.centre[0] + 2.2 * slot.outward[0] + along * t[0],
+            slot.centre[1] + 2.2 * slot.outward[1] + along * t[1],
         ];
         let shape: &[(f64, f64, f64, f64)] = match (hash01(&[slot.id, 9, e]) * 3.0) as u32 {
             // A skip: four strong corners and a rim.
