@@ -917,7 +917,12 @@ impl PlaceRecognizer {
     /// accepted at `min_score` (0: whatever the fit accepts; calibrate it
     /// with `tdfa map build --verify` or `tdfa eval --verify`), held to
     /// sequence consistency over the last `consistency` scans if given.
-    #[pyo3(signature = (model, *, top_k=None, exclude_recent_secs=None, max_distance_sq=None, cached_pyramid=None, max_gap_secs=None, verify=false, min_score=None, consistency=None, seed=0))]
+    /// `inlier_distance_m` and `max_rmse_m` set the registration's inlier
+    /// distance and its bound on the inliers' RMS residual (tdfa-verify's
+    /// defaults otherwise, as `tdfa eval --inlier-distance-m
+    /// --max-rmse-m` takes them); either without `verify=True` is a
+    /// `ConfigError`, not a setting silently ignored.
+    #[pyo3(signature = (model, *, top_k=None, exclude_recent_secs=None, max_distance_sq=None, cached_pyramid=None, max_gap_secs=None, verify=false, min_score=None, consistency=None, inlier_distance_m=None, max_rmse_m=None, seed=0))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         model: &Model,
@@ -929,16 +934,29 @@ impl PlaceRecognizer {
         verify: bool,
         min_score: Option<f64>,
         consistency: Option<usize>,
+        inlier_distance_m: Option<f64>,
+        max_rmse_m: Option<f64>,
         seed: u64,
     ) -> PyResult<Self> {
+        if !verify && (inlier_distance_m.is_some() || max_rmse_m.is_some()) {
+            return Err(ConfigError::new_err(
+                "inlier_distance_m and max_rmse_m set the verification: pass verify=True with them",
+            ));
+        }
         let d = tdfa::RecognizerConfig::default();
+        let v = tdfa::verify::VerifyConfig::default();
+        let verify_cfg = tdfa::verify::VerifyConfig {
+            inlier_distance_m: inlier_distance_m.unwrap_or(v.inlier_distance_m),
+            max_rmse_m: max_rmse_m.unwrap_or(v.max_rmse_m),
+            ..v
+        };
         let cfg = tdfa::RecognizerConfig {
             top_k: top_k.unwrap_or(d.top_k),
             exclude_recent_secs: exclude_recent_secs.unwrap_or(d.exclude_recent_secs),
             max_distance_sq: max_distance_sq.or(d.max_distance_sq),
             cached_pyramid: cached_pyramid.unwrap_or(d.cached_pyramid),
             max_gap_secs: max_gap_secs.unwrap_or(d.max_gap_secs),
-            verify: verify.then(tdfa::verify::VerifyConfig::default),
+            verify: verify.then_some(verify_cfg),
             closures: tdfa::closure::ClosureConfig {
                 min_score: min_score.unwrap_or(d.closures.min_score),
                 ..d.closures

@@ -181,6 +181,8 @@ class PlaceRecognizer:
         verify: bool = False,
         min_score: Optional[float] = None,  # 0.0
         consistency: Optional[int] = None,
+        inlier_distance_m: Optional[float] = None,  # 0.35, with verify=True
+        max_rmse_m: Optional[float] = None,  # 0.2, with verify=True
         seed: int = 0,
     ) -> None: ...
     def add_scan(

@@ -150,6 +150,26 @@ def test_the_recogniser_verifies_its_candidates_into_closures(tiny_world, tiny_r
     assert outs[-1].closures == []
     with pytest.raises(tdfa.ConfigError):
         tdfa.PlaceRecognizer(model, verify=True, min_score=2.0)
+    # The registration's bounds: a tighter RMS bound than any fit reaches
+    # accepts nothing; a bad one, or one without verify=True, is refused.
+    strict = tdfa.PlaceRecognizer(
+        model, top_k=3, verify=True, inlier_distance_m=0.35, max_rmse_m=1e-6
+    )
+    rejections = []
+    for seq in ("1-1", "1-2"):
+        poses = tiny_world.poses(seq)
+        for k, scan in enumerate(tiny_world.scans(seq)[::2]):
+            pose = poses[2 * k]
+            r = strict.add_scan(scan, pose[0], pose[1:4].tolist())
+            if r is not None:
+                rejections += [c.rejection for c in r.closures]
+    assert "large_residual" in rejections, rejections
+    assert None not in rejections
+    for bad in ({"inlier_distance_m": -1.0}, {"max_rmse_m": 0.0}):
+        with pytest.raises(tdfa.ConfigError, match="must be positive"):
+            tdfa.PlaceRecognizer(model, verify=True, **bad)
+    with pytest.raises(tdfa.ConfigError, match="pass verify=True"):
+        tdfa.PlaceRecognizer(model, max_rmse_m=0.3)
 
 
 def test_bad_arrays_and_inputs_raise_typed_errors(tiny_world, tiny_run, tmp_path):

@@ -300,6 +300,12 @@ pub(crate) struct EvalArgs {
     /// accepted closures' pose errors).
     #[command(flatten)]
     pub(crate) verify: crate::closures::VerifyArgs,
+    /// Write the queries missed at Recall@1 to this file (JSON lines:
+    /// the set, the query's sequence, scan and pose, its top-1 and how far
+    /// that is, the rank of its first true match) and a count per set of
+    /// how far they missed to stderr, to find where a model fails.
+    #[arg(long, value_name = "PATH", conflicts_with = "verify")]
+    pub(crate) misses: Option<PathBuf>,
 }
 
 pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
@@ -336,7 +342,15 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
     if a.verify.verify {
         return eval_verified(a, &model, &ds, &seqs, &plan, &title, path, &mut bars);
     }
-    let report = model.evaluate(&seqs, &plan, &title, 0, path, &mut bars)?;
+    let report = match &a.misses {
+        None => model.evaluate(&seqs, &plan, &title, 0, path, &mut bars)?,
+        Some(out) => {
+            let (_, d) = model.describe_plan(&seqs, &plan, 0, path, &mut bars)?;
+            let dim = model.net().config().stpdfa.descriptor_dim;
+            write_misses(out, &plan, &d, dim, &seqs)?;
+            tdfa::eval::descriptor_report(&title, &plan, &d, dim)?
+        }
+    };
     if a.json {
         for set in &report.sets {
             let e = &set.evaluation;
@@ -358,6 +372,61 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
 
 /// `tdfa eval --verify`: the threshold calibrated (or given), then the
 /// test sets scored with and without verification.
+/// `tdfa eval --misses`: the queries `descriptors` miss at Recall@1 as
+/// JSON lines in `out` (sequences by name), and per set on stderr how many
+/// missed by how far: a top-1 inside the negative radius is a near miss, a
+/// first true match within the top 5 is one a re-ranking could recover.
+fn write_misses(
+    out: &Path,
+    plan: &tdfa::eval::EvalPlan,
+    descriptors: &[f32],
+    dim: usize,
+    seqs: &[Sequence],
+) -> Result<()> {
+    let poses: Vec<&[tdfa::data::Pose]> = seqs.iter().map(|s| s.poses.as_slice()).collect();
+    let misses = tdfa::eval::misses(plan, descriptors, dim, &poses)?;
+    let name = |i: usize| seqs.get(i).map_or("?", |s| s.info.name.as_str());
+    let mut text = String::new();
+    for m in &misses {
+        let line = serde_json::json!({
+            "set": m.set,
+            "query": {"sequence": name(m.query[0]), "scan": m.query[1]},
+            "query_pose": {"x_m": m.query_pose[0], "y_m": m.query_pose[1], "yaw_deg": m.query_pose[2]},
+            "top1": {"sequence": name(m.top1[0]), "scan": m.top1[1]},
+            "top1_distance_m": m.top1_distance_m,
+            "top1_heading_deg": m.top1_heading_deg,
+            "first_match_rank": m.first_match_rank,
+        });
+        text.push_str(&line.to_string());
+        text.push('\n');
+    }
+    tdfa::data::fsutil::write_atomic(out, text.as_bytes())
+        .with_context(|| format!("writing {}", out.display()))?;
+    let near = plan.radii.negative_m;
+    for set in &plan.sets {
+        let of: Vec<&tdfa::eval::Miss> = misses.iter().filter(|m| m.set == set.name).collect();
+        let count = |f: &dyn Fn(&tdfa::eval::Miss) -> bool| of.iter().filter(|m| f(m)).count();
+        let rank = |lo: usize, hi: usize| {
+            count(&|m| m.first_match_rank.is_some_and(|r| (lo..=hi).contains(&r)))
+        };
+        eprintln!(
+            "{}: {} of {} queries missed; top-1 within {near} m {}, within 40 m {}, further {}; first true match ranked 2-5 {}, 6-{} {}, lower {}",
+            set.name,
+            of.len(),
+            set.queries.len(),
+            count(&|m| m.top1_distance_m < near),
+            count(&|m| (near..40.0).contains(&m.top1_distance_m)),
+            count(&|m| m.top1_distance_m >= 40.0),
+            rank(2, 5),
+            tdfa::eval::MAX_N,
+            rank(6, tdfa::eval::MAX_N),
+            count(&|m| m.first_match_rank.is_none()),
+        );
+    }
+    eprintln!("{} misses written to {}", misses.len(), out.display());
+    Ok(())
+}
+
 #[allow(clippy::too_many_arguments)]
 fn eval_verified(
     a: &EvalArgs,

@@ -141,6 +141,8 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
         &os("--checkpoint"),
         &os("latest"),
         &os("--json"),
+        &os("--misses"),
+        dir.path().join("misses.jsonl").as_os_str(),
     ]);
     assert!(
         out.status.success(),
@@ -156,11 +158,38 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
         .map(|l| l["set"].as_str().expect("set"))
         .collect();
     assert_eq!(sets, ["1-2", "All"]);
+    // The misses file holds each query that Recall@1 does not count, no
+    // other: its count per set is the queries that Recall@1 leaves, and
+    // each top-1 lies outside the positive radius (5 m).
+    let misses: Vec<serde_json::Value> = std::fs::read_to_string(dir.path().join("misses.jsonl"))
+        .expect("misses file")
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .collect();
+    let stderr = String::from_utf8_lossy(&out.stderr);
     for l in &lines {
         let r1 = l["recall"]["1"].as_f64().expect("recall@1");
         assert!((0.0..=100.0).contains(&r1));
-        assert!(l["queries"].as_u64().expect("queries") > 100);
+        let queries = l["queries"].as_u64().expect("queries");
+        assert!(queries > 100);
         assert!(l["left_out"].is_u64() && l["max_f1"].is_f64());
+        let set = l["set"].as_str().expect("set");
+        let missed = misses.iter().filter(|m| m["set"] == set).count();
+        let expected = (queries as f64 * (1.0 - r1 / 100.0)).round() as usize;
+        assert_eq!(missed, expected, "{set}: {r1} of {queries}");
+        assert!(
+            stderr.contains(&format!("{set}: {missed} of {queries} queries missed")),
+            "{stderr}"
+        );
+    }
+    for m in &misses {
+        assert_eq!(m["query"]["sequence"], "1-2", "{m}");
+        assert_eq!(m["top1"]["sequence"], "1-1", "{m}");
+        assert!(
+            m["top1_distance_m"].as_f64().expect("distance") > 5.0,
+            "{m}"
+        );
+        assert!(m["first_match_rank"].is_null() || m["first_match_rank"].as_u64() > Some(1));
     }
     for (flag, title) in [
         (None, "whitened"),

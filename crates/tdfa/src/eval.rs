@@ -400,6 +400,76 @@ pub fn verified_report(
     Ok((report, closures))
 }
 
+/// A query its method got wrong at Recall@1: where it was, what came
+/// first and how far down its list the first true match was
+/// ([`misses`]). Positions are the frames' scans' (x, y) in the world
+/// frame, headings in degrees.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Miss {
+    /// The set's name (a forward query misses in its own set and in "All").
+    pub set: String,
+    /// The query: its sequence (the plan's index) and scan.
+    pub query: [usize; 2],
+    /// The query's position and heading.
+    pub query_pose: [f64; 3],
+    /// The first retrieved database frame.
+    pub top1: [usize; 2],
+    /// How far it is from the query (m).
+    pub top1_distance_m: f64,
+    /// Its heading against the query's (deg, 0..=180).
+    pub top1_heading_deg: f64,
+    /// The rank (from 1) of the first true match, `None` beyond [`MAX_N`].
+    pub first_match_rank: Option<usize>,
+}
+
+/// The queries of `plan` that `descriptors` (as [`descriptor_report`]
+/// takes them) miss at Recall@1, set by set, for finding where a model
+/// fails; `poses` are each sequence's, as the plan's frames index them.
+/// A query without a true match is never a miss (it is left out).
+pub fn misses(
+    plan: &EvalPlan,
+    descriptors: &[f32],
+    dim: usize,
+    poses: &[&[tdfa_data::Pose]],
+) -> Result<Vec<Miss>> {
+    let rows = Rows::new(plan, descriptors, dim)?;
+    let pose = |f: &FrameRef| -> Result<&tdfa_data::Pose> {
+        poses
+            .get(f.sequence)
+            .and_then(|s| s.get(f.scan))
+            .ok_or_else(|| Error::Model(format!("no pose for frame {f:?}")))
+    };
+    let mut out = Vec::new();
+    for set in &plan.sets {
+        let index = rows.index(set)?;
+        for q in &set.queries {
+            let hits = rows.search(&index, &q.frame)?;
+            let Some(&(top, _)) = hits.first() else {
+                continue;
+            };
+            if q.positives.is_empty() || q.positives.contains(&top) {
+                continue;
+            }
+            let (qp, tp) = (pose(&q.frame)?, pose(&set.database[top])?);
+            let t = set.database[top];
+            out.push(Miss {
+                set: set.name.clone(),
+                query: [q.frame.sequence, q.frame.scan],
+                query_pose: [qp.position[0], qp.position[1], qp.yaw().to_degrees()],
+                top1: [t.sequence, t.scan],
+                top1_distance_m: (qp.position[0] - tp.position[0])
+                    .hypot(qp.position[1] - tp.position[1]),
+                top1_heading_deg: tdfa_data::heading_difference(qp.yaw(), tp.yaw()).to_degrees(),
+                first_match_rank: hits
+                    .iter()
+                    .position(|(i, _)| q.positives.contains(i))
+                    .map(|r| r + 1),
+            });
+        }
+    }
+    Ok(out)
+}
+
 /// The report of a method that, given a set, returns each query's
 /// retrieved database entries `(index, distance)`, best first.
 fn report_by(

@@ -314,8 +314,11 @@ impl Describer {
     }
 
     /// The front ends of the sequences `plan` uses (empty for the others)
-    /// and the descriptors of its frames.
-    fn describe_plan(
+    /// and the descriptors of its frames (`[n, d]` row-major, in
+    /// [`EvalPlan::frames`]' order, as [`crate::eval::descriptor_report`]
+    /// and [`crate::eval::misses`] take them), seeded as
+    /// [`Describer::evaluate`] seeds them.
+    pub fn describe_plan(
         &self,
         sequences: &[Sequence],
         plan: &EvalPlan,
