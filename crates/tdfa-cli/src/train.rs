@@ -374,8 +374,9 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
 /// test sets scored with and without verification.
 /// `tdfa eval --misses`: the queries `descriptors` miss at Recall@1 as
 /// JSON lines in `out` (sequences by name), and per set on stderr how many
-/// missed by how far: a top-1 inside the negative radius is a near miss, a
-/// first true match within the top 5 is one a re-ranking could recover.
+/// missed by how far: a top-1 inside the negative radius is a near miss
+/// (one in another town has no distance), a first true match within the
+/// top 5 is one a re-ranking could recover.
 fn write_misses(
     out: &Path,
     plan: &tdfa::eval::EvalPlan,
@@ -409,14 +410,17 @@ fn write_misses(
         let rank = |lo: usize, hi: usize| {
             count(&|m| m.first_match_rank.is_some_and(|r| (lo..=hi).contains(&r)))
         };
+        let far =
+            |lo: f64, hi: f64| count(&|m| m.top1_distance_m.is_some_and(|d| d >= lo && d < hi));
         eprintln!(
-            "{}: {} of {} queries missed; top-1 within {near} m {}, within 40 m {}, further {}; first true match ranked 2-5 {}, 6-{} {}, lower {}",
+            "{}: {} of {} queries missed; top-1 within {near} m {}, {near}-40 m {}, further {}, another town {}; first true match ranked 2-5 {}, 6-{} {}, lower {}",
             set.name,
             of.len(),
             set.queries.len(),
-            count(&|m| m.top1_distance_m < near),
-            count(&|m| (near..40.0).contains(&m.top1_distance_m)),
-            count(&|m| m.top1_distance_m >= 40.0),
+            far(0.0, near),
+            far(near, 40.0),
+            far(40.0, f64::INFINITY),
+            count(&|m| m.top1_distance_m.is_none()),
             rank(2, 5),
             tdfa::eval::MAX_N,
             rank(6, tdfa::eval::MAX_N),

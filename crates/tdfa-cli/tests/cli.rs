@@ -185,6 +185,7 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
     for m in &misses {
         assert_eq!(m["query"]["sequence"], "1-2", "{m}");
         assert_eq!(m["top1"]["sequence"], "1-1", "{m}");
+        // One town: every top-1 has a distance, outside the radius.
         assert!(
             m["top1_distance_m"].as_f64().expect("distance") > 5.0,
             "{m}"

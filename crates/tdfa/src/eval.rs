@@ -414,10 +414,12 @@ pub struct Miss {
     pub query_pose: [f64; 3],
     /// The first retrieved database frame.
     pub top1: [usize; 2],
-    /// How far it is from the query (m).
-    pub top1_distance_m: f64,
-    /// Its heading against the query's (deg, 0..=180).
-    pub top1_heading_deg: f64,
+    /// How far it is from the query (m); `None` when it is another
+    /// town's (a pooled set's database mixes towns, whose world frames
+    /// are unrelated).
+    pub top1_distance_m: Option<f64>,
+    /// Its heading against the query's (deg, 0..=180), in the same town.
+    pub top1_heading_deg: Option<f64>,
     /// The rank (from 1) of the first true match, `None` beyond [`MAX_N`].
     pub first_match_rank: Option<usize>,
 }
@@ -452,14 +454,17 @@ pub fn misses(
             }
             let (qp, tp) = (pose(&q.frame)?, pose(&set.database[top])?);
             let t = set.database[top];
+            let same_town = set.database_scenario.get(top) == Some(&q.scenario);
             out.push(Miss {
                 set: set.name.clone(),
                 query: [q.frame.sequence, q.frame.scan],
                 query_pose: [qp.position[0], qp.position[1], qp.yaw().to_degrees()],
                 top1: [t.sequence, t.scan],
-                top1_distance_m: (qp.position[0] - tp.position[0])
-                    .hypot(qp.position[1] - tp.position[1]),
-                top1_heading_deg: tdfa_data::heading_difference(qp.yaw(), tp.yaw()).to_degrees(),
+                top1_distance_m: same_town.then(|| {
+                    (qp.position[0] - tp.position[0]).hypot(qp.position[1] - tp.position[1])
+                }),
+                top1_heading_deg: same_town
+                    .then(|| tdfa_data::heading_difference(qp.yaw(), tp.yaw()).to_degrees()),
                 first_match_rank: hits
                     .iter()
                     .position(|(i, _)| q.positives.contains(i))
