@@ -372,6 +372,10 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
 
 /// `tdfa eval --verify`: the threshold calibrated (or given), then the
 /// test sets scored with and without verification.
+/// Consecutive missed queries that `tdfa eval --misses` counts as a
+/// stretch of road.
+const STRETCH: usize = 5;
+
 /// `tdfa eval --misses`: the queries `descriptors` miss at Recall@1 as
 /// JSON lines in `out` (sequences by name), and per set on stderr how many
 /// missed by how far: a top-1 inside the negative radius is a near miss
@@ -391,7 +395,7 @@ fn write_misses(
     for m in &misses {
         let line = serde_json::json!({
             "set": m.set,
-            "query": {"sequence": name(m.query[0]), "scan": m.query[1]},
+            "query": {"sequence": name(m.query[0]), "scan": m.query[1], "position": m.position},
             "query_pose": {"x_m": m.query_pose[0], "y_m": m.query_pose[1], "yaw_deg": m.query_pose[2]},
             "top1": {"sequence": name(m.top1[0]), "scan": m.top1[1]},
             "top1_distance_m": m.top1_distance_m,
@@ -410,17 +414,34 @@ fn write_misses(
         let rank = |lo: usize, hi: usize| {
             count(&|m| m.first_match_rank.is_some_and(|r| (lo..=hi).contains(&r)))
         };
+        // Misses in runs of STRETCH or more consecutive queries.
+        let mut stretches = (0, 0);
+        let mut k = 0;
+        while k < of.len() {
+            let mut end = k + 1;
+            while end < of.len() && of[end].position == of[end - 1].position + 1 {
+                end += 1;
+            }
+            if end - k >= STRETCH {
+                stretches.0 += 1;
+                stretches.1 += end - k;
+            }
+            k = end;
+        }
         let far =
             |lo: f64, hi: f64| count(&|m| m.top1_distance_m.is_some_and(|d| d >= lo && d < hi));
         eprintln!(
-            "{}: {} of {} queries missed; top-1 within {near} m {}, {near}-40 m {}, further {}, another town {}; first true match ranked 2-5 {}, 6-{} {}, lower {}",
+            "{}: {} of {} queries missed, {} in {} stretches of {STRETCH}+ consecutive queries; top-1 within {near} m {}, {near}-40 m {}, further {}, another town {}, facing over 90 deg away {}; first true match ranked 2-5 {}, 6-{} {}, lower {}",
             set.name,
             of.len(),
             set.queries.len(),
+            stretches.1,
+            stretches.0,
             far(0.0, near),
             far(near, 40.0),
             far(40.0, f64::INFINITY),
             count(&|m| m.top1_distance_m.is_none()),
+            count(&|m| m.top1_heading_deg.is_some_and(|h| h > 90.0)),
             rank(2, 5),
             tdfa::eval::MAX_N,
             rank(6, tdfa::eval::MAX_N),

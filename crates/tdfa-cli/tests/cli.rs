@@ -178,7 +178,7 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
         let expected = (queries as f64 * (1.0 - r1 / 100.0)).round() as usize;
         assert_eq!(missed, expected, "{set}: {r1} of {queries}");
         assert!(
-            stderr.contains(&format!("{set}: {missed} of {queries} queries missed")),
+            stderr.contains(&format!("{set}: {missed} of {queries} queries missed, ")),
             "{stderr}"
         );
     }

@@ -410,6 +410,9 @@ pub struct Miss {
     pub set: String,
     /// The query: its sequence (the plan's index) and scan.
     pub query: [usize; 2],
+    /// Its position in the set's queries (consecutive misses there are a
+    /// stretch of road the model fails on).
+    pub position: usize,
     /// The query's position and heading.
     pub query_pose: [f64; 3],
     /// The first retrieved database frame.
@@ -444,7 +447,7 @@ pub fn misses(
     let mut out = Vec::new();
     for set in &plan.sets {
         let index = rows.index(set)?;
-        for q in &set.queries {
+        for (position, q) in set.queries.iter().enumerate() {
             let hits = rows.search(&index, &q.frame)?;
             let Some(&(top, _)) = hits.first() else {
                 continue;
@@ -458,6 +461,7 @@ pub fn misses(
             out.push(Miss {
                 set: set.name.clone(),
                 query: [q.frame.sequence, q.frame.scan],
+                position,
                 query_pose: [qp.position[0], qp.position[1], qp.yaw().to_degrees()],
                 top1: [t.sequence, t.scan],
                 top1_distance_m: same_town.then(|| {
