@@ -370,8 +370,6 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// `tdfa eval --verify`: the threshold calibrated (or given), then the
-/// test sets scored with and without verification.
 /// Consecutive missed queries that `tdfa eval --misses` counts as a
 /// stretch of road.
 const STRETCH: usize = 5;
@@ -395,7 +393,7 @@ fn write_misses(
     for m in &misses {
         let line = serde_json::json!({
             "set": m.set,
-            "query": {"sequence": name(m.query[0]), "scan": m.query[1], "position": m.position},
+            "query": {"sequence": name(m.query[0]), "scan": m.query[1], "index": m.index},
             "query_pose": {"x_m": m.query_pose[0], "y_m": m.query_pose[1], "yaw_deg": m.query_pose[2]},
             "top1": {"sequence": name(m.top1[0]), "scan": m.top1[1]},
             "top1_distance_m": m.top1_distance_m,
@@ -419,7 +417,7 @@ fn write_misses(
         let mut k = 0;
         while k < of.len() {
             let mut end = k + 1;
-            while end < of.len() && of[end].position == of[end - 1].position + 1 {
+            while end < of.len() && of[end].index == of[end - 1].index + 1 {
                 end += 1;
             }
             if end - k >= STRETCH {
@@ -452,6 +450,8 @@ fn write_misses(
     Ok(())
 }
 
+/// `tdfa eval --verify`: the threshold calibrated (or given), then the
+/// test sets scored with and without verification.
 #[allow(clippy::too_many_arguments)]
 fn eval_verified(
     a: &EvalArgs,

@@ -410,9 +410,9 @@ pub struct Miss {
     pub set: String,
     /// The query: its sequence (the plan's index) and scan.
     pub query: [usize; 2],
-    /// Its position in the set's queries (consecutive misses there are a
+    /// Its index in the set's queries (consecutive misses there are a
     /// stretch of road the model fails on).
-    pub position: usize,
+    pub index: usize,
     /// The query's position and heading.
     pub query_pose: [f64; 3],
     /// The first retrieved database frame.
@@ -446,9 +446,9 @@ pub fn misses(
     };
     let mut out = Vec::new();
     for set in &plan.sets {
-        let index = rows.index(set)?;
-        for (position, q) in set.queries.iter().enumerate() {
-            let hits = rows.search(&index, &q.frame)?;
+        let db = rows.index(set)?;
+        for (index, q) in set.queries.iter().enumerate() {
+            let hits = rows.search(&db, &q.frame)?;
             let Some(&(top, _)) = hits.first() else {
                 continue;
             };
@@ -461,7 +461,7 @@ pub fn misses(
             out.push(Miss {
                 set: set.name.clone(),
                 query: [q.frame.sequence, q.frame.scan],
-                position,
+                index,
                 query_pose: [qp.position[0], qp.position[1], qp.yaw().to_degrees()],
                 top1: [t.sequence, t.scan],
                 top1_distance_m: same_town.then(|| {
