@@ -347,8 +347,11 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
         Some(out) => {
             let (_, d) = model.describe_plan(&seqs, &plan, 0, path, &mut bars)?;
             let dim = model.net().config().stpdfa.descriptor_dim;
-            write_misses(out, &plan, &d, dim, &seqs)?;
-            tdfa::eval::descriptor_report(&title, &plan, &d, dim)?
+            let poses: Vec<&[tdfa::data::Pose]> = seqs.iter().map(|s| s.poses.as_slice()).collect();
+            let (report, misses) =
+                tdfa::eval::descriptor_report_with_misses(&title, &plan, &d, dim, &poses)?;
+            write_misses(out, &plan, &misses, &seqs)?;
+            report
         }
     };
     if a.json {
@@ -374,23 +377,20 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
 /// stretch of road.
 const STRETCH: usize = 5;
 
-/// `tdfa eval --misses`: the queries `descriptors` miss at Recall@1 as
-/// JSON lines in `out` (sequences by name), and per set on stderr how many
+/// `tdfa eval --misses`: the queries missed at Recall@1 as JSON lines in
+/// `out` (sequences by name), and per set on stderr how many
 /// missed by how far: a top-1 inside the negative radius is a near miss
 /// (one in another town has no distance), a first true match within the
 /// top 5 is one a re-ranking could recover.
 fn write_misses(
     out: &Path,
     plan: &tdfa::eval::EvalPlan,
-    descriptors: &[f32],
-    dim: usize,
+    misses: &[tdfa::eval::Miss],
     seqs: &[Sequence],
 ) -> Result<()> {
-    let poses: Vec<&[tdfa::data::Pose]> = seqs.iter().map(|s| s.poses.as_slice()).collect();
-    let misses = tdfa::eval::misses(plan, descriptors, dim, &poses)?;
     let name = |i: usize| seqs.get(i).map_or("?", |s| s.info.name.as_str());
     let mut text = String::new();
-    for m in &misses {
+    for m in misses {
         let line = serde_json::json!({
             "set": m.set,
             "query": {"sequence": name(m.query[0]), "scan": m.query[1], "index": m.index},

@@ -402,7 +402,7 @@ pub fn verified_report(
 
 /// A query its method got wrong at Recall@1: where it was, what came
 /// first and how far down its list the first true match was
-/// ([`misses`]). Positions are the frames' scans' (x, y) in the world
+/// ([`descriptor_report_with_misses`]). Positions are the frames' scans' (x, y) in the world
 /// frame, headings in degrees.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Miss {
@@ -427,16 +427,17 @@ pub struct Miss {
     pub first_match_rank: Option<usize>,
 }
 
-/// The queries of `plan` that `descriptors` (as [`descriptor_report`]
-/// takes them) miss at Recall@1, set by set, for finding where a model
-/// fails; `poses` are each sequence's, as the plan's frames index them.
-/// A query without a true match is never a miss (it is left out).
-pub fn misses(
+/// [`descriptor_report`] and, from the same searches, the queries it
+/// misses at Recall@1, set by set, for finding where a model fails;
+/// `poses` are each sequence's, as the plan's frames index them. A query
+/// without a true match is never a miss (it is left out).
+pub fn descriptor_report_with_misses(
+    title: &str,
     plan: &EvalPlan,
     descriptors: &[f32],
     dim: usize,
     poses: &[&[tdfa_data::Pose]],
-) -> Result<Vec<Miss>> {
+) -> Result<(Report, Vec<Miss>)> {
     let rows = Rows::new(plan, descriptors, dim)?;
     let pose = |f: &FrameRef| -> Result<&tdfa_data::Pose> {
         poses
@@ -445,10 +446,14 @@ pub fn misses(
             .ok_or_else(|| Error::Model(format!("no pose for frame {f:?}")))
     };
     let mut out = Vec::new();
-    for set in &plan.sets {
+    let report = report_by(title, plan, |set| {
         let db = rows.index(set)?;
-        for (index, q) in set.queries.iter().enumerate() {
-            let hits = rows.search(&db, &q.frame)?;
+        let retrieved = set
+            .queries
+            .iter()
+            .map(|q| rows.search(&db, &q.frame))
+            .collect::<Result<Vec<Retrieved>>>()?;
+        for (index, (q, hits)) in set.queries.iter().zip(&retrieved).enumerate() {
             let Some(&(top, _)) = hits.first() else {
                 continue;
             };
@@ -475,8 +480,9 @@ pub fn misses(
                     .map(|r| r + 1),
             });
         }
-    }
-    Ok(out)
+        Ok(retrieved)
+    })?;
+    Ok((report, out))
 }
 
 /// The report of a method that, given a set, returns each query's

@@ -316,7 +316,7 @@ impl Describer {
     /// The front ends of the sequences `plan` uses (empty for the others)
     /// and the descriptors of its frames (`[n, d]` row-major, in
     /// [`EvalPlan::frames`]' order, as [`crate::eval::descriptor_report`]
-    /// and [`crate::eval::misses`] take them), seeded as
+    /// and [`crate::eval::descriptor_report_with_misses`] take them), seeded as
     /// [`Describer::evaluate`] seeds them.
     pub fn describe_plan(
         &self,
