@@ -154,22 +154,21 @@ impl Stpdfa {
             above = Some((a, (h, w)));
         }
         let (a, _) = above.ok_or_else(|| Error::Mismatch("no DFA layer".into()))?;
-        if !self.cfg.gem_occupied_only {
+        if !self.cfg.gem_occupied_only && self.head.is_global() {
             return self.head.forward(&a);
         }
-        // Each window's GeM over its occupied cells alone.
-        let cells = occupied_cells(first, k)?;
+        // Each window's GeM over its occupied cells alone (every cell:
+        // an empty list), per region.
+        let (_, _, h, w) = first.dims4()?;
+        let cells = if self.cfg.gem_occupied_only {
+            occupied_cells(first, k)?
+        } else {
+            vec![Vec::new(); b]
+        };
         let descriptors = cells
             .iter()
             .enumerate()
-            .map(|(w, idx)| {
-                let tokens = a.narrow(0, w, 1)?;
-                if idx.is_empty() {
-                    return self.head.forward(&tokens);
-                }
-                let idx = Tensor::from_slice(idx, idx.len(), a.device())?;
-                self.head.forward(&tokens.index_select(&idx, 1)?)
-            })
+            .map(|(i, idx)| self.head.forward_window(&a.narrow(0, i, 1)?, idx, (h, w)))
             .collect::<Result<Vec<_>>>()?;
         Ok(Tensor::cat(&descriptors, 0)?)
     }

@@ -34,6 +34,16 @@ pub struct StpdfaConfig {
     /// Beyond the paper; absent in a config written before it: off.
     #[serde(default)]
     pub gem_occupied_only: bool,
+    /// GeM per region of the BEV grid, `[along x, along y]` (near to far,
+    /// right to left), the regions' descriptors concatenated: the head's
+    /// MLP gives `descriptor_dim / (rows x columns)` channels a cell. One
+    /// GeM over the whole grid (`[1, 1]`, the paper's) cannot tell a
+    /// street from its mirror image (the same street driven the other
+    /// way) or a structure on the left from one on the right; regions
+    /// keep that much of the layout. Beyond the paper; absent in a config
+    /// written before it: `[1, 1]`.
+    #[serde(default = "one_region")]
+    pub gem_regions: [usize; 2],
     /// A fresh model starts as the aligned sum: each DFA layer's query
     /// projection as the identity on `F_{t,l}` and zero on the coarser
     /// output, the attention's value and output projections as the
@@ -74,6 +84,7 @@ impl StpdfaConfig {
             gem_p: 3.0,
             gem_eps: 1e-6,
             gem_occupied_only: false,
+            gem_regions: one_region(),
             identity_init: false,
             ln_eps: 1e-5,
             bn_eps: 1e-5,
@@ -105,6 +116,11 @@ impl StpdfaConfig {
         }
     }
 
+    /// Regions of the head's GeM (`gem_regions`' product).
+    pub fn regions(&self) -> usize {
+        self.gem_regions[0] * self.gem_regions[1]
+    }
+
     /// Channels of level `l`.
     pub fn level_channels(&self, l: usize) -> usize {
         self.channels << l
@@ -134,6 +150,15 @@ impl StpdfaConfig {
                 return bad(key, "must be at least 1".into());
             }
         }
+        if self.gem_regions.contains(&0) || !self.descriptor_dim.is_multiple_of(self.regions()) {
+            return bad(
+                "gem_regions",
+                format!(
+                    "{:?} regions must be at least 1 each and divide descriptor_dim {}",
+                    self.gem_regions, self.descriptor_dim
+                ),
+            );
+        }
         if !(0.0..1.0).contains(&self.dropout) {
             return bad("dropout", format!("{} is not in [0, 1)", self.dropout));
         }
@@ -155,6 +180,11 @@ impl StpdfaConfig {
         }
         Ok(())
     }
+}
+
+/// `gem_regions`' default: one GeM over the whole grid.
+fn one_region() -> [usize; 2] {
+    [1, 1]
 }
 
 impl Default for StpdfaConfig {

@@ -40,18 +40,21 @@ fn window(b: usize, c: usize, h: usize, w: usize, seed: u64) -> Vec<Tensor> {
 
 #[test]
 fn every_trainable_variable_gets_a_gradient() {
-    for (pyramid, deformable, occupied, identity) in [
-        (true, true, false, false),
-        (false, true, false, false),
-        (true, false, false, false),
-        (true, true, true, false),
-        (true, true, true, true),
+    for (pyramid, deformable, occupied, identity, regions) in [
+        (true, true, false, false, [1, 1]),
+        (false, true, false, false, [1, 1]),
+        (true, false, false, false, [1, 1]),
+        (true, true, true, false, [1, 1]),
+        (true, true, true, true, [1, 1]),
+        (true, true, true, true, [2, 2]),
+        (true, true, false, false, [1, 2]),
     ] {
         let cfg = StpdfaConfig {
             pyramid,
             deformable,
             gem_occupied_only: occupied,
             identity_init: identity,
+            gem_regions: regions,
             ..StpdfaConfig::tiny()
         };
         let (vars, net) = build(cfg);
@@ -587,15 +590,115 @@ fn gem_over_the_occupied_cells_is_per_window() {
     for f in &mut frames {
         *f = f.broadcast_mul(&mask).unwrap();
     }
-    let both = values(&net.forward(&frames, None).unwrap());
-    for w in 0..2 {
+    // The empty window falls back to every cell: still a unit vector.
+    assert_unit_and_per_window(&net, &frames);
+}
+
+/// Each window of the batch `frames` gets the descriptor it gets alone,
+/// a unit vector.
+fn assert_unit_and_per_window(net: &Stpdfa, frames: &[Tensor]) {
+    let b = frames[0].dim(0).unwrap();
+    let both = values(&net.forward(frames, None).unwrap());
+    for w in 0..b {
         let one: Vec<Tensor> = frames.iter().map(|f| f.narrow(0, w, 1).unwrap()).collect();
         let alone = values(&net.forward(&one, None).unwrap());
         assert!(max_diff(&both[w * 256..(w + 1) * 256], &alone) < 1e-5);
-        // The empty window falls back to every cell: still a unit vector.
         let n: f64 = alone.iter().map(|v| v * v).sum::<f64>().sqrt();
         assert!((n - 1.0).abs() < 1e-5, "window {w}: norm {n}");
     }
+}
+
+/// `frames` mirrored left to right (along y: the grid's columns).
+fn mirrored(frames: &[Tensor]) -> Vec<Tensor> {
+    frames
+        .iter()
+        .map(|f| {
+            let w = f.dim(3).unwrap() as u32;
+            let rev = Tensor::from_vec((0..w).rev().collect(), w as usize, &Device::Cpu).unwrap();
+            f.index_select(&rev, 3).unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn gem_per_region_tells_a_window_from_its_mirror_image() {
+    // Without the pyramid and the deformable sampling every op but GeM
+    // works cell by cell. So one GeM over the grid gives a window and its
+    // mirror image (a street seen driving the other way) one descriptor,
+    // and GeM per left and right half gives the mirror image the
+    // window's two halves swapped.
+    let frames = window(1, 16, 10, 12, 51);
+    let mirror = mirrored(&frames);
+    for (regions, occupied) in [([1, 1], true), ([1, 2], true), ([1, 2], false)] {
+        let cfg = StpdfaConfig {
+            pyramid: false,
+            deformable: false,
+            gem_occupied_only: occupied,
+            gem_regions: regions,
+            ..StpdfaConfig::tiny()
+        };
+        let (_vars, net) = build(cfg);
+        let d = values(&net.forward(&frames, None).unwrap());
+        let m = values(&net.forward(&mirror, None).unwrap());
+        assert_eq!(d.len(), 256);
+        if regions == [1, 1] {
+            assert!(
+                max_diff(&d, &m) < 1e-5,
+                "one GeM moved by {}",
+                max_diff(&d, &m)
+            );
+            continue;
+        }
+        let swapped: Vec<f64> = m[128..].iter().chain(&m[..128]).copied().collect();
+        assert!(
+            max_diff(&d, &swapped) < 1e-5,
+            "{regions:?}: {}",
+            max_diff(&d, &swapped)
+        );
+        assert!(max_diff(&d, &m) > 1e-3, "{regions:?}: the halves are alike");
+    }
+}
+
+#[test]
+fn gem_regions_must_divide_the_descriptor() {
+    for regions in [[0, 1], [3, 1], [1, 0]] {
+        let cfg = StpdfaConfig {
+            gem_regions: regions,
+            ..StpdfaConfig::tiny()
+        };
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("gem_regions"), "{regions:?}: {err}");
+    }
+    let cfg = StpdfaConfig {
+        gem_regions: [2, 4],
+        ..StpdfaConfig::tiny()
+    };
+    assert!(cfg.validate().is_ok());
+}
+
+#[test]
+fn gem_regions_pool_an_empty_region_over_all_its_cells() {
+    // A window whose right half is empty: the right region falls back to
+    // all its cells, the descriptor stays a unit vector, and batching
+    // does not change any window's.
+    let cfg = StpdfaConfig {
+        gem_regions: [2, 2],
+        ..StpdfaConfig::tiny()
+    };
+    let (_vars, net) = build(cfg);
+    let left = Tensor::cat(
+        &[
+            Tensor::zeros((1, 1, 24, 10), DType::F32, &Device::Cpu).unwrap(),
+            Tensor::ones((1, 1, 24, 10), DType::F32, &Device::Cpu).unwrap(),
+        ],
+        3,
+    )
+    .unwrap();
+    let mut frames = window(2, 16, 24, 20, 61);
+    for f in &mut frames {
+        *f = f.broadcast_mul(&left).unwrap();
+    }
+    assert_unit_and_per_window(&net, &frames);
 }
 
 /// Sets the variable `name` of `vars` to `f(its value)`.
