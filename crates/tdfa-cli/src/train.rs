@@ -160,7 +160,9 @@ pub(crate) struct TrainArgs {
     pub(crate) query_stride: usize,
     /// Hard-negative mining: describe the training frames every this
     /// many epochs and take the nearest of the drawn candidates as
-    /// negatives (default: random negatives).
+    /// negatives; with `--loss in-batch`, each place of a batch after the
+    /// first is the nearest of the drawn candidates to the places taken
+    /// (default: random negatives).
     #[arg(long)]
     pub(crate) mine_every: Option<usize>,
     /// With `--mine-every`: the most training frames a refresh describes

@@ -176,25 +176,66 @@ impl TupleSampler {
     /// every other pair's query and positive. `None` when 64 draws a
     /// place cannot find one that fits.
     pub fn sample_pairs(&self, places: usize, rng: &mut ChaCha8Rng) -> Option<Vec<[FrameRef; 2]>> {
+        self.sample_pairs_mined(places, rng, None)
+    }
+
+    /// [`Self::sample_pairs`], with a miner a hard batch: the queries are
+    /// drawn from `rows` (training frames the miner knows), the first as
+    /// [`Self::sample_pairs`] draws it, each next one the hardest of
+    /// `mining_pool` drawn candidates that fit (the largest hardness
+    /// against any query taken so far), so that a batch's negatives are
+    /// places that look alike. `None` as [`Self::sample_pairs`], or when
+    /// no candidate of a pool fits.
+    pub fn sample_pairs_mined(
+        &self,
+        places: usize,
+        rng: &mut ChaCha8Rng,
+        miner: Option<(&dyn NegativeMiner, &[usize])>,
+    ) -> Option<Vec<[FrameRef; 2]>> {
         let n = self.frames.len();
+        let f = |k: usize| &self.frames[k];
+        // Query `i` and a positive drawn for it, where both are negatives
+        // of every frame taken.
+        let place = |i: usize, rng: &mut ChaCha8Rng, taken: &[(usize, usize)]| {
+            let q = f(i);
+            let apart = taken
+                .iter()
+                .all(|&(a, p)| self.is_negative(q, f(a)) && self.is_negative(q, f(p)));
+            if !apart {
+                return None;
+            }
+            let pos = self.positives_of(i);
+            let p = *pos.get(uniform_index(rng, pos.len().max(1)))?;
+            let fits = taken
+                .iter()
+                .all(|&(a, b)| self.is_negative(f(p), f(a)) && self.is_negative(f(p), f(b)));
+            fits.then_some((i, p))
+        };
         let mut taken: Vec<(usize, usize)> = Vec::with_capacity(places);
         for _ in 0..places {
-            let pair = (0..64).find_map(|_| {
-                let i = uniform_index(rng, n);
-                let (q, f) = (&self.frames[i], |k: usize| &self.frames[k]);
-                let apart = taken
-                    .iter()
-                    .all(|&(a, p)| self.is_negative(q, f(a)) && self.is_negative(q, f(p)));
-                if !apart {
-                    return None;
+            let pair = match miner {
+                None => (0..64).find_map(|_| place(uniform_index(rng, n), rng, &taken))?,
+                Some((_, [])) => return None,
+                Some((_, rows)) if taken.is_empty() => (0..64)
+                    .find_map(|_| place(rows[uniform_index(rng, rows.len())], rng, &taken))?,
+                Some((miner, rows)) => {
+                    let mut best: Option<(f64, (usize, usize))> = None;
+                    for _ in 0..self.cfg.mining_pool.max(1) {
+                        let Some(pair) = place(rows[uniform_index(rng, rows.len())], rng, &taken)
+                        else {
+                            continue;
+                        };
+                        let h = taken
+                            .iter()
+                            .map(|&(a, _)| miner.hardness(f(a).frame, f(pair.0).frame))
+                            .fold(f64::NEG_INFINITY, f64::max);
+                        if best.is_none_or(|(b, _)| h > b) {
+                            best = Some((h, pair));
+                        }
+                    }
+                    best?.1
                 }
-                let pos = self.positives_of(i);
-                let p = *pos.get(uniform_index(rng, pos.len().max(1)))?;
-                let fits = taken
-                    .iter()
-                    .all(|&(a, b)| self.is_negative(f(p), f(a)) && self.is_negative(f(p), f(b)));
-                fits.then_some((i, p))
-            })?;
+            };
             taken.push(pair);
         }
         Some(

@@ -41,7 +41,10 @@ pub struct TrainConfig {
     /// Hard-negative mining: every this many epochs (at the epoch's start)
     /// the training frames are described with the current weights (at
     /// most `mining_windows` of them), and each tuple's negatives are the
-    /// nearest of `tuple.mining_pool` drawn candidates. `None`: random
+    /// nearest of `tuple.mining_pool` drawn candidates; with
+    /// [`Loss::InBatch`] each place of a batch after the first is the
+    /// nearest of such a pool to the places taken
+    /// ([`tdfa_data::TupleSampler::sample_pairs_mined`]). `None`: random
     /// negatives.
     pub mining_every_epochs: Option<usize>,
     /// The most training frames a mining refresh describes: an even
@@ -301,18 +304,12 @@ impl Trainer {
             places,
             temperature,
         } = cfg.loss
+            && (places < 2 || !(temperature.is_finite() && temperature > 0.0))
         {
-            if places < 2 || !(temperature.is_finite() && temperature > 0.0) {
-                return Err(Error::Config(format!(
-                    "the in-batch loss needs at least 2 places and a positive temperature: {:?}",
-                    cfg.loss
-                )));
-            }
-            if cfg.mining_every_epochs.is_some() {
-                return Err(Error::Config(
-                    "mining picks a tuple's negatives; the in-batch loss's negatives are the batch's other places: drop one of them".into(),
-                ));
-            }
+            return Err(Error::Config(format!(
+                "the in-batch loss needs at least 2 places and a positive temperature: {:?}",
+                cfg.loss
+            )));
         }
         let vars = VarMap::new();
         let vb = seeded_var_builder(&vars, cfg.seed, DType::F32, &Device::Cpu);
@@ -514,8 +511,16 @@ impl Trainer {
             temperature,
         } = self.cfg.loss
         {
+            self.refresh_mining()?;
+            let miner = self
+                .mining
+                .as_ref()
+                .map(|m| (m as &dyn tdfa_data::NegativeMiner, m.rows.as_slice()));
             let pairs = (0..100)
-                .find_map(|_| self.sampler.sample_pairs(places, &mut self.rng))
+                .find_map(|_| {
+                    self.sampler
+                        .sample_pairs_mined(places, &mut self.rng, miner)
+                })
                 .ok_or_else(|| {
                     Error::Model(format!(
                         "100 draws found no batch of {places} places {} m apart: the training frames cover too little ground for this many",

@@ -368,7 +368,7 @@ fn a_fitted_whitening_is_kept_in_the_checkpoint_and_whitens_what_the_describer_g
 }
 
 #[test]
-fn in_batch_training_resumes_exactly_and_refuses_bad_settings() {
+fn in_batch_training_mined_or_not_resumes_exactly_and_refuses_bad_settings() {
     let seqs = sequences();
     let train = [0, 1];
     let cfg = TrainConfig {
@@ -398,24 +398,46 @@ fn in_batch_training_resumes_exactly_and_refuses_bad_settings() {
         resumed.weights_hash().unwrap(),
         whole.weights_hash().unwrap()
     );
-    // One place has no negative; mining has nothing to pick; a town of
-    // 200 m holds no 100 places 10 m apart.
-    let with = |loss, mining| TrainConfig {
+    // Mined batches (the cache saved with the checkpoint) resume exactly
+    // too, and draw other batches than random ones.
+    let mined_cfg = TrainConfig {
+        mining_every_epochs: Some(1),
+        ..cfg.clone()
+    };
+    let mut mined = Trainer::new(small_model(), mined_cfg.clone(), &seqs, &train).unwrap();
+    let mined_logs: Vec<_> = (0..4).map(|_| mined.step().unwrap()).collect();
+    assert!(
+        mined_logs
+            .iter()
+            .all(|l| l.loss.is_finite() && l.loss > 0.0)
+    );
+    assert_ne!(mined_logs, logs, "mining changed no batch");
+    let dir = tempfile::tempdir().unwrap();
+    let mut first = Trainer::new(small_model(), mined_cfg.clone(), &seqs, &train).unwrap();
+    first.step().unwrap();
+    first.save(dir.path(), "latest", BTreeMap::new()).unwrap();
+    let mut resumed = Trainer::resume(dir.path(), "latest", mined_cfg, &seqs, &train).unwrap();
+    assert_eq!(
+        resumed.step().unwrap(),
+        mined_logs[1],
+        "mined: the same loss"
+    );
+    // One place has no negative; a town of 200 m holds no 100 places 10 m
+    // apart.
+    let with = |loss| TrainConfig {
         loss,
-        mining_every_epochs: mining,
         ..train_cfg()
     };
     let one = tdfa::Loss::InBatch {
         places: 1,
         temperature: 0.1,
     };
-    assert!(Trainer::new(small_model(), with(one, None), &seqs, &train).is_err());
-    assert!(Trainer::new(small_model(), with(cfg.loss, Some(1)), &seqs, &train).is_err());
+    assert!(Trainer::new(small_model(), with(one), &seqs, &train).is_err());
     let many = tdfa::Loss::InBatch {
         places: 100,
         temperature: 0.1,
     };
-    let mut crowded = Trainer::new(small_model(), with(many, None), &seqs, &train).unwrap();
+    let mut crowded = Trainer::new(small_model(), with(many), &seqs, &train).unwrap();
     let e = crowded.step().unwrap_err().to_string();
     assert!(e.contains("no batch of 100 places"), "{e}");
 }

@@ -214,4 +214,64 @@ fn pairs_for_in_batch_negatives_are_positives_and_every_other_pair_is_a_negative
     // Same seed, same batch.
     let a = sampler.sample_pairs(4, &mut scan_rng(9, 0));
     assert_eq!(a, sampler.sample_pairs(4, &mut scan_rng(9, 0)));
+    // Without a miner the mined sampler is the plain one, draw for draw.
+    assert_eq!(a, sampler.sample_pairs_mined(4, &mut scan_rng(9, 0), None));
+
+    // A miner that calls nearer scans of 1-1 harder: a mined batch's
+    // queries come from the miner's rows, still fit together, and each
+    // after the first is the hardest of its pool, so the batch lies closer
+    // together along 1-1 than random batches do.
+    let rows: Vec<usize> = (0..200).collect();
+    let spread = |pairs: &[[FrameRef; 2]]| {
+        let scans: Vec<usize> = pairs.iter().map(|p| p[0].scan).collect();
+        scans.iter().max().unwrap() - scans.iter().min().unwrap()
+    };
+    let (mut mined_spread, mut random_spread) = (0, 0);
+    for seed in 0..20 {
+        let mined = sampler
+            .sample_pairs_mined(3, &mut scan_rng(seed, 1), Some((&Nearer, &rows)))
+            .expect("room for 3 places");
+        for (k, &[q, p]) in mined.iter().enumerate() {
+            assert_eq!(q.sequence, 0, "a query from the rows");
+            assert!(pose(p).planar_distance(pose(q)) <= 5.0);
+            for &[a, b] in &mined[k + 1..] {
+                for (x, y) in [(q, a), (q, b), (p, a), (p, b)] {
+                    assert!(negative(x, y), "{x:?} {y:?}");
+                }
+            }
+        }
+        mined_spread += spread(&mined);
+        let random = sampler
+            .sample_pairs_mined(3, &mut scan_rng(seed, 1), Some((&Unmined, &rows)))
+            .unwrap();
+        random_spread += spread(&random);
+    }
+    assert!(
+        mined_spread * 2 < random_spread,
+        "mined {mined_spread}, random {random_spread}"
+    );
+    // No rows, no batch.
+    assert!(
+        sampler
+            .sample_pairs_mined(2, &mut scan_rng(1, 1), Some((&Nearer, &[])))
+            .is_none()
+    );
+}
+
+/// Scans of one sequence nearer each other are harder negatives.
+struct Nearer;
+
+impl NegativeMiner for Nearer {
+    fn hardness(&self, query: FrameRef, candidate: FrameRef) -> f64 {
+        -(query.scan as f64 - candidate.scan as f64).abs()
+    }
+}
+
+/// Every candidate alike: the pool's first that fits is taken.
+struct Unmined;
+
+impl NegativeMiner for Unmined {
+    fn hardness(&self, _query: FrameRef, _candidate: FrameRef) -> f64 {
+        0.0
+    }
 }
