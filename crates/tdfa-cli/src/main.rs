@@ -42,15 +42,17 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Simulate a dataset of 4D radar traversals (tiny, demo, paper, or
-    /// train: a world of training-only towns to merge beside another).
+    /// Simulate a dataset of 4D radar traversals (tiny, demo, paper;
+    /// train: a world of training-only towns to merge beside another;
+    /// validation: towns whose revisits join the validation split).
     ///
     /// Example: tdfa simulate --preset train --towns 24 --out target/train-world
     Simulate {
-        /// The preset: tiny, demo, paper or train.
+        /// The preset: tiny, demo, paper, train or validation.
         #[arg(long, default_value = "demo")]
         preset: String,
-        /// With `--preset train`: how many towns (default 12).
+        /// With `--preset train` or `validation`: how many towns
+        /// (default 12 and 4).
         #[arg(long)]
         towns: Option<u32>,
         /// The dataset folder to write.
@@ -288,14 +290,17 @@ fn run(command: Command) -> Result<()> {
             seed,
         } => {
             let Some(mut cfg) = SimConfig::preset(&preset) else {
-                bail!("unknown preset `{preset}` (tiny, demo, paper, train)");
+                bail!("unknown preset `{preset}` (tiny, demo, paper, train, validation)");
             };
             match (towns, preset.as_str()) {
                 (None, _) => {}
                 (Some(0), _) => bail!("--towns must be at least 1"),
                 (Some(n), "train") => cfg = SimConfig::train_world(n),
+                (Some(n), "validation") => cfg = SimConfig::validation_world(n),
                 (Some(_), _) => {
-                    bail!("--towns is for --preset train (`{preset}` has its own towns)")
+                    bail!(
+                        "--towns is for --preset train or validation (`{preset}` has its own towns)"
+                    )
                 }
             }
             if let Some(seed) = seed {

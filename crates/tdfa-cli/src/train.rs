@@ -298,6 +298,11 @@ pub(crate) struct EvalArgs {
     /// Evaluate every n-th query of each set (the databases whole).
     #[arg(long, default_value_t = 1)]
     pub(crate) query_stride: usize,
+    /// Score the manifest's validation split (what picks a run's `best`)
+    /// instead of the test sets, to compare checkpoints without touching
+    /// the test queries.
+    #[arg(long, conflicts_with = "verify")]
+    pub(crate) validation: bool,
     /// Also score with geometric verification (both reports, and the
     /// accepted closures' pose errors).
     #[command(flatten)]
@@ -329,15 +334,30 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
             ", whitening left off"
         }
     };
+    let m = ds.manifest();
+    let (plan, split) = if a.validation {
+        if m.validation.is_empty() {
+            bail!(
+                "{}: the manifest has no validation split (its `validation` list is empty)",
+                dataset.display()
+            );
+        }
+        let plan = tdfa::eval::EvalPlan::with_split(
+            &seqs,
+            &m.train_only_scenarios,
+            tdfa::data::Split::Validation(&m.validation),
+            tdfa::data::Radii::default(),
+            a.query_stride,
+        );
+        (plan, ", validation split")
+    } else {
+        let plan =
+            tdfa::eval::EvalPlan::test_sets(&seqs, m, tdfa::data::Radii::default(), a.query_stride);
+        (plan, "")
+    };
     let title = format!(
-        "TDFANet ({name}{label}{whitening}) on {}",
+        "TDFANet ({name}{label}{whitening}) on {}{split}",
         dataset.display()
-    );
-    let plan = tdfa::eval::EvalPlan::test_sets(
-        &seqs,
-        ds.manifest(),
-        tdfa::data::Radii::default(),
-        a.query_stride,
     );
     // The front end seeded as a run of seed 0 seeds it.
     let mut bars = crate::progress::Bars::new("tdfa eval");

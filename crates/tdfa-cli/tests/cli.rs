@@ -82,7 +82,10 @@ fn simulate_then_render_writes_a_dataset_and_a_png() {
         .output()
         .expect("run");
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("--towns is for --preset train"));
+    assert!(
+        String::from_utf8_lossy(&out.stderr)
+            .contains("--towns is for --preset train or validation")
+    );
 }
 
 #[test]
@@ -215,6 +218,54 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
             "{text}"
         );
     }
+
+    // `--validation` scores the validation split alone: an error where
+    // the manifest has none, the towns of a validation world where it has.
+    let eval_validation = |dataset: &Path| {
+        Command::new(exe)
+            .args(["eval", "--validation", "--json", "--query-stride", "8"])
+            .args(["--checkpoint", "latest", "--dataset"])
+            .arg(dataset)
+            .arg("--run")
+            .arg(&runs)
+            .output()
+            .expect("run tdfa")
+    };
+    let out = eval_validation(&data);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no validation split"));
+    let val = dir.path().join("validation-world");
+    let out = Command::new(exe)
+        .args([
+            "simulate",
+            "--preset",
+            "validation",
+            "--towns",
+            "1",
+            "--out",
+        ])
+        .arg(&val)
+        .output()
+        .expect("run");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = eval_validation(&val);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let sets: Vec<String> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).expect("a JSON line");
+            v["set"].as_str().expect("set").to_string()
+        })
+        .collect();
+    assert_eq!(sets, ["1-2", "All"]);
 
     // `tdfa whiten` saves a whitened copy under another name, never over
     // the original.

@@ -264,6 +264,9 @@ impl Default for TrafficConfig {
 /// Towns of the `train` preset by default.
 pub const TRAIN_WORLD_TOWNS: u32 = 12;
 
+/// Towns of the `validation` preset by default.
+pub const VALIDATION_WORLD_TOWNS: u32 = 4;
+
 /// The change of a revisit after a long interval (the `paper` world's
 /// 3-3): twice a drive at another time's.
 pub const LONG_INTERVAL_CHANGE: f64 = 2.0;
@@ -298,15 +301,17 @@ impl SimConfig {
             .collect()
     }
 
-    /// A preset by name: `tiny`, `demo`, `paper` or `train` (its
+    /// A preset by name: `tiny`, `demo`, `paper`, `train` (its
     /// [`TRAIN_WORLD_TOWNS`] towns; [`SimConfig::train_world`] for
-    /// another count).
+    /// another count) or `validation` ([`VALIDATION_WORLD_TOWNS`];
+    /// [`SimConfig::validation_world`]).
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "tiny" => Some(Self::tiny()),
             "demo" => Some(Self::demo()),
             "paper" => Some(Self::paper()),
             "train" => Some(Self::train_world(TRAIN_WORLD_TOWNS)),
+            "validation" => Some(Self::validation_world(VALIDATION_WORLD_TOWNS)),
             _ => None,
         }
     }
@@ -319,19 +324,19 @@ impl SimConfig {
     /// --renumber-scenarios`) to train on many towns while that world's
     /// test towns stay unseen.
     pub fn train_world(towns: u32) -> Self {
-        let three = traversals(&[
-            (Direction::Forward, 0, 1.0),
-            (Direction::Forward, 1, 1.0),
-            (Direction::Forward, 2, LONG_INTERVAL_CHANGE),
-        ]);
-        let scenarios: Vec<ScenarioSpec> = (1..=towns)
-            .map(|s| ScenarioSpec {
-                scenario: s,
-                traversals: three.clone(),
-                train_only: true,
-            })
-            .collect();
-        let train = scenarios
+        let cfg = Self::towns_world(
+            "train",
+            9001,
+            towns,
+            &[
+                (Direction::Forward, 0, 1.0),
+                (Direction::Forward, 1, 1.0),
+                (Direction::Forward, 2, LONG_INTERVAL_CHANGE),
+            ],
+            true,
+        );
+        let train = cfg
+            .scenarios
             .iter()
             .flat_map(|s| {
                 s.traversals
@@ -339,14 +344,58 @@ impl SimConfig {
                     .map(move |t| format!("{}-{}", s.scenario, t.traversal))
             })
             .collect();
-        let demo = Self::demo();
+        Self { train, ..cfg }
+    }
+
+    /// A world to pick checkpoints on, never to train or score on:
+    /// `towns` towns of the demo's streets and sensor, each driven twice
+    /// forward (x-2 a revisit at another time against the database x-1,
+    /// as the demo's test sets are), every x-2 in the validation split,
+    /// from a seed of its own (none of its towns is a demo, paper or
+    /// train town). Merged beside an evaluation and a training world, its
+    /// towns join the validation split (the demo's one town, 5-2, ranks
+    /// checkpoints by about a hundred queries), so that `best` is chosen
+    /// on several unseen towns.
+    pub fn validation_world(towns: u32) -> Self {
+        let cfg = Self::towns_world(
+            "validation",
+            9002,
+            towns,
+            &[(Direction::Forward, 0, 1.0), (Direction::Forward, 1, 1.0)],
+            false,
+        );
+        let validation = cfg
+            .scenarios
+            .iter()
+            .map(|s| format!("{}-2", s.scenario))
+            .collect();
+        Self { validation, ..cfg }
+    }
+
+    /// `towns` towns numbered from 1 with the demo's streets, sensor,
+    /// driving and traffic, each driven by `specs`; no split yet.
+    fn towns_world(
+        name: &str,
+        seed: u64,
+        towns: u32,
+        specs: &[(Direction, u32, f64)],
+        train_only: bool,
+    ) -> Self {
+        let each = traversals(specs);
+        let scenarios = (1..=towns)
+            .map(|s| ScenarioSpec {
+                scenario: s,
+                traversals: each.clone(),
+                train_only,
+            })
+            .collect();
         Self {
-            name: "train".into(),
-            seed: 9001,
+            name: name.into(),
+            seed,
             scenarios,
-            train,
+            train: vec![],
             validation: vec![],
-            ..demo
+            ..Self::demo()
         }
     }
 

@@ -37,7 +37,8 @@ use tdfa_radar::random::scan_rng;
 
 pub use config::{
     ANGLE_NOISE_FACTOR_RANGE, Direction, DrivingConfig, LONG_INTERVAL_CHANGE, ScenarioSpec,
-    SensorConfig, SimConfig, TRAIN_WORLD_TOWNS, TrafficConfig, TraversalSpec, WorldConfig,
+    SensorConfig, SimConfig, TRAIN_WORLD_TOWNS, TrafficConfig, TraversalSpec,
+    VALIDATION_WORLD_TOWNS, WorldConfig,
 };
 pub use world::World;
 

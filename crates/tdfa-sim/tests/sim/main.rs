@@ -274,6 +274,38 @@ fn the_train_world_is_many_training_only_towns_none_of_them_a_demo_or_paper_town
 }
 
 #[test]
+fn the_validation_world_is_unseen_towns_whose_revisits_are_all_validation() {
+    let cfg = SimConfig::validation_world(3);
+    cfg.validate().expect("valid");
+    assert_eq!(cfg.scenarios.len(), 3);
+    assert!(cfg.scenarios.iter().all(|s| {
+        !s.train_only
+            && s.traversals.len() == 2
+            && s.traversals
+                .iter()
+                .all(|t| t.direction == tdfa_sim::Direction::Forward)
+    }));
+    assert!(cfg.train.is_empty() && cfg.reverse().is_empty());
+    assert_eq!(cfg.validation, ["1-2", "2-2", "3-2"]);
+    let named = SimConfig::preset("validation").expect("validation");
+    assert_eq!(
+        named.scenarios.len(),
+        tdfa_sim::VALIDATION_WORLD_TOWNS as usize
+    );
+    // Its towns are no other preset's, the train world's included.
+    let town = |c: &SimConfig| tdfa_sim::generate_world(c, 1).nodes;
+    for other in [
+        SimConfig::demo(),
+        SimConfig::paper(),
+        SimConfig::train_world(1),
+    ] {
+        assert_ne!(town(&cfg), town(&other), "{}", other.name);
+    }
+    assert_eq!(cfg.world, SimConfig::demo().world);
+    assert_eq!(cfg.sensor, SimConfig::demo().sensor);
+}
+
+#[test]
 fn the_paper_worlds_3_3_is_a_forward_revisit_with_at_least_twice_3_2s_change() {
     let cfg = SimConfig::paper();
     cfg.validate().expect("valid");
