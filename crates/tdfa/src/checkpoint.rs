@@ -95,6 +95,22 @@ pub struct CheckpointMeta {
     /// cache (the `state.mining` tensor) was computed at.
     #[serde(default)]
     pub mining_epoch: Option<usize>,
+    /// The split its `recall@1` metric was measured on (absent: not
+    /// recorded, as in checkpoints written before it was), so that a run
+    /// resumed on another split does not compare recalls of two splits.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub validation: Option<ValidationSplit>,
+}
+
+/// Which queries a validation Recall@1 was measured on.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ValidationSplit {
+    /// The validation sequences (empty: the test queries, for a dataset
+    /// without a validation split).
+    pub sequences: Vec<String>,
+    /// Every this many-th query was scored.
+    pub query_stride: usize,
 }
 
 /// A `ChaCha8Rng`'s position, to continue its stream exactly.
@@ -373,6 +389,20 @@ fn read_sidecar(dir: &Path, name: &str) -> Result<Sidecar> {
 /// What checkpoint `name` in `dir` says, without reading its weights.
 pub fn read_meta(dir: &Path, name: &str) -> Result<CheckpointMeta> {
     Ok(read_sidecar(dir, name)?.meta)
+}
+
+/// Rewrites what checkpoint `name` in `dir` says (its metrics, say) and
+/// keeps its weights: the sidecar is replaced atomically, still naming
+/// the same weights file, length and hash.
+pub fn rewrite_meta(dir: &Path, name: &str, meta: &CheckpointMeta) -> Result<()> {
+    let sidecar = Sidecar {
+        meta: meta.clone(),
+        ..read_sidecar(dir, name)?
+    };
+    let json = serde_json::to_vec_pretty(&sidecar)
+        .map_err(|e| Error::Checkpoint(format!("serialising the sidecar: {e}")))?;
+    tdfa_data::fsutil::write_atomic(&sidecar_path(dir, name), &json)?;
+    Ok(())
 }
 
 /// Loads checkpoint `name` from `dir` onto `device`.

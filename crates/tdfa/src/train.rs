@@ -12,7 +12,7 @@ use tdfa_radar::random::{scan_rng, uniform, uniform_index, uniform01};
 use tdfa_radar::{RadarScan, RigidTransform};
 use tdfa_retrieval::{Report, Whitening};
 
-use crate::checkpoint::{self, CheckpointMeta, RngState};
+use crate::checkpoint::{self, CheckpointMeta, RngState, ValidationSplit};
 use crate::eval::{EvalPlan, descriptor_report};
 use crate::inference::{describe_frames, front_ends, window};
 use crate::init::seeded_var_builder;
@@ -251,6 +251,17 @@ pub struct FitData<'a> {
     pub validate: bool,
     /// Every how many queries one is evaluated.
     pub query_stride: usize,
+}
+
+/// Recall@1 of a validation report's "All" set (its one set where it has
+/// no "All").
+fn recall_at_1(report: &Report) -> Option<f64> {
+    let all = report
+        .sets
+        .iter()
+        .find(|s| s.name == "All")
+        .or(report.sets.first());
+    all.and_then(|s| s.evaluation.recall.first().copied())
 }
 
 /// One step's record.
@@ -578,6 +589,18 @@ impl Trainer {
         name: &str,
         metrics: std::collections::BTreeMap<String, f64>,
     ) -> Result<PathBuf> {
+        self.save_validated(dir, name, metrics, None)
+    }
+
+    /// [`Self::save`], saying which split the metrics' `recall@1` was
+    /// measured on.
+    fn save_validated(
+        &self,
+        dir: &Path,
+        name: &str,
+        metrics: std::collections::BTreeMap<String, f64>,
+        validation: Option<&ValidationSplit>,
+    ) -> Result<PathBuf> {
         let meta = CheckpointMeta {
             config_toml: self.model_cfg.to_toml()?,
             epoch: self.epoch(),
@@ -586,6 +609,7 @@ impl Trainer {
             rng: RngState::of(&self.rng),
             metrics,
             mining_epoch: self.mining.as_ref().map(|m| m.epoch),
+            validation: validation.cloned(),
         };
         let mut state = std::collections::BTreeMap::new();
         if let Some(w) = self.frozen.whitening() {
@@ -664,7 +688,12 @@ impl Trainer {
     /// Recall@1 of the "All" set
     /// on every `query_stride`-th query of the validation split, or of the
     /// test queries where the dataset has none). After each epoch it saves the
-    /// `latest` checkpoint in `dir`, and `best` when Recall@1 improved.
+    /// `latest` checkpoint in `dir`, and `best` when Recall@1 improved;
+    /// each says which split it was validated on. A resumed run whose
+    /// `best` was validated on another split (or stride, or on a split not
+    /// recorded) scores that `best` again on this one first, rewrites its
+    /// sidecar and logs a `best_validated_again` record, so that `best`
+    /// is always the winner of one split.
     /// Steps and validation are reported to `progress` (phases
     /// `"training"`, in steps, and `"describing"`).
     pub fn fit(
@@ -676,10 +705,41 @@ impl Trainer {
         progress: &mut dyn Progress,
     ) -> Result<Option<f64>> {
         let io = |e: std::io::Error| Error::Checkpoint(format!("writing the training log: {e}"));
-        // A resumed run keeps the best it had.
-        let mut best: Option<f64> = checkpoint::read_meta(dir, "best")
-            .ok()
-            .and_then(|m| m.metrics.get("recall@1").copied());
+        let validation = data.validate.then(|| {
+            let split = if data.validation.is_empty() {
+                tdfa_data::Split::ALL_TESTS
+            } else {
+                tdfa_data::Split::Validation(data.validation)
+            };
+            let plan = EvalPlan::with_split(
+                data.sequences,
+                data.train_only_scenarios,
+                split,
+                self.cfg.tuple.radii,
+                data.query_stride,
+            );
+            let key = ValidationSplit {
+                sequences: data.validation.to_vec(),
+                query_stride: data.query_stride,
+            };
+            (plan, key)
+        });
+        // A resumed run keeps the best it had, scored again where it was
+        // chosen on another split.
+        let mut best = match (&validation, checkpoint::read_meta(dir, "best")) {
+            (_, Err(_)) => None,
+            (Some((plan, key)), Ok(meta)) if meta.validation.as_ref() != Some(key) => {
+                let recall = self.validate_best_again(dir, meta, plan, key, progress)?;
+                let line = serde_json::json!({
+                    "kind": "best_validated_again", "step": self.step,
+                    "recall@1": recall, "validated_on": key.sequences,
+                    "query_stride": key.query_stride,
+                });
+                writeln!(log, "{line}").map_err(io)?;
+                recall
+            }
+            (_, Ok(meta)) => meta.metrics.get("recall@1").copied(),
+        };
         let total = epochs * self.cfg.steps_per_epoch;
         while self.epoch() < epochs {
             let epoch = self.epoch();
@@ -700,28 +760,11 @@ impl Trainer {
             self.refit_whitening()?;
             let mean = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
             let mut metrics = std::collections::BTreeMap::from([("loss".to_string(), mean)]);
-            let recall = if data.validate {
-                let split = if data.validation.is_empty() {
-                    tdfa_data::Split::ALL_TESTS
-                } else {
-                    tdfa_data::Split::Validation(data.validation)
-                };
-                let plan = EvalPlan::with_split(
-                    data.sequences,
-                    data.train_only_scenarios,
-                    split,
-                    self.cfg.tuple.radii,
-                    data.query_stride,
-                );
-                let report = self.evaluate_plan(&plan, "validation", progress)?;
-                let all = report
-                    .sets
-                    .iter()
-                    .find(|s| s.name == "All")
-                    .or(report.sets.first());
-                all.and_then(|s| s.evaluation.recall.first().copied())
-            } else {
-                None
+            let recall = match &validation {
+                Some((plan, _)) => {
+                    recall_at_1(&self.evaluate_plan(plan, "validation", progress)?)
+                }
+                None => None,
             };
             if let Some(r) = recall {
                 metrics.insert("recall@1".to_string(), r);
@@ -737,15 +780,41 @@ impl Trainer {
                 "end_secs": started.elapsed().as_secs_f64() - train_secs,
             });
             writeln!(log, "{line}").map_err(io)?;
-            self.save(dir, "latest", metrics.clone())?;
+            let key = validation.as_ref().map(|(_, key)| key);
+            self.save_validated(dir, "latest", metrics.clone(), key)?;
             if let Some(r) = recall
                 && best.is_none_or(|b| r > b)
             {
                 best = Some(r);
-                self.save(dir, "best", metrics)?;
+                self.save_validated(dir, "best", metrics, key)?;
             }
         }
         Ok(best)
+    }
+
+    /// The `best` checkpoint of `dir` (whose sidecar says `meta`) scored
+    /// on `plan`, the split `key`, with this trainer's front ends (as its
+    /// own validation is), and its sidecar rewritten to say so: the
+    /// Recall@1 that a later epoch must beat.
+    fn validate_best_again(
+        &self,
+        dir: &Path,
+        mut meta: CheckpointMeta,
+        plan: &EvalPlan,
+        key: &ValidationSplit,
+        progress: &mut dyn Progress,
+    ) -> Result<Option<f64>> {
+        let best = crate::Describer::from_checkpoint(dir, "best")?;
+        let all = describe_frames(best.net(), &self.fronts, &plan.frames, 8, progress)?;
+        let dim = self.model_cfg.stpdfa.descriptor_dim;
+        let recall = recall_at_1(&descriptor_report("best", plan, &all, dim)?);
+        match recall {
+            Some(r) => meta.metrics.insert("recall@1".to_string(), r),
+            None => meta.metrics.remove("recall@1"),
+        };
+        meta.validation = Some(key.clone());
+        checkpoint::rewrite_meta(dir, "best", &meta)?;
+        Ok(recall)
     }
 
     /// A hash of every variable's bytes, in name order (FNV-1a): equal

@@ -58,6 +58,7 @@ fn meta(step: usize, rng: &tdfa::radar::ChaCha8Rng) -> CheckpointMeta {
         rng: RngState::of(rng),
         metrics: BTreeMap::from([("recall@1".to_string(), 42.5)]),
         mining_epoch: None,
+        validation: None,
     }
 }
 

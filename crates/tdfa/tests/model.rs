@@ -362,6 +362,7 @@ fn a_net_loaded_from_a_checkpoint_tracks_nothing_and_describes_as_the_trained_on
         rng: tdfa::checkpoint::RngState::of(&tdfa::radar::scan_rng(0, 0)),
         metrics: Default::default(),
         mining_epoch: None,
+        validation: None,
     };
     let dir = tempfile::tempdir().unwrap();
     tdfa::checkpoint::save(dir.path(), "latest", &vars, &adam, &meta).unwrap();

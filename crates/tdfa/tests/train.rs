@@ -140,6 +140,104 @@ fn fit_logs_every_step_and_epoch_and_keeps_latest_and_best() {
 }
 
 #[test]
+fn a_run_resumed_on_another_validation_split_scores_its_best_again_first() {
+    use tdfa::checkpoint::{ValidationSplit, read_meta, rewrite_meta};
+    let seqs = sequences();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        steps_per_epoch: 2,
+        ..train_cfg()
+    };
+    let data = |query_stride| tdfa::FitData {
+        sequences: &seqs,
+        train_only_scenarios: &[],
+        validation: &[],
+        validate: true,
+        query_stride,
+    };
+    let split = |query_stride| ValidationSplit {
+        sequences: vec![],
+        query_stride,
+    };
+    let mut trainer = Trainer::new(small_model(), cfg.clone(), &seqs, &[0]).unwrap();
+    trainer
+        .fit(
+            1,
+            dir.path(),
+            &data(10),
+            &mut Vec::new(),
+            &mut tdfa::NoProgress,
+        )
+        .unwrap();
+    let chosen = read_meta(dir.path(), "best").unwrap();
+    assert_eq!(chosen.validation, Some(split(10)));
+    assert_eq!(
+        read_meta(dir.path(), "latest").unwrap().validation,
+        Some(split(10))
+    );
+    let recall = chosen.metrics["recall@1"];
+    // What an independent evaluation of `best` on `stride` gives.
+    let independent = |stride| {
+        let best = Trainer::resume(dir.path(), "best", cfg.clone(), &seqs, &[0]).unwrap();
+        let plan = tdfa::eval::EvalPlan::with_split(
+            &seqs,
+            &[],
+            tdfa::data::Split::ALL_TESTS,
+            cfg.tuple.radii,
+            stride,
+        );
+        let report = best
+            .evaluate_plan(&plan, "v", &mut tdfa::NoProgress)
+            .unwrap();
+        let all = report.sets.iter().find(|s| s.name == "All").unwrap();
+        all.evaluation.recall[0]
+    };
+    assert_eq!(independent(10), recall);
+    // Resumed on the same split, nothing is scored again.
+    let fit = |stride| {
+        let mut log = Vec::new();
+        Trainer::resume(dir.path(), "latest", cfg.clone(), &seqs, &[0])
+            .unwrap()
+            .fit(
+                1,
+                dir.path(),
+                &data(stride),
+                &mut log,
+                &mut tdfa::NoProgress,
+            )
+            .unwrap();
+        String::from_utf8(log).unwrap()
+    };
+    assert_eq!(fit(10), "");
+    // On another stride, `best` is scored again on it first, and its
+    // sidecar says so; the weights stay the checkpoint's.
+    let weights = chosen.step;
+    let log = fit(3);
+    let record: serde_json::Value = serde_json::from_str(log.trim()).unwrap();
+    assert_eq!(record["kind"], "best_validated_again", "{log}");
+    let again = read_meta(dir.path(), "best").unwrap();
+    assert_eq!(again.validation, Some(split(3)));
+    assert_eq!(again.metrics["recall@1"], independent(3));
+    assert_eq!(record["recall@1"], again.metrics["recall@1"]);
+    assert_eq!(again.step, weights);
+    assert!(tdfa::Describer::from_checkpoint(dir.path(), "best").is_ok());
+    // A `best` that does not say its split (written before the field was)
+    // is scored again too, and on its first split gives what it was
+    // chosen with.
+    rewrite_meta(
+        dir.path(),
+        "best",
+        &tdfa::checkpoint::CheckpointMeta {
+            validation: None,
+            ..chosen.clone()
+        },
+    )
+    .unwrap();
+    assert!(fit(10).contains("best_validated_again"));
+    assert_eq!(read_meta(dir.path(), "best").unwrap(), chosen);
+}
+
+#[test]
 fn hard_negative_mining_changes_training_and_resumes_exactly() {
     let seqs = sequences();
     // One traversal, and at most 60 of its ~200 frames a refresh (each
