@@ -221,44 +221,41 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
 
     // `--validation` scores the validation split alone: an error where
     // the manifest has none, the towns of a validation world where it has.
-    let eval_validation = |dataset: &Path| {
-        Command::new(exe)
-            .args(["eval", "--validation", "--json", "--query-stride", "8"])
-            .args(["--checkpoint", "latest", "--dataset"])
-            .arg(dataset)
-            .arg("--run")
-            .arg(&runs)
-            .output()
-            .expect("run tdfa")
-    };
-    let out = eval_validation(&data);
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("no validation split"));
-    let val = dir.path().join("validation-world");
-    let out = Command::new(exe)
-        .args([
-            "simulate",
-            "--preset",
-            "validation",
-            "--towns",
-            "1",
-            "--out",
+    let (runs_s, val) = (
+        runs.to_str().expect("a UTF-8 path"),
+        dir.path().join("validation-world"),
+    );
+    let val_s = val.to_str().expect("a UTF-8 path");
+    let eval_validation = |dataset: &str| {
+        tdfa(&[
+            "eval",
+            "--validation",
+            "--json",
+            "--query-stride",
+            "8",
+            "--checkpoint",
+            "latest",
+            "--dataset",
+            dataset,
+            "--run",
+            runs_s,
         ])
-        .arg(&val)
-        .output()
-        .expect("run");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let out = eval_validation(&val);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let sets: Vec<String> = String::from_utf8_lossy(&out.stdout)
+    };
+    let (ok, _, stderr) = eval_validation(data.to_str().expect("a UTF-8 path"));
+    assert!(!ok && stderr.contains("no validation split"), "{stderr}");
+    let (ok, _, stderr) = tdfa(&[
+        "simulate",
+        "--preset",
+        "validation",
+        "--towns",
+        "1",
+        "--out",
+        val_s,
+    ]);
+    assert!(ok, "{stderr}");
+    let (ok, stdout, stderr) = eval_validation(val_s);
+    assert!(ok, "{stderr}");
+    let sets: Vec<String> = stdout
         .lines()
         .map(|l| {
             let v: serde_json::Value = serde_json::from_str(l).expect("a JSON line");
