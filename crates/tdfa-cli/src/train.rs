@@ -334,25 +334,18 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
             ", whitening left off"
         }
     };
-    let m = ds.manifest();
+    let (m, radii) = (ds.manifest(), tdfa::data::Radii::default());
     let (plan, split) = if a.validation {
-        if m.validation.is_empty() {
+        let Some(plan) = tdfa::eval::EvalPlan::validation_sets(&seqs, m, radii, a.query_stride)
+        else {
             bail!(
                 "{}: the manifest has no validation split (its `validation` list is empty)",
                 dataset.display()
             );
-        }
-        let plan = tdfa::eval::EvalPlan::with_split(
-            &seqs,
-            &m.train_only_scenarios,
-            tdfa::data::Split::Validation(&m.validation),
-            tdfa::data::Radii::default(),
-            a.query_stride,
-        );
+        };
         (plan, ", validation split")
     } else {
-        let plan =
-            tdfa::eval::EvalPlan::test_sets(&seqs, m, tdfa::data::Radii::default(), a.query_stride);
+        let plan = tdfa::eval::EvalPlan::test_sets(&seqs, m, radii, a.query_stride);
         (plan, "")
     };
     let title = format!(

@@ -354,7 +354,8 @@ impl SimConfig {
     /// from a seed of its own (none of its towns is a demo, paper or
     /// train town). Merged beside an evaluation and a training world, its
     /// towns join the validation split (the demo's one town, 5-2, ranks
-    /// checkpoints by about a hundred queries), so that `best` is chosen
+    /// checkpoints by 202 queries at the shipped model's stride 2), so
+    /// that `best` is chosen
     /// on several unseen towns.
     pub fn validation_world(towns: u32) -> Self {
         let cfg = Self::towns_world(

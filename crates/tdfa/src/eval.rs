@@ -80,19 +80,40 @@ impl EvalPlan {
         radii: Radii,
         query_stride: usize,
     ) -> Option<(Self, &'static str)> {
-        let (names, what) = if manifest.validation.is_empty() {
-            (&manifest.train, "the training sequences' revisits")
-        } else {
-            (&manifest.validation, "the validation split")
+        let (plan, what) = match Self::validation_sets(sequences, manifest, radii, query_stride) {
+            Some(plan) => (plan, "the validation split"),
+            None => (
+                Self::with_split(
+                    sequences,
+                    &manifest.train_only_scenarios,
+                    Split::Validation(&manifest.train),
+                    radii,
+                    query_stride,
+                ),
+                "the training sequences' revisits",
+            ),
         };
-        let plan = Self::with_split(
-            sequences,
-            &manifest.train_only_scenarios,
-            Split::Validation(names),
-            radii,
-            query_stride,
-        );
         (plan.queries() > 0).then_some((plan, what))
+    }
+
+    /// The manifest's validation split alone (what picks a run's `best`),
+    /// its queries against their scenarios' databases; `None` when the
+    /// manifest has none.
+    pub fn validation_sets(
+        sequences: &[Sequence],
+        manifest: &tdfa_data::Manifest,
+        radii: Radii,
+        query_stride: usize,
+    ) -> Option<Self> {
+        (!manifest.validation.is_empty()).then(|| {
+            Self::with_split(
+                sequences,
+                &manifest.train_only_scenarios,
+                Split::Validation(&manifest.validation),
+                radii,
+                query_stride,
+            )
+        })
     }
 
     /// The plan of one split of `sequences`: the test sets without the

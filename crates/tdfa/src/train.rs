@@ -675,7 +675,18 @@ impl Trainer {
         title: &str,
         progress: &mut dyn Progress,
     ) -> Result<Report> {
-        let all = describe_frames(&self.frozen, &self.fronts, &plan.frames, 8, progress)?;
+        self.evaluate_net(&self.frozen, plan, title, progress)
+    }
+
+    /// `net` scored by `plan` on this trainer's front ends.
+    fn evaluate_net(
+        &self,
+        net: &TdfaNet,
+        plan: &EvalPlan,
+        title: &str,
+        progress: &mut dyn Progress,
+    ) -> Result<Report> {
+        let all = describe_frames(net, &self.fronts, &plan.frames, 8, progress)?;
         descriptor_report(title, plan, &all, self.model_cfg.stpdfa.descriptor_dim)
     }
 
@@ -805,9 +816,7 @@ impl Trainer {
         progress: &mut dyn Progress,
     ) -> Result<Option<f64>> {
         let best = crate::Describer::from_checkpoint(dir, "best")?;
-        let all = describe_frames(best.net(), &self.fronts, &plan.frames, 8, progress)?;
-        let dim = self.model_cfg.stpdfa.descriptor_dim;
-        let recall = recall_at_1(&descriptor_report("best", plan, &all, dim)?);
+        let recall = recall_at_1(&self.evaluate_net(best.net(), plan, "best", progress)?);
         match recall {
             Some(r) => meta.metrics.insert("recall@1".to_string(), r),
             None => meta.metrics.remove("recall@1"),
