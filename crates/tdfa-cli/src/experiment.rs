@@ -53,8 +53,9 @@ pub(crate) struct DemoArgs {
     /// the main one).
     #[arg(long)]
     pub(crate) held_out: bool,
-    /// The demo also scores the shipped model: the `best` checkpoint of
-    /// this run folder (trained on many towns, docs/results.md), skipped
+    /// The demo and `baselines` also score the shipped model: the `best`
+    /// checkpoint of this run folder (trained on many other towns,
+    /// docs/results.md), its row first, on the held-out world too; skipped
     /// with a message when it is not there.
     #[arg(long, default_value = SHIPPED_MODEL)]
     pub(crate) shipped: PathBuf,
@@ -344,7 +345,7 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
         }
         reports.push((method, report, t.elapsed().as_secs_f64()));
     }
-    if experiment == Experiment::Demo {
+    if matches!(experiment, Experiment::Demo | Experiment::Baselines) {
         shipped(
             a,
             &seqs,

@@ -1010,6 +1010,7 @@ fn the_experiments_train_and_score_every_variant_of_both_tables() {
         (
             "baselines",
             &[
+                "TDFANet shipped (step 1)",
                 "ScanContext",
                 "TDFANet, one scan (small)",
                 "plain sequential (small)",
@@ -1020,12 +1021,29 @@ fn the_experiments_train_and_score_every_variant_of_both_tables() {
         // Both tables in one folder: the second reuses the world and the
         // plain and full runs, and each keeps its own report.
         let out_dir = dir.path().join("tables");
+        // Table I also scores a shipped model (here the ablation's full
+        // run as a `best`) first; the ablation does not.
+        let shipped = dir.path().join("shipped");
+        if name == "baselines" {
+            let run = out_dir.join("runs/tdfanet");
+            std::fs::create_dir_all(&shipped).expect("mkdir");
+            for entry in std::fs::read_dir(&run).expect("run folder") {
+                let path = entry.expect("entry").path();
+                let file = path.file_name().expect("name").to_owned();
+                if file.to_string_lossy().starts_with("latest") {
+                    std::fs::copy(&path, shipped.join(&file)).expect("copy");
+                }
+            }
+            std::fs::copy(run.join("latest.json"), shipped.join("best.json")).expect("copy");
+        }
         let out = Command::new(exe)
             .args(["experiment", name, "--world", "tiny", "--epochs", "1"])
             .args(["--steps-per-epoch", "1", "--query-stride", "16", "--model"])
             .arg(&model)
             .arg("--out")
             .arg(&out_dir)
+            .arg("--shipped")
+            .arg(&shipped)
             .args(if name == "baselines" {
                 &["--held-out"][..]
             } else {
