@@ -164,6 +164,12 @@ enum Command {
     ///
     /// Example: tdfa whiten --dataset target/demo --run target/run --checkpoint best
     Whiten(train::WhitenArgs),
+    /// Write a checkpoint again for inference: its weights and whitening,
+    /// without the optimiser's moments and the mining cache (a run's
+    /// `best` is saved so already; `latest` keeps them for `--resume`).
+    ///
+    /// Example: tdfa export --run models/tiny-towns --checkpoint best
+    Export(train::ExportArgs),
     /// Check a dataset before training, or merge datasets converted apart.
     ///
     /// Example: tdfa dataset check target/demo
@@ -258,6 +264,7 @@ fn run(command: Command) -> Result<()> {
         Command::Train(a) => train::train(a),
         Command::Eval(a) => train::eval(&a),
         Command::Whiten(a) => train::whiten(&a),
+        Command::Export(a) => train::export(&a),
         Command::EgoVelocity(a) => ego::ego_velocity(&a),
         Command::Describe { source, out } => map::describe(&source, &out),
         Command::Map { command } => match command {

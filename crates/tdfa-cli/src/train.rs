@@ -575,15 +575,65 @@ pub(crate) fn whiten(a: &WhitenArgs) -> Result<()> {
         tuple: TupleConfig::tiny(),
         ..Default::default()
     };
-    let mut trainer = Trainer::resume(run, name, cfg, &seqs, &train)
+    let mut trainer = Trainer::from_weights(run, name, cfg, &seqs, &train)
         .with_context(|| format!("loading checkpoint `{name}` of {}", run.display()))?;
     let mut bars = crate::progress::Bars::new("tdfa whiten");
     trainer.fit_whitening(a.shrinkage, &mut bars)?;
-    let path = trainer.save(run, &save_as, meta.metrics)?;
+    let path = trainer.save_weights_only(run, &save_as, meta.metrics)?;
     println!(
         "whitened checkpoint `{name}` (step {}) on {} training frames: {}",
         meta.step,
         trainer.training_frame_count(),
+        path.display()
+    );
+    Ok(())
+}
+
+/// What `tdfa export` takes.
+#[derive(clap::Args)]
+pub(crate) struct ExportArgs {
+    /// The run folder with the checkpoint.
+    #[arg(long)]
+    pub(crate) run: PathBuf,
+    /// The checkpoint: best or latest (or a name `tdfa whiten` saved).
+    #[arg(long, default_value = "best")]
+    pub(crate) checkpoint: String,
+    /// The name to save it under (default: the checkpoint's own, which it
+    /// replaces).
+    #[arg(long = "as")]
+    pub(crate) save_as: Option<String>,
+    /// The folder to write it in (default: the run folder).
+    #[arg(long)]
+    pub(crate) out: Option<PathBuf>,
+}
+
+pub(crate) fn export(a: &ExportArgs) -> Result<()> {
+    let name = a.checkpoint.as_str();
+    crate::dataset::expect_folder(&a.run, "--run", RUN_FOLDER)?;
+    let out = a.out.clone().unwrap_or_else(|| a.run.clone());
+    let save_as = a.save_as.clone().unwrap_or_else(|| name.to_string());
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    // `latest` is what `--resume` continues: replacing it by its weights
+    // would end the run.
+    let same_folder = std::fs::canonicalize(&out).ok() == std::fs::canonicalize(&a.run).ok();
+    if save_as == "latest" && same_folder {
+        bail!(
+            "exporting over `latest` of {} would drop the optimiser moments `tdfa train --resume` continues from; give --as NAME or --out DIR",
+            a.run.display()
+        );
+    }
+    let before = tdfa::checkpoint::weights_bytes(&a.run, name)
+        .with_context(|| format!("reading checkpoint `{name}` of {}", a.run.display()))?;
+    let path = tdfa::checkpoint::export_weights_only(&a.run, name, &out, &save_as)
+        .with_context(|| format!("exporting checkpoint `{name}` of {}", a.run.display()))?;
+    let meta = tdfa::checkpoint::read_meta(&out, &save_as)?;
+    let after = tdfa::checkpoint::weights_bytes(&out, &save_as)?;
+    println!(
+        "exported `{name}` (step {}) of {} as `{save_as}`, weights and whitening only: {:.1} MB, was {:.1} MB: {}",
+        meta.step,
+        a.run.display(),
+        after as f64 / 1e6,
+        before as f64 / 1e6,
         path.display()
     );
     Ok(())

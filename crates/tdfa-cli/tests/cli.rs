@@ -286,6 +286,47 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("would overwrite"));
 
+    // `tdfa export` writes a checkpoint again without its moments:
+    // smaller, scored the same; never over the `latest` a run resumes.
+    let data_s = data.to_str().expect("a UTF-8 path");
+    let (ok, said, stderr) = tdfa(&[
+        "export",
+        "--run",
+        runs_s,
+        "--checkpoint",
+        "latest",
+        "--as",
+        "slim",
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(
+        said.contains("exported `latest` (step 2)") && said.contains("whitening only"),
+        "{said}"
+    );
+    let scored = |name: &str| {
+        let (ok, out, err) = tdfa(&[
+            "eval",
+            "--dataset",
+            data_s,
+            "--run",
+            runs_s,
+            "--checkpoint",
+            name,
+            "--json",
+            "--query-stride",
+            "8",
+        ]);
+        assert!(ok, "{err}");
+        out
+    };
+    assert_eq!(scored("slim"), scored("latest"));
+    let (ok, _, stderr) = tdfa(&["export", "--run", runs_s, "--checkpoint", "latest"]);
+    assert!(!ok);
+    assert!(
+        stderr.contains("would drop the optimiser moments"),
+        "{stderr}"
+    );
+
     // Descriptors of a sequence, a map of it, and the other looked up in it.
     let desc = dir.path().join("1-1.safetensors");
     let ok = |out: &std::process::Output| {

@@ -8,6 +8,11 @@
 //! sidecar pointing at the previous weights, so the previous checkpoint
 //! stays loadable; loading checks the weights against the sidecar's length
 //! and hash before reading them.
+//!
+//! A weights-only checkpoint ([`save_weights_only`], what a run keeps as
+//! `best`, and [`export_weights_only`]) holds the variables and the
+//! whitening, for inference: a quarter of the `tiny` model's full
+//! checkpoint once mining caches its descriptors.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -100,6 +105,13 @@ pub struct CheckpointMeta {
     /// resumed on another split does not compare recalls of two splits.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub validation: Option<ValidationSplit>,
+    /// Saved for inference ([`save_weights_only`], [`export_weights_only`]):
+    /// the model's variables and its whitening, without the optimiser's
+    /// moments or the mining cache, so training cannot continue from it
+    /// (`crate::Trainer::resume` refuses it; a run continues from its
+    /// `latest`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub weights_only: bool,
 }
 
 /// Which queries a validation Recall@1 was measured on.
@@ -254,7 +266,8 @@ pub fn save_with_state(
     state: &BTreeMap<String, Tensor>,
     meta: &CheckpointMeta,
 ) -> Result<PathBuf> {
-    write_checkpoint(dir, name, vars, optim, state, meta, None)
+    let tensors = training_tensors(vars, Some(optim), state)?;
+    write_checkpoint(dir, name, &tensors, meta, None)
 }
 
 /// [`save`], stopped at `interrupt` as a crash would stop it (for tests);
@@ -267,18 +280,71 @@ pub fn save_interrupted(
     meta: &CheckpointMeta,
     interrupt: Option<Interrupt>,
 ) -> Result<PathBuf> {
-    write_checkpoint(dir, name, vars, optim, &BTreeMap::new(), meta, interrupt)
+    let tensors = training_tensors(vars, Some(optim), &BTreeMap::new())?;
+    write_checkpoint(dir, name, &tensors, meta, interrupt)
 }
 
-fn write_checkpoint(
+/// Saves checkpoint `name` in `dir` for inference: the variables and the
+/// whitening of `state` (its other entries, the mining cache, are left
+/// out), no optimiser moments, the sidecar saying
+/// [`CheckpointMeta::weights_only`].
+pub fn save_weights_only(
     dir: &Path,
     name: &str,
     vars: &VarMap,
-    optim: &Adam,
     state: &BTreeMap<String, Tensor>,
     meta: &CheckpointMeta,
-    interrupt: Option<Interrupt>,
 ) -> Result<PathBuf> {
+    let tensors = training_tensors(vars, None, &inference_state(state))?;
+    write_checkpoint(dir, name, &tensors, &weights_only_meta(meta), None)
+}
+
+/// Writes checkpoint `name` of `dir` again as `as_name` in `out` (which
+/// may be `dir`, and `as_name` may be `name`: the sidecar's rename
+/// commits it), weights only as [`save_weights_only`] writes them: the
+/// same variables and whitening, so the same descriptors, without the
+/// optimiser's moments and the mining cache.
+pub fn export_weights_only(dir: &Path, name: &str, out: &Path, as_name: &str) -> Result<PathBuf> {
+    let loaded = load(dir, name, &Device::Cpu)?;
+    let mut tensors: BTreeMap<String, Tensor> = loaded.weights.into_iter().collect();
+    for (k, t) in inference_state(&loaded.state) {
+        tensors.insert(format!("{STATE}{k}"), t);
+    }
+    write_checkpoint(
+        out,
+        as_name,
+        &tensors,
+        &weights_only_meta(&loaded.meta),
+        None,
+    )
+}
+
+/// What of the trainer's state inference uses: the whitening.
+fn inference_state(state: &BTreeMap<String, Tensor>) -> BTreeMap<String, Tensor> {
+    state
+        .iter()
+        .filter(|(k, _)| [WHITENING_MEAN, WHITENING_PROJECTION].contains(&k.as_str()))
+        .map(|(k, t)| (k.clone(), t.clone()))
+        .collect()
+}
+
+/// `meta` of a weights-only checkpoint: flagged, and no mining epoch (its
+/// cache is not in it).
+fn weights_only_meta(meta: &CheckpointMeta) -> CheckpointMeta {
+    CheckpointMeta {
+        weights_only: true,
+        mining_epoch: None,
+        ..meta.clone()
+    }
+}
+
+/// The tensors of a checkpoint file: the variables by name, the
+/// optimiser's moments under `optim.`, the trainer's state under `state.`.
+fn training_tensors(
+    vars: &VarMap,
+    optim: Option<&Adam>,
+    state: &BTreeMap<String, Tensor>,
+) -> Result<BTreeMap<String, Tensor>> {
     let mut tensors: BTreeMap<String, Tensor> = BTreeMap::new();
     {
         let data = vars
@@ -289,15 +355,34 @@ fn write_checkpoint(
             tensors.insert(k.clone(), v.as_tensor().copy()?);
         }
     }
-    for (k, t) in optim.state() {
-        tensors.insert(format!("{OPTIM}{k}"), t);
+    if let Some(optim) = optim {
+        for (k, t) in optim.state() {
+            tensors.insert(format!("{OPTIM}{k}"), t);
+        }
     }
     for (k, t) in state {
         tensors.insert(format!("{STATE}{k}"), t.clone());
     }
+    Ok(tensors)
+}
+
+fn write_checkpoint(
+    dir: &Path,
+    name: &str,
+    tensors: &BTreeMap<String, Tensor>,
+    meta: &CheckpointMeta,
+    interrupt: Option<Interrupt>,
+) -> Result<PathBuf> {
     let bytes = safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), None)
         .map_err(|e| Error::Checkpoint(format!("serialising the weights: {e}")))?;
-    let weights_file = format!("{name}-step{:09}.safetensors", meta.step);
+    // A weights-only file has a name of its own, so that exporting a
+    // checkpoint in place never overwrites the file its sidecar names
+    // until the new sidecar commits.
+    let weights_file = format!(
+        "{name}-step{:09}{}.safetensors",
+        meta.step,
+        if meta.weights_only { "-weights" } else { "" }
+    );
     let weights_path = dir.join(&weights_file);
     let write = |path: &Path, bytes: &[u8], stop: Option<usize>| -> Result<()> {
         match stop {
@@ -389,6 +474,12 @@ fn read_sidecar(dir: &Path, name: &str) -> Result<Sidecar> {
 /// What checkpoint `name` in `dir` says, without reading its weights.
 pub fn read_meta(dir: &Path, name: &str) -> Result<CheckpointMeta> {
     Ok(read_sidecar(dir, name)?.meta)
+}
+
+/// The length of checkpoint `name`'s weights file in `dir`, as its
+/// sidecar records it.
+pub fn weights_bytes(dir: &Path, name: &str) -> Result<u64> {
+    Ok(read_sidecar(dir, name)?.weights_bytes)
 }
 
 /// Rewrites what checkpoint `name` in `dir` says (its metrics, say) and

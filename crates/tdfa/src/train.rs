@@ -592,6 +592,20 @@ impl Trainer {
         self.save_validated(dir, name, metrics, None)
     }
 
+    /// Saves checkpoint `name` in `dir` with `metrics` for inference
+    /// only: the weights and the whitening, no optimiser moments, no
+    /// mining cache ([`checkpoint::save_weights_only`]); what a run keeps
+    /// as `best`.
+    pub fn save_weights_only(
+        &self,
+        dir: &Path,
+        name: &str,
+        metrics: std::collections::BTreeMap<String, f64>,
+    ) -> Result<PathBuf> {
+        let (meta, state) = self.checkpoint_parts(metrics, None)?;
+        checkpoint::save_weights_only(dir, name, &self.vars, &state, &meta)
+    }
+
     /// [`Self::save`], saying which split the metrics' `recall@1` was
     /// measured on.
     fn save_validated(
@@ -601,6 +615,20 @@ impl Trainer {
         metrics: std::collections::BTreeMap<String, f64>,
         validation: Option<&ValidationSplit>,
     ) -> Result<PathBuf> {
+        let (meta, state) = self.checkpoint_parts(metrics, validation)?;
+        checkpoint::save_with_state(dir, name, &self.vars, &self.adam, &state, &meta)
+    }
+
+    /// The sidecar and the state tensors (whitening, mining cache) of a
+    /// checkpoint of now.
+    fn checkpoint_parts(
+        &self,
+        metrics: std::collections::BTreeMap<String, f64>,
+        validation: Option<&ValidationSplit>,
+    ) -> Result<(
+        CheckpointMeta,
+        std::collections::BTreeMap<String, candle::Tensor>,
+    )> {
         let meta = CheckpointMeta {
             config_toml: self.model_cfg.to_toml()?,
             epoch: self.epoch(),
@@ -610,6 +638,7 @@ impl Trainer {
             metrics,
             mining_epoch: self.mining.as_ref().map(|m| m.epoch),
             validation: validation.cloned(),
+            weights_only: false,
         };
         let mut state = std::collections::BTreeMap::new();
         if let Some(w) = self.frozen.whitening() {
@@ -622,11 +651,13 @@ impl Trainer {
                 candle::Tensor::from_vec(m.descriptors.clone(), (n, m.dim), &Device::Cpu)?,
             );
         }
-        checkpoint::save_with_state(dir, name, &self.vars, &self.adam, &state, &meta)
+        Ok((meta, state))
     }
 
     /// A trainer that continues checkpoint `name` of `dir` exactly where it
     /// was saved (same weights, moments, step and RNG), on the same data.
+    /// A weights-only checkpoint (a run's `best`) is an error: it has no
+    /// moments to continue with ([`Self::from_weights`] loads it).
     pub fn resume(
         dir: &Path,
         name: &str,
@@ -635,6 +666,12 @@ impl Trainer {
         train: &[usize],
     ) -> Result<Self> {
         let loaded = checkpoint::load(dir, name, &Device::Cpu)?;
+        if loaded.meta.weights_only {
+            return Err(Error::Checkpoint(format!(
+                "checkpoint `{name}` of {} holds the weights only (for inference: no optimiser moments, no mining cache); training continues from the run's `latest`",
+                dir.display()
+            )));
+        }
         let mut trainer = Self::new(loaded.config()?, cfg, sequences, train)?;
         loaded.restore(&trainer.vars, Some(&mut trainer.adam))?;
         trainer.rng = loaded.meta.rng.restore()?;
@@ -663,6 +700,29 @@ impl Trainer {
             let descriptors = t.flatten_all()?.to_vec1::<f32>()?;
             trainer.mining = Some(MiningCache::new(epoch, dim, rows, &frames, descriptors));
         }
+        Ok(trainer)
+    }
+
+    /// A trainer with the weights, step, RNG and whitening of checkpoint
+    /// `name` of `dir` (weights-only or not) and fresh optimiser moments:
+    /// for scoring a checkpoint or refitting its whitening (`tdfa
+    /// whiten`). Training it would not continue the run (the moments start
+    /// from zero): [`Self::resume`] does that.
+    pub fn from_weights(
+        dir: &Path,
+        name: &str,
+        cfg: TrainConfig,
+        sequences: &[Sequence],
+        train: &[usize],
+    ) -> Result<Self> {
+        let loaded = checkpoint::load(dir, name, &Device::Cpu)?;
+        let mut trainer = Self::new(loaded.config()?, cfg, sequences, train)?;
+        loaded.restore(&trainer.vars, None)?;
+        trainer.rng = loaded.meta.rng.restore()?;
+        trainer.step = loaded.meta.step;
+        trainer
+            .frozen
+            .set_whitening(checkpoint::whitening_of(&loaded.state)?)?;
         Ok(trainer)
     }
 
@@ -706,7 +766,8 @@ impl Trainer {
     /// sidecar and logs a `best_validated_again` record, so that `best`
     /// is always the winner of one split.
     /// Steps and validation are reported to `progress` (phases
-    /// `"training"`, in steps, and `"describing"`).
+    /// `"training"`, in steps, and `"describing"`). `best` is saved
+    /// weights-only ([`Self::save_weights_only`]).
     pub fn fit(
         &mut self,
         epochs: usize,
@@ -797,7 +858,9 @@ impl Trainer {
                 && best.is_none_or(|b| r > b)
             {
                 best = Some(r);
-                self.save_validated(dir, "best", metrics, key)?;
+                // For inference: training continues from `latest`.
+                let (meta, state) = self.checkpoint_parts(metrics, key)?;
+                checkpoint::save_weights_only(dir, "best", &self.vars, &state, &meta)?;
             }
         }
         Ok(best)

@@ -59,6 +59,7 @@ fn meta(step: usize, rng: &tdfa::radar::ChaCha8Rng) -> CheckpointMeta {
         metrics: BTreeMap::from([("recall@1".to_string(), 42.5)]),
         mining_epoch: None,
         validation: None,
+        weights_only: false,
     }
 }
 
@@ -183,4 +184,85 @@ fn corrupt_or_missing_checkpoints_are_errors_that_name_the_file() {
     let (paper, _n, _a) = model(ModelConfig::paper());
     let e = loaded.restore(&paper, None).unwrap_err().to_string();
     assert!(e.contains("bev.linear.weight") || e.contains("is ["), "{e}");
+}
+
+#[test]
+fn a_checkpoint_exported_in_place_keeps_its_weights_and_whitening_and_drops_the_rest() {
+    let dir = tempfile::tempdir().unwrap();
+    let (vars, _net, mut adam) = model(ModelConfig::tiny());
+    let probe = {
+        let data = vars.data().lock().unwrap();
+        data["stpdfa.head.fc2.bias"].as_tensor().sum_all().unwrap()
+    };
+    adam.step(&probe.backward().unwrap()).unwrap();
+    let rng = tdfa::radar::scan_rng(3, 0);
+    let mut m = meta(9, &rng);
+    m.optimizer_steps = adam.steps();
+    m.mining_epoch = Some(1);
+    let d = 4;
+    let state = BTreeMap::from([
+        (
+            "whitening.mean".to_string(),
+            candle::Tensor::ones(d, DType::F32, &Device::Cpu).unwrap(),
+        ),
+        (
+            "whitening.projection".to_string(),
+            candle::Tensor::eye(d, DType::F32, &Device::Cpu).unwrap(),
+        ),
+        (
+            "mining".to_string(),
+            candle::Tensor::zeros((64, 256), DType::F32, &Device::Cpu).unwrap(),
+        ),
+    ]);
+    checkpoint::save_with_state(dir.path(), "best", &vars, &adam, &state, &m).unwrap();
+    let full = checkpoint::weights_bytes(dir.path(), "best").unwrap();
+    let path = checkpoint::export_weights_only(dir.path(), "best", dir.path(), "best").unwrap();
+    assert_eq!(path, dir.path().join("best.json"));
+    let loaded = checkpoint::load(dir.path(), "best", &Device::Cpu).unwrap();
+    // The same variables, bit for bit; the whitening; nothing else.
+    let (other, _net, _adam) = model(ModelConfig::tiny());
+    perturb(&other, 0.5);
+    loaded.restore(&other, None).unwrap();
+    assert_eq!(snapshot(&other), snapshot(&vars));
+    assert!(loaded.optimizer.is_empty(), "no moments");
+    assert_eq!(
+        loaded.state.keys().collect::<Vec<_>>(),
+        ["whitening.mean", "whitening.projection"]
+    );
+    assert_eq!(
+        loaded.state["whitening.projection"]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap(),
+        state["whitening.projection"]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    );
+    // The sidecar says so and keeps the rest of what it said.
+    assert!(loaded.meta.weights_only);
+    assert_eq!(loaded.meta.mining_epoch, None);
+    assert_eq!(
+        CheckpointMeta {
+            weights_only: false,
+            mining_epoch: Some(1),
+            ..loaded.meta.clone()
+        },
+        m
+    );
+    // Smaller, and the full file it replaced is gone.
+    let slim = checkpoint::weights_bytes(dir.path(), "best").unwrap();
+    assert!(slim < full, "{slim} of {full} bytes");
+    let files: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|f| f.ends_with(".safetensors"))
+        .collect();
+    assert_eq!(files, ["best-step000000009-weights.safetensors"]);
+    // Exporting it again (already weights-only) changes nothing.
+    let bytes = std::fs::read(dir.path().join(&files[0])).unwrap();
+    checkpoint::export_weights_only(dir.path(), "best", dir.path(), "best").unwrap();
+    assert_eq!(std::fs::read(dir.path().join(&files[0])).unwrap(), bytes);
 }

@@ -363,6 +363,7 @@ fn a_net_loaded_from_a_checkpoint_tracks_nothing_and_describes_as_the_trained_on
         metrics: Default::default(),
         mining_epoch: None,
         validation: None,
+        weights_only: false,
     };
     let dir = tempfile::tempdir().unwrap();
     tdfa::checkpoint::save(dir.path(), "latest", &vars, &adam, &meta).unwrap();

@@ -99,7 +99,7 @@ fn fit_logs_every_step_and_epoch_and_keeps_latest_and_best() {
         steps_per_epoch: 2,
         ..train_cfg()
     };
-    let mut trainer = Trainer::new(small_model(), cfg, &seqs, &[0]).unwrap();
+    let mut trainer = Trainer::new(small_model(), cfg.clone(), &seqs, &[0]).unwrap();
     let data = tdfa::FitData {
         sequences: &seqs,
         train_only_scenarios: &[],
@@ -131,6 +131,27 @@ fn fit_logs_every_step_and_epoch_and_keeps_latest_and_best() {
     assert_eq!((latest.step, latest.epoch), (4, 2));
     let best_meta = tdfa::checkpoint::read_meta(dir.path(), "best").unwrap();
     assert_eq!(best_meta.metrics["recall@1"], best.unwrap());
+    // `best` is kept for inference (weights and whitening); the run goes
+    // on from `latest`, which keeps the moments.
+    assert!(best_meta.weights_only && !latest.weights_only);
+    let Err(e) = Trainer::resume(dir.path(), "best", cfg.clone(), &seqs, &[0]) else {
+        panic!("a weights-only `best` resumed");
+    };
+    let e = e.to_string();
+    assert!(e.contains("weights only") && e.contains("`latest`"), "{e}");
+    assert!(Trainer::resume(dir.path(), "latest", cfg.clone(), &seqs, &[0]).is_ok());
+    let bytes = |name| tdfa::checkpoint::weights_bytes(dir.path(), name).unwrap();
+    assert!(bytes("best") < bytes("latest"));
+    // An exported `latest` describes as `latest` does, to the bit.
+    tdfa::checkpoint::export_weights_only(dir.path(), "latest", dir.path(), "slim").unwrap();
+    let describe = |name| {
+        tdfa::Describer::from_checkpoint(dir.path(), name)
+            .unwrap()
+            .describe_sequences(&[&seqs[1]], &[1], 0, &mut tdfa::NoProgress)
+            .unwrap()
+    };
+    assert_eq!(describe("slim"), describe("latest"));
+    assert!(bytes("slim") < bytes("latest"));
     // Asking for epochs already done does nothing.
     let mut more = Vec::new();
     trainer
@@ -178,7 +199,7 @@ fn a_run_resumed_on_another_validation_split_scores_its_best_again_first() {
     let recall = chosen.metrics["recall@1"];
     // What an independent evaluation of `best` on `stride` gives.
     let independent = |stride| {
-        let best = Trainer::resume(dir.path(), "best", cfg.clone(), &seqs, &[0]).unwrap();
+        let best = Trainer::from_weights(dir.path(), "best", cfg.clone(), &seqs, &[0]).unwrap();
         let plan = tdfa::eval::EvalPlan::with_split(
             &seqs,
             &[],
