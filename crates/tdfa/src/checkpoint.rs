@@ -11,8 +11,8 @@
 //!
 //! A weights-only checkpoint ([`save_weights_only`], what a run keeps as
 //! `best`, and [`export_weights_only`]) holds the variables and the
-//! whitening, for inference: a quarter of the `tiny` model's full
-//! checkpoint once mining caches its descriptors.
+//! whitening, for inference (the shipped `tiny`'s: 2.9 MB, its full
+//! checkpoint with the moments and the mining cache 12.5 MB).
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
