@@ -284,6 +284,12 @@ impl TdfaNet {
         self.whitening.as_ref().map(|(w, _, _)| w)
     }
 
+    /// Descriptors `[B, d]` of this model without its whitening, whitened
+    /// and normalised again as evaluation does (unchanged without one).
+    pub fn whiten(&self, d: &Tensor) -> Result<Tensor> {
+        self.finish(d.clone(), false)
+    }
+
     /// Descriptors `[B, d]` whitened and normalised again, when there is a
     /// whitening and this is evaluation.
     fn finish(&self, d: Tensor, train: bool) -> Result<Tensor> {

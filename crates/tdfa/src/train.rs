@@ -38,8 +38,10 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Tuple shape and the protocol's radii.
     pub tuple: TupleConfig,
-    /// Hard-negative mining: every this many epochs (at the epoch's start)
-    /// the training frames are described with the current weights (at
+    /// Hard-negative mining: every this many epochs (at the epoch's start,
+    /// or with `whitening.fit` at the previous epoch's end, in the
+    /// whitening's pass) the training frames are described with the
+    /// current weights (at
     /// most `mining_windows` of them), and each tuple's negatives are the
     /// nearest of `tuple.mining_pool` drawn candidates; with
     /// [`Loss::InBatch`] each place of a batch after the first is the
@@ -407,12 +409,47 @@ impl Trainer {
     }
 
     /// With `whitening.fit` on, [`Self::fit_whitening`] with the config's
-    /// shrinkage.
+    /// shrinkage; at an epoch's end where the next epoch starts with a
+    /// mining refresh, [`Self::fit_whitening_and_mine`] instead (the
+    /// same weights would describe two samples of the training frames).
     fn refit_whitening(&mut self) -> Result<()> {
         if !self.model_cfg.whitening.fit {
             return Ok(());
         }
+        if self.mining_due() {
+            return self.fit_whitening_and_mine();
+        }
         self.fit_whitening(self.model_cfg.whitening.shrinkage, &mut NoProgress)
+    }
+
+    /// The whitening fitted on the training frames the mining cache of
+    /// the next epoch describes (at most `whitening.max_windows` of those
+    /// `mining_windows`, evenly spread), and that cache made from the same
+    /// descriptors, whitened: one pass over the training frames at an
+    /// epoch's end instead of one there and one at the next epoch's start.
+    fn fit_whitening_and_mine(&mut self) -> Result<()> {
+        self.frozen.set_whitening(None)?;
+        let epoch = self.epoch();
+        let rows = self.mining_rows(epoch);
+        let frames = self.frames_at(&rows);
+        let raw = describe_frames(&self.frozen, &self.fronts, &frames, 8, &mut NoProgress)?;
+        let dim = self.model_cfg.stpdfa.descriptor_dim;
+        let sample: Vec<f32> = spread(
+            raw.chunks_exact(dim.max(1)).collect(),
+            self.model_cfg.whitening.max_windows,
+        )
+        .concat();
+        let w = Whitening::fit(dim, &sample, dim, self.model_cfg.whitening.shrinkage)
+            .map_err(|e| Error::Model(format!("fitting the whitening: {e}")))?;
+        self.frozen.set_whitening(Some(w))?;
+        let n = raw.len() / dim.max(1);
+        let whitened = self
+            .frozen
+            .whiten(&candle::Tensor::from_vec(raw, (n, dim), &Device::Cpu)?)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        self.mining = Some(MiningCache::new(epoch, dim, rows, &frames, whitened));
+        Ok(())
     }
 
     /// Fits the whitening on the training frames' descriptors
@@ -454,23 +491,28 @@ impl Trainer {
     /// [`Self::mining_rows`] when the cache is missing or
     /// `mining_every_epochs` old.
     fn refresh_mining(&mut self) -> Result<()> {
-        let Some(every) = self.cfg.mining_every_epochs else {
-            return Ok(());
-        };
-        let epoch = self.epoch();
-        if self
-            .mining
-            .as_ref()
-            .is_some_and(|c| epoch < c.epoch + every.max(1))
-        {
+        if !self.mining_due() {
             return Ok(());
         }
+        let epoch = self.epoch();
         let rows = self.mining_rows(epoch);
         let frames = self.frames_at(&rows);
         let descriptors = describe_frames(&self.frozen, &self.fronts, &frames, 8, &mut NoProgress)?;
         let dim = self.model_cfg.stpdfa.descriptor_dim;
         self.mining = Some(MiningCache::new(epoch, dim, rows, &frames, descriptors));
         Ok(())
+    }
+
+    /// Whether mining is on and the epoch of the next step needs a new
+    /// cache (there is none, or it is `mining_every_epochs` old).
+    fn mining_due(&self) -> bool {
+        let Some(every) = self.cfg.mining_every_epochs else {
+            return false;
+        };
+        let epoch = self.epoch();
+        self.mining
+            .as_ref()
+            .is_none_or(|c| epoch >= c.epoch + every.max(1))
     }
 
     /// The training frames at sampler indices `rows`.
@@ -950,7 +992,76 @@ fn spread<T>(items: Vec<T>, max: usize) -> Vec<T> {
 
 #[cfg(test)]
 mod tests {
-    use super::{spread, spread_turned};
+    use super::{
+        ModelConfig, NoProgress, TrainConfig, Trainer, TupleConfig, Whitening, describe_frames,
+        spread, spread_turned,
+    };
+
+    #[test]
+    fn an_epoch_end_with_mining_due_fits_the_whitening_on_the_cache_it_makes() {
+        let sim = crate::sim::SimConfig::tiny();
+        let mount = sim.sensor.mount_height_m;
+        let seqs: Vec<_> = crate::sim::simulate(&sim)
+            .expect("the tiny world")
+            .into_iter()
+            .map(|s| crate::sequence_from_sim(s, mount))
+            .collect();
+        let mut model = ModelConfig::tiny();
+        model.bev.x_range_m = [0.0, 34.56];
+        model.bev.y_range_m = [-19.84, 19.84];
+        model.whitening.max_windows = 30;
+        let cfg = TrainConfig {
+            steps_per_epoch: 1,
+            seed: 5,
+            tuple: TupleConfig::tiny(),
+            mining_every_epochs: Some(1),
+            mining_windows: 40,
+            ..Default::default()
+        };
+        let mut t = Trainer::new(model, cfg, &seqs, &[0]).expect("a trainer");
+        t.step().expect("a step");
+        assert_eq!(t.mining.as_ref().map(|m| m.epoch), Some(0));
+        // Epoch 0's end: epoch 1 needs a cache, so the whitening's pass
+        // makes it.
+        t.refit_whitening().expect("the epoch's end");
+        let (rows, cached) = {
+            let m = t.mining.as_ref().expect("a cache");
+            assert_eq!(m.epoch, 1);
+            (m.rows.clone(), m.descriptors.clone())
+        };
+        assert_eq!(rows, t.mining_rows(1));
+        assert_eq!(rows.len(), 40);
+        // The cache is what describing its frames with that whitening gives.
+        let frames = t.frames_at(&rows);
+        let described = describe_frames(&t.frozen, &t.fronts, &frames, 8, &mut NoProgress)
+            .expect("descriptors");
+        let worst = described
+            .iter()
+            .zip(&cached)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert_eq!(described.len(), cached.len());
+        assert!(worst < 1e-5, "{worst}");
+        // The whitening is the fit on 30 of those frames, evenly spread.
+        let fitted = t.frozen.whitening().expect("a whitening").clone();
+        t.frozen.set_whitening(None).expect("cleared");
+        let raw = describe_frames(
+            &t.frozen,
+            &t.fronts,
+            &spread(frames, 30),
+            8,
+            &mut NoProgress,
+        )
+        .expect("descriptors");
+        let again = Whitening::fit(256, &raw, 256, 1e-3).expect("a fit");
+        assert_eq!(again.mean(), fitted.mean());
+        assert_eq!(again.projection(), fitted.projection());
+        t.frozen.set_whitening(Some(fitted)).expect("set");
+        // The next step takes that cache, describing nothing again.
+        t.step().expect("a step");
+        let m = t.mining.as_ref().expect("a cache");
+        assert_eq!((m.epoch, &m.descriptors), (1, &cached));
+    }
 
     #[test]
     fn spread_turned_covers_every_index_over_its_turns() {

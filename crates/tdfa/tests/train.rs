@@ -560,3 +560,40 @@ fn in_batch_training_mined_or_not_resumes_exactly_and_refuses_bad_settings() {
     let e = crowded.step().unwrap_err().to_string();
     assert!(e.contains("no batch of 100 places"), "{e}");
 }
+
+#[test]
+fn a_mined_whitened_run_resumed_at_an_epoch_end_takes_the_cache_made_there() {
+    let seqs = sequences();
+    let cfg = TrainConfig {
+        steps_per_epoch: 2,
+        mining_every_epochs: Some(1),
+        mining_windows: 40,
+        ..train_cfg()
+    };
+    let data = tdfa::FitData {
+        sequences: &seqs,
+        train_only_scenarios: &[],
+        validation: &[],
+        validate: false,
+        query_stride: 10,
+    };
+    let fit = |t: &mut Trainer, epochs, dir: &std::path::Path| {
+        t.fit(epochs, dir, &data, &mut Vec::new(), &mut tdfa::NoProgress)
+            .unwrap();
+    };
+    let (whole_dir, dir) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let mut whole = Trainer::new(small_model(), cfg.clone(), &seqs, &[0]).unwrap();
+    fit(&mut whole, 2, whole_dir.path());
+    // Each epoch's end made the next epoch's cache (with its whitening).
+    let meta = tdfa::checkpoint::read_meta(whole_dir.path(), "latest").unwrap();
+    assert_eq!((meta.step, meta.mining_epoch), (4, Some(2)));
+    let mut first = Trainer::new(small_model(), cfg.clone(), &seqs, &[0]).unwrap();
+    fit(&mut first, 1, dir.path());
+    drop(first);
+    let mut resumed = Trainer::resume(dir.path(), "latest", cfg, &seqs, &[0]).unwrap();
+    fit(&mut resumed, 2, dir.path());
+    assert_eq!(
+        resumed.weights_hash().unwrap(),
+        whole.weights_hash().unwrap()
+    );
+}
