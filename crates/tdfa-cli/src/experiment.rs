@@ -397,13 +397,17 @@ fn shipped(
     reports: &mut Vec<(String, Report, f64)>,
     held_reports: &mut Vec<(String, Report, f64)>,
 ) -> Result<()> {
-    let Ok(meta) = checkpoint::read_meta(&a.shipped, "best") else {
+    // Absent, it is skipped; there but unreadable (corrupt, or written by
+    // a newer build), it is an error, not a silent gap in the table.
+    if !a.shipped.join("best.json").is_file() {
         println!(
             "shipped model: no `best` checkpoint in {} (run from the repository root, or give --shipped DIR): skipped",
             a.shipped.display()
         );
         return Ok(());
-    };
+    }
+    let meta = checkpoint::read_meta(&a.shipped, "best")
+        .with_context(|| format!("reading the shipped model of {}", a.shipped.display()))?;
     let t = Instant::now();
     let model = Describer::from_checkpoint(&a.shipped, "best")
         .with_context(|| format!("loading the shipped model of {}", a.shipped.display()))?;

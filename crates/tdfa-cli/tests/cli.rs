@@ -808,6 +808,18 @@ fn demo_on_the_tiny_world_writes_a_summary_per_method_and_reuses_its_folder() {
     let first = summary[0]["method"].as_str().expect("method");
     assert_eq!(first, "TDFANet shipped (step 1)", "{summary}");
     assert_eq!(summary.as_array().expect("array").len(), 4);
+    // A `best` that is there but does not read is an error, not a row
+    // left out as if there were none.
+    let bad = dir.path().join("bad-shipped");
+    std::fs::create_dir_all(&bad).expect("mkdir");
+    std::fs::write(bad.join("best.json"), "{").expect("write");
+    let out = demo_with("tiny", &bad);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("reading the shipped model") && stderr.contains("best.json"),
+        "{stderr}"
+    );
 
     // Another world in the same folder, an unknown world: one-line errors.
     for (world, says) in [
