@@ -714,10 +714,7 @@ impl Trainer {
                 dir.display()
             )));
         }
-        let mut trainer = Self::new(loaded.config()?, cfg, sequences, train)?;
-        loaded.restore(&trainer.vars, Some(&mut trainer.adam))?;
-        trainer.rng = loaded.meta.rng.restore()?;
-        trainer.step = loaded.meta.step;
+        let mut trainer = Self::restored(&loaded, cfg, sequences, train, true)?;
         // A run that goes on without refitting drops a whitening it had:
         // the weights will move away from it.
         if trainer.model_cfg.whitening.fit {
@@ -758,13 +755,26 @@ impl Trainer {
         train: &[usize],
     ) -> Result<Self> {
         let loaded = checkpoint::load(dir, name, &Device::Cpu)?;
-        let mut trainer = Self::new(loaded.config()?, cfg, sequences, train)?;
-        loaded.restore(&trainer.vars, None)?;
-        trainer.rng = loaded.meta.rng.restore()?;
-        trainer.step = loaded.meta.step;
+        let mut trainer = Self::restored(&loaded, cfg, sequences, train, false)?;
         trainer
             .frozen
             .set_whitening(checkpoint::whitening_of(&loaded.state)?)?;
+        Ok(trainer)
+    }
+
+    /// A trainer on `sequences` with `loaded`'s config, weights, step and
+    /// RNG, and its optimiser moments with `moments`.
+    fn restored(
+        loaded: &checkpoint::Loaded,
+        cfg: TrainConfig,
+        sequences: &[Sequence],
+        train: &[usize],
+        moments: bool,
+    ) -> Result<Self> {
+        let mut trainer = Self::new(loaded.config()?, cfg, sequences, train)?;
+        loaded.restore(&trainer.vars, moments.then_some(&mut trainer.adam))?;
+        trainer.rng = loaded.meta.rng.restore()?;
+        trainer.step = loaded.meta.step;
         Ok(trainer)
     }
 

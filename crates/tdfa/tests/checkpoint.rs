@@ -25,6 +25,18 @@ fn model(cfg: ModelConfig) -> (VarMap, TdfaNet, Adam) {
     (vars, net, adam)
 }
 
+/// `tiny`'s variables and an optimiser one step on, so that the moments
+/// are not zero.
+fn stepped_model() -> (VarMap, Adam) {
+    let (vars, _net, mut adam) = model(ModelConfig::tiny());
+    let probe = {
+        let data = vars.data().lock().unwrap();
+        data["stpdfa.head.fc2.bias"].as_tensor().sum_all().unwrap()
+    };
+    adam.step(&probe.backward().unwrap()).unwrap();
+    (vars, adam)
+}
+
 /// Every variable's bits, by name.
 fn snapshot(vars: &VarMap) -> BTreeMap<String, Vec<u32>> {
     let data = vars.data().lock().unwrap();
@@ -66,13 +78,7 @@ fn meta(step: usize, rng: &tdfa::radar::ChaCha8Rng) -> CheckpointMeta {
 #[test]
 fn a_checkpoint_round_trips_weights_moments_and_the_rng() {
     let dir = tempfile::tempdir().unwrap();
-    let (vars, _net, mut adam) = model(ModelConfig::tiny());
-    // One optimiser step so that the moments are not zero.
-    let probe = {
-        let data = vars.data().lock().unwrap();
-        data["stpdfa.head.fc2.bias"].as_tensor().sum_all().unwrap()
-    };
-    adam.step(&probe.backward().unwrap()).unwrap();
+    let (vars, adam) = stepped_model();
     let mut rng = tdfa::radar::scan_rng(9, 0);
     rng.next_u64();
     let mut m = meta(7, &rng);
@@ -189,12 +195,7 @@ fn corrupt_or_missing_checkpoints_are_errors_that_name_the_file() {
 #[test]
 fn a_checkpoint_exported_in_place_keeps_its_weights_and_whitening_and_drops_the_rest() {
     let dir = tempfile::tempdir().unwrap();
-    let (vars, _net, mut adam) = model(ModelConfig::tiny());
-    let probe = {
-        let data = vars.data().lock().unwrap();
-        data["stpdfa.head.fc2.bias"].as_tensor().sum_all().unwrap()
-    };
-    adam.step(&probe.backward().unwrap()).unwrap();
+    let (vars, adam) = stepped_model();
     let rng = tdfa::radar::scan_rng(3, 0);
     let mut m = meta(9, &rng);
     m.optimizer_steps = adam.steps();

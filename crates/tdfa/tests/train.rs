@@ -28,6 +28,17 @@ fn small_model() -> ModelConfig {
     cfg
 }
 
+/// Fitting on `seqs` without validation (no `best`).
+fn unvalidated(seqs: &[Sequence]) -> tdfa::FitData<'_> {
+    tdfa::FitData {
+        sequences: seqs,
+        train_only_scenarios: &[],
+        validation: &[],
+        validate: false,
+        query_stride: 10,
+    }
+}
+
 fn train_cfg() -> TrainConfig {
     TrainConfig {
         steps_per_epoch: 3,
@@ -449,13 +460,7 @@ fn a_fitted_whitening_is_kept_in_the_checkpoint_and_whitens_what_the_describer_g
         ..train_cfg()
     };
     let mut trainer = Trainer::new(model, cfg.clone(), &seqs, &[0]).unwrap();
-    let data = tdfa::FitData {
-        sequences: &seqs,
-        train_only_scenarios: &[],
-        validation: &[],
-        validate: false,
-        query_stride: 10,
-    };
+    let data = unvalidated(&seqs);
     trainer
         .fit(1, dir.path(), &data, &mut Vec::new(), &mut tdfa::NoProgress)
         .unwrap();
@@ -570,13 +575,7 @@ fn a_mined_whitened_run_resumed_at_an_epoch_end_takes_the_cache_made_there() {
         mining_windows: 40,
         ..train_cfg()
     };
-    let data = tdfa::FitData {
-        sequences: &seqs,
-        train_only_scenarios: &[],
-        validation: &[],
-        validate: false,
-        query_stride: 10,
-    };
+    let data = unvalidated(&seqs);
     let fit = |t: &mut Trainer, epochs, dir: &std::path::Path| {
         t.fit(epochs, dir, &data, &mut Vec::new(), &mut tdfa::NoProgress)
             .unwrap();
