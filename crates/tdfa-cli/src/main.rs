@@ -160,7 +160,8 @@ enum Command {
     Eval(train::EvalArgs),
     /// Fit the learned whitening (beyond the paper) on the training
     /// frames' descriptors of a trained checkpoint and save the checkpoint
-    /// with it under another name; eval, describe and map then apply it.
+    /// with it under another name, weights-only (for inference, as
+    /// `tdfa export` writes); eval, describe and map then apply it.
     ///
     /// Example: tdfa whiten --dataset target/demo --run target/run --checkpoint best
     Whiten(train::WhitenArgs),

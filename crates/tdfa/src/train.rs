@@ -439,9 +439,7 @@ impl Trainer {
             self.model_cfg.whitening.max_windows,
         )
         .concat();
-        let w = Whitening::fit(dim, &sample, dim, self.model_cfg.whitening.shrinkage)
-            .map_err(|e| Error::Model(format!("fitting the whitening: {e}")))?;
-        self.frozen.set_whitening(Some(w))?;
+        self.set_whitening_fitted_on(&sample, self.model_cfg.whitening.shrinkage)?;
         let n = raw.len() / dim.max(1);
         let whitened = self
             .frozen
@@ -462,8 +460,14 @@ impl Trainer {
         self.frozen.set_whitening(None)?;
         let frames = spread(self.training_frames(), self.model_cfg.whitening.max_windows);
         let descriptors = describe_frames(&self.frozen, &self.fronts, &frames, 8, progress)?;
+        self.set_whitening_fitted_on(&descriptors, shrinkage)
+    }
+
+    /// Sets on the describing model the whitening fitted on `descriptors`
+    /// (unwhitened, `[n, d]` row-major).
+    fn set_whitening_fitted_on(&mut self, descriptors: &[f32], shrinkage: f64) -> Result<()> {
         let dim = self.model_cfg.stpdfa.descriptor_dim;
-        let w = Whitening::fit(dim, &descriptors, dim, shrinkage)
+        let w = Whitening::fit(dim, descriptors, dim, shrinkage)
             .map_err(|e| Error::Model(format!("fitting the whitening: {e}")))?;
         self.frozen.set_whitening(Some(w))
     }
@@ -631,7 +635,7 @@ impl Trainer {
         name: &str,
         metrics: std::collections::BTreeMap<String, f64>,
     ) -> Result<PathBuf> {
-        self.save_validated(dir, name, metrics, None)
+        self.save_validated(dir, name, metrics, None, false)
     }
 
     /// Saves checkpoint `name` in `dir` with `metrics` for inference
@@ -644,11 +648,11 @@ impl Trainer {
         name: &str,
         metrics: std::collections::BTreeMap<String, f64>,
     ) -> Result<PathBuf> {
-        let (meta, state) = self.checkpoint_parts(metrics, None)?;
-        checkpoint::save_weights_only(dir, name, &self.vars, &state, &meta)
+        self.save_validated(dir, name, metrics, None, true)
     }
 
-    /// [`Self::save`], saying which split the metrics' `recall@1` was
+    /// [`Self::save`] (or [`Self::save_weights_only`], with
+    /// `weights_only`), saying which split the metrics' `recall@1` was
     /// measured on.
     fn save_validated(
         &self,
@@ -656,21 +660,8 @@ impl Trainer {
         name: &str,
         metrics: std::collections::BTreeMap<String, f64>,
         validation: Option<&ValidationSplit>,
+        weights_only: bool,
     ) -> Result<PathBuf> {
-        let (meta, state) = self.checkpoint_parts(metrics, validation)?;
-        checkpoint::save_with_state(dir, name, &self.vars, &self.adam, &state, &meta)
-    }
-
-    /// The sidecar and the state tensors (whitening, mining cache) of a
-    /// checkpoint of now.
-    fn checkpoint_parts(
-        &self,
-        metrics: std::collections::BTreeMap<String, f64>,
-        validation: Option<&ValidationSplit>,
-    ) -> Result<(
-        CheckpointMeta,
-        std::collections::BTreeMap<String, candle::Tensor>,
-    )> {
         let meta = CheckpointMeta {
             config_toml: self.model_cfg.to_toml()?,
             epoch: self.epoch(),
@@ -686,14 +677,19 @@ impl Trainer {
         if let Some(w) = self.frozen.whitening() {
             checkpoint::insert_whitening(&mut state, w)?;
         }
-        if let Some(m) = &self.mining {
+        // A weights-only save leaves the cache out: no copy of it to make.
+        if let (false, Some(m)) = (weights_only, &self.mining) {
             let n = m.descriptors.len() / m.dim.max(1);
             state.insert(
                 "mining".to_string(),
                 candle::Tensor::from_vec(m.descriptors.clone(), (n, m.dim), &Device::Cpu)?,
             );
         }
-        Ok((meta, state))
+        if weights_only {
+            checkpoint::save_weights_only(dir, name, &self.vars, &state, &meta)
+        } else {
+            checkpoint::save_with_state(dir, name, &self.vars, &self.adam, &state, &meta)
+        }
     }
 
     /// A trainer that continues checkpoint `name` of `dir` exactly where it
@@ -905,14 +901,13 @@ impl Trainer {
             });
             writeln!(log, "{line}").map_err(io)?;
             let key = validation.as_ref().map(|(_, key)| key);
-            self.save_validated(dir, "latest", metrics.clone(), key)?;
+            self.save_validated(dir, "latest", metrics.clone(), key, false)?;
             if let Some(r) = recall
                 && best.is_none_or(|b| r > b)
             {
                 best = Some(r);
                 // For inference: training continues from `latest`.
-                let (meta, state) = self.checkpoint_parts(metrics, key)?;
-                checkpoint::save_weights_only(dir, "best", &self.vars, &state, &meta)?;
+                self.save_validated(dir, "best", metrics, key, true)?;
             }
         }
         Ok(best)
