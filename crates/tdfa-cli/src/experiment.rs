@@ -9,15 +9,15 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use tdfa::baselines::ScanContextConfig;
-use tdfa::data::{Dataset, Radii, TupleConfig};
+use tdfa::data::{Dataset, Radii};
 use tdfa::eval::{EvalPlan, scancontext_report};
 use tdfa::radar::{EgoVelocityEstimator, RadarScan, remove_dynamic_points, scan_rng};
 use tdfa::retrieval::Report;
 use tdfa::sim::SimConfig;
-use tdfa::{DescribePath, Describer, FitData, ModelConfig, TrainConfig, checkpoint};
+use tdfa::{DescribePath, Describer, FitData, ModelConfig, checkpoint};
 
 use crate::progress::Bars;
-use crate::train::{load, model_config, open_run, training};
+use crate::train::{RecipeArgs, load, model_config, open_run, training};
 
 /// What `tdfa demo` and `tdfa experiment` take.
 #[derive(Debug, Clone, clap::Args)]
@@ -59,6 +59,12 @@ pub(crate) struct DemoArgs {
     /// with a message when it is not there.
     #[arg(long, default_value = SHIPPED_MODEL)]
     pub(crate) shipped: PathBuf,
+    /// Every trained row's recipe (the same for all rows of a table). With
+    /// one other than the paper's, the runs go to `runs/<recipe>/` and a
+    /// table's report to `<out>/<table>-<recipe>/`, beside those of the
+    /// paper's recipe on the same world.
+    #[command(flatten)]
+    pub(crate) recipe: RecipeArgs,
 }
 
 /// Where the repository keeps its shipped model (a run folder), relative
@@ -158,11 +164,15 @@ impl Experiment {
 
     /// Where its report goes in the output folder: the folder itself for
     /// the demo, `<out>/<name>/` for a table (the two share the folder).
-    fn report_dir(self, out: &Path) -> PathBuf {
+    fn report_dir(self, out: &Path, recipe: Option<&str>) -> PathBuf {
+        let table = |name: &str| match recipe {
+            Some(r) => out.join(format!("{name}-{r}")),
+            None => out.join(name),
+        };
         match self {
             Self::Demo => out.to_path_buf(),
-            Self::Ablation => out.join("ablation"),
-            Self::Baselines => out.join("baselines"),
+            Self::Ablation => table("ablation"),
+            Self::Baselines => table("baselines"),
         }
     }
 
@@ -290,6 +300,7 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
     } else {
         None
     };
+    let recipe = a.recipe.label();
     let mut held_reports: Vec<(String, Report, f64)> = Vec::new();
     let mut reports: Vec<(String, Report, f64)> = Vec::new();
     for (method, slug, model) in experiment.variants(&full, &label) {
@@ -312,13 +323,11 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
             reports.push((method, sc, t.elapsed().as_secs_f64()));
             continue;
         };
-        let dir = out.join("runs").join(&slug);
-        let cfg = TrainConfig {
-            steps_per_epoch: a.steps_per_epoch,
-            seed: a.seed,
-            tuple: TupleConfig::tiny(),
-            ..Default::default()
+        let dir = match &recipe {
+            Some(r) => out.join("runs").join(r).join(&slug),
+            None => out.join("runs").join(&slug),
         };
+        let cfg = a.recipe.train_config(a.steps_per_epoch, a.seed);
         let resume = checkpoint::read_meta(&dir, "latest").is_ok();
         let (mut trainer, mut log) = open_run(&dir, resume, || Ok(model), cfg, &seqs, &train)?;
         let data = FitData {
@@ -356,7 +365,7 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
         )?;
     }
     let secs = started.elapsed().as_secs_f64();
-    let report_dir = experiment.report_dir(&out);
+    let report_dir = experiment.report_dir(&out, recipe.as_deref());
     write_outputs(experiment, a, &report_dir, &reports, secs)?;
     if held.is_some() {
         write_outputs(
@@ -478,10 +487,14 @@ fn write_outputs(
     }
     println!("\n{table}");
     let mut md = format!(
-        "# tdfa {}\n\nWorld `{}`, model `{}`, {} epochs of {} steps, seed {}, every {} query; {:.0} s in all.\n\n{table}\n",
+        "# tdfa {}\n\nWorld `{}`, model `{}`, recipe `{}`, {} epochs of {} steps, seed {}, every {} query; {:.0} s in all.\n\n{table}\n",
         format!("{experiment:?}").to_lowercase(),
         a.world,
         a.model,
+        a.recipe
+            .label()
+            .as_deref()
+            .unwrap_or("paper (lazy quadruplet, random negatives)"),
         a.epochs,
         a.steps_per_epoch,
         a.seed,

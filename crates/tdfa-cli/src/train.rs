@@ -158,6 +158,17 @@ pub(crate) struct TrainArgs {
     /// Validate on every n-th query.
     #[arg(long, default_value_t = 5)]
     pub(crate) query_stride: usize,
+    #[command(flatten)]
+    pub(crate) recipe: RecipeArgs,
+}
+
+/// The training recipe beyond the budget and the seed: the loss, the
+/// negatives and the augmentation. `tdfa train`, `tdfa demo` and `tdfa
+/// experiment` take the same flags; their defaults are the paper's recipe
+/// (the lazy quadruplet loss on one tuple a step, random negatives, no
+/// augmentation).
+#[derive(Debug, Clone, clap::Args)]
+pub(crate) struct RecipeArgs {
     /// Hard-negative mining: describe the training frames every this
     /// many epochs and take the nearest of the drawn candidates as
     /// negatives; with `--loss in-batch`, each place of a batch after the
@@ -205,7 +216,7 @@ pub(crate) enum LossArg {
     InBatch,
 }
 
-impl TrainArgs {
+impl RecipeArgs {
     /// The loss these flags ask for.
     fn loss(&self) -> Loss {
         match self.loss {
@@ -215,6 +226,46 @@ impl TrainArgs {
                 temperature: self.temperature,
             },
         }
+    }
+
+    /// The training configuration of this recipe at `steps_per_epoch`
+    /// steps an epoch from `seed`.
+    pub(crate) fn train_config(&self, steps_per_epoch: usize, seed: u64) -> TrainConfig {
+        TrainConfig {
+            steps_per_epoch,
+            seed,
+            tuple: TupleConfig::tiny(),
+            mining_every_epochs: self.mine_every,
+            mining_windows: self.mine_windows,
+            augment: Augment {
+                yaw_deg: self.augment_yaw_deg,
+                shift_m: self.augment_shift_m,
+                drop: self.augment_drop,
+            },
+            loss: self.loss(),
+            ..Default::default()
+        }
+    }
+
+    /// A short name of the recipe for folder names, `None` for the
+    /// paper's: `in-batch-p4-t0.1`, then `-mine1-w4096` with mining and
+    /// `-yaw10-shift2-drop0.1` with augmentation (the flags that matter
+    /// to the loss; the others at their defaults are left out).
+    pub(crate) fn label(&self) -> Option<String> {
+        let mut parts = Vec::new();
+        if self.loss == LossArg::InBatch {
+            parts.push(format!("in-batch-p{}-t{}", self.places, self.temperature));
+        }
+        if let Some(every) = self.mine_every {
+            parts.push(format!("mine{every}-w{}", self.mine_windows));
+        }
+        if self.augment_yaw_deg != 0.0 || self.augment_shift_m != 0.0 || self.augment_drop != 0.0 {
+            parts.push(format!(
+                "yaw{}-shift{}-drop{}",
+                self.augment_yaw_deg, self.augment_shift_m, self.augment_drop
+            ));
+        }
+        (!parts.is_empty()).then(|| parts.join("-"))
     }
 }
 
@@ -226,20 +277,7 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
     crate::dataset::expect_folder(&a.out, "--out", RUN_FOLDER)?;
     let (ds, seqs) = load(&a.dataset)?;
     let train = training(&ds)?;
-    let cfg = TrainConfig {
-        steps_per_epoch: a.steps_per_epoch,
-        seed: a.seed,
-        tuple: TupleConfig::tiny(),
-        mining_every_epochs: a.mine_every,
-        mining_windows: a.mine_windows,
-        augment: Augment {
-            yaw_deg: a.augment_yaw_deg,
-            shift_m: a.augment_shift_m,
-            drop: a.augment_drop,
-        },
-        loss: a.loss(),
-        ..Default::default()
-    };
+    let cfg = a.recipe.train_config(a.steps_per_epoch, a.seed);
     let model = || model_config(&a.config);
     let (mut trainer, mut log) = open_run(&a.out, a.resume, model, cfg, &seqs, &train)?;
     let data = FitData {

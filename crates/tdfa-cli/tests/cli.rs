@@ -1146,6 +1146,47 @@ fn the_experiments_train_and_score_every_variant_of_both_tables() {
             );
         }
     }
+    // Another recipe on the same world: its runs and its report beside
+    // the paper recipe's, trained afresh (not continued from those).
+    let out_dir = dir.path().join("tables");
+    let out = Command::new(exe)
+        .args([
+            "experiment",
+            "baselines",
+            "--world",
+            "tiny",
+            "--epochs",
+            "1",
+        ])
+        .args(["--steps-per-epoch", "1", "--query-stride", "16", "--model"])
+        .arg(&model)
+        .arg("--out")
+        .arg(&out_dir)
+        .arg("--shipped")
+        .arg(dir.path().join("none"))
+        .args(["--loss", "in-batch", "--places", "2"])
+        .output()
+        .expect("run tdfa");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "in-batch: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("TDFANet (small): 1 steps (1 in this run)"),
+        "{stdout}"
+    );
+    let recipe = "in-batch-p2-t0.1";
+    for slug in ["single", "plain", "tdfanet"] {
+        let run = out_dir.join("runs").join(recipe).join(slug);
+        assert!(run.join("latest.json").is_file(), "{}", run.display());
+    }
+    let report = std::fs::read_to_string(out_dir.join(format!("baselines-{recipe}/report.md")))
+        .expect("the recipe's report.md");
+    assert!(report.contains(&format!("recipe `{recipe}`")), "{report}");
+    let paper = std::fs::read_to_string(out_dir.join("baselines/report.md")).expect("report.md");
+    assert!(paper.contains("recipe `paper"), "{paper}");
     let out = Command::new(exe)
         .args(["experiment", "table3"])
         .output()
