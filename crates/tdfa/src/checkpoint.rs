@@ -26,7 +26,13 @@ use crate::model::ModelConfig;
 use crate::optim::Adam;
 use crate::{Error, Result};
 
-/// The sidecar format's version.
+/// The sidecar format's version. A reader checks it before anything else
+/// in the sidecar, so a checkpoint of another format is refused by its
+/// version, not by the first field this build does not know. A new field
+/// that an older build could ignore and still load the checkpoint rightly
+/// (a metric, say) keeps the version, with `#[serde(default)]` so that
+/// older sidecars read; one without which the checkpoint would be misread
+/// bumps it.
 pub const CHECKPOINT_VERSION: u32 = 1;
 
 /// Prefix of the optimiser's moments in the weights file.
@@ -447,20 +453,32 @@ fn read_sidecar(dir: &Path, name: &str) -> Result<Sidecar> {
             bytes.len()
         )));
     }
-    let sidecar: Sidecar = serde_json::from_slice(&bytes).map_err(|e| {
+    let parse_error = |e: serde_json::Error| {
         Error::Checkpoint(format!(
             "{}: {e} (byte offset near column {})",
             path.display(),
             e.column()
         ))
-    })?;
-    if sidecar.version != CHECKPOINT_VERSION {
+    };
+    // The version first, alone: a sidecar of another format is refused
+    // by it, whatever fields it has.
+    #[derive(Deserialize)]
+    struct Version {
+        version: u32,
+    }
+    let Version { version } = serde_json::from_slice(&bytes).map_err(parse_error)?;
+    if version != CHECKPOINT_VERSION {
+        let by = if version > CHECKPOINT_VERSION {
+            "a newer"
+        } else {
+            "an older"
+        };
         return Err(Error::Checkpoint(format!(
-            "{}: version {}, this build reads {CHECKPOINT_VERSION}",
-            path.display(),
-            sidecar.version
+            "{}: sidecar version {version}, written by {by} build; this build reads version {CHECKPOINT_VERSION}",
+            path.display()
         )));
     }
+    let sidecar: Sidecar = serde_json::from_slice(&bytes).map_err(parse_error)?;
     if sidecar.weights_file.contains(['/', '\\']) || sidecar.weights_file.starts_with('.') {
         return Err(Error::Checkpoint(format!(
             "{}: weights file `{}` is not a plain name",

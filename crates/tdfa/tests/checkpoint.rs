@@ -183,6 +183,20 @@ fn corrupt_or_missing_checkpoints_are_errors_that_name_the_file() {
     let text = std::fs::read(&sidecar).unwrap();
     std::fs::write(&sidecar, &text[..text.len() / 2]).unwrap();
     assert!(err("best").contains("best.json"), "{}", err("best"));
+    // A sidecar of a newer format, with a field this build does not know:
+    // refused by its version, not by the field.
+    checkpoint::save(dir.path(), "newer", &vars, &adam, &meta(5, &rng)).unwrap();
+    let sidecar = dir.path().join("newer.json");
+    let mut json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&sidecar).unwrap()).unwrap();
+    json["version"] = serde_json::json!(checkpoint::CHECKPOINT_VERSION + 1);
+    json["meta"]["a_field_of_the_future"] = serde_json::json!(true);
+    std::fs::write(&sidecar, serde_json::to_vec(&json).unwrap()).unwrap();
+    let e = err("newer");
+    assert!(
+        e.contains("newer.json") && e.contains("written by a newer build"),
+        "{e}"
+    );
     // Weights for another model do not restore into this one.
     let (vars, _net, adam) = model(ModelConfig::tiny());
     checkpoint::save(dir.path(), "tiny", &vars, &adam, &meta(1, &rng)).unwrap();
