@@ -398,12 +398,12 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
     let report = match &a.misses {
         None => model.evaluate(&seqs, &plan, &title, 0, path, &mut bars)?,
         Some(out) => {
-            let (_, d) = model.describe_plan(&seqs, &plan, 0, path, &mut bars)?;
+            let (fronts, d) = model.describe_plan(&seqs, &plan, 0, path, &mut bars)?;
             let dim = model.net().config().stpdfa.descriptor_dim;
             let poses: Vec<&[tdfa::data::Pose]> = seqs.iter().map(|s| s.poses.as_slice()).collect();
             let (report, misses) =
                 tdfa::eval::descriptor_report_with_misses(&title, &plan, &d, dim, &poses)?;
-            write_misses(out, &plan, &misses, &seqs)?;
+            write_misses(out, &plan, &misses, &seqs, &fronts)?;
             report
         }
     };
@@ -434,14 +434,31 @@ const STRETCH: usize = 5;
 /// `out` (sequences by name), and per set on stderr how many
 /// missed by how far: a top-1 inside the negative radius is a near miss
 /// (one in another town has no distance), a first true match within the
-/// top 5 is one a re-ranking could recover.
+/// top 5 is one a re-ranking could recover. Each line also has the
+/// static points (what the BEV encoder sees after DPR) of the query's
+/// scan, of its top-1 and of its nearest true match, from `fronts`
+/// (per sequence and scan, as `Describer::describe_plan` gives them):
+/// a nearest match that sees under a quarter of the query's points is a
+/// database frame blinded (by a vehicle just ahead, say), which no
+/// descriptor can match.
 fn write_misses(
     out: &Path,
     plan: &tdfa::eval::EvalPlan,
     misses: &[tdfa::eval::Miss],
     seqs: &[Sequence],
+    fronts: &[Vec<tdfa::FrontEnd>],
 ) -> Result<()> {
     let name = |i: usize| seqs.get(i).map_or("?", |s| s.info.name.as_str());
+    let points = |[sequence, scan]: [usize; 2]| {
+        fronts
+            .get(sequence)
+            .and_then(|f| f.get(scan))
+            .map(|f| f.scan.len())
+    };
+    let blind = |m: &tdfa::eval::Miss| match (points(m.query), points(m.nearest_match)) {
+        (Some(q), Some(t)) => 4 * t < q,
+        _ => false,
+    };
     let mut text = String::new();
     for m in misses {
         let line = serde_json::json!({
@@ -452,6 +469,13 @@ fn write_misses(
             "top1_distance_m": m.top1_distance_m,
             "top1_heading_deg": m.top1_heading_deg,
             "first_match_rank": m.first_match_rank,
+            "nearest_match": {"sequence": name(m.nearest_match[0]), "scan": m.nearest_match[1]},
+            "nearest_match_distance_m": m.nearest_match_distance_m,
+            "static_points": {
+                "query": points(m.query),
+                "top1": points(m.top1),
+                "nearest_match": points(m.nearest_match),
+            },
         });
         text.push_str(&line.to_string());
         text.push('\n');
@@ -482,7 +506,7 @@ fn write_misses(
         let far =
             |lo: f64, hi: f64| count(&|m| m.top1_distance_m.is_some_and(|d| d >= lo && d < hi));
         eprintln!(
-            "{}: {} of {} queries missed, {} in {} stretches of {STRETCH}+ consecutive queries; top-1 within {near} m {}, {near}-40 m {}, further {}, another town {}, facing over 90 deg away {}; first true match ranked 2-5 {}, 6-{} {}, lower {}",
+            "{}: {} of {} queries missed, {} in {} stretches of {STRETCH}+ consecutive queries; top-1 within {near} m {}, {near}-40 m {}, further {}, another town {}, facing over 90 deg away {}; first true match ranked 2-5 {}, 6-{} {}, lower {}; nearest true match with under a quarter of the query's static points {}",
             set.name,
             of.len(),
             set.queries.len(),
@@ -497,6 +521,7 @@ fn write_misses(
             tdfa::eval::MAX_N,
             rank(6, tdfa::eval::MAX_N),
             count(&|m| m.first_match_rank.is_none()),
+            count(&blind),
         );
     }
     eprintln!("{} misses written to {}", misses.len(), out.display());

@@ -194,7 +194,19 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
             "{m}"
         );
         assert!(m["first_match_rank"].is_null() || m["first_match_rank"].as_u64() > Some(1));
+        // The frame it should have found: a true match, within the
+        // positive radius, in the database's sequence.
+        assert_eq!(m["nearest_match"]["sequence"], "1-1", "{m}");
+        let d = m["nearest_match_distance_m"].as_f64().expect("distance");
+        assert!((0.0..=5.0).contains(&d), "{m}");
+        for of in ["query", "top1", "nearest_match"] {
+            assert!(m["static_points"][of].is_u64(), "{of}: {m}");
+        }
     }
+    assert!(
+        stderr.contains("nearest true match with under a quarter of the query's static points"),
+        "{stderr}"
+    );
     for (flag, title) in [
         (None, "whitened"),
         (Some("--no-whitening"), "whitening left off"),

@@ -446,6 +446,11 @@ pub struct Miss {
     pub top1_heading_deg: Option<f64>,
     /// The rank (from 1) of the first true match, `None` beyond [`MAX_N`].
     pub first_match_rank: Option<usize>,
+    /// The true match nearest to the query (the database frame it should
+    /// have found), and how far it is (m).
+    pub nearest_match: [usize; 2],
+    /// How far [`Self::nearest_match`] is from the query (m).
+    pub nearest_match_distance_m: f64,
 }
 
 /// [`descriptor_report`] and, from the same searches, the queries it
@@ -483,6 +488,17 @@ pub fn descriptor_report_with_misses(
             }
             let (qp, tp) = (pose(&q.frame)?, pose(&set.database[top])?);
             let t = set.database[top];
+            let distance = |p: &tdfa_data::Pose| {
+                (qp.position[0] - p.position[0]).hypot(qp.position[1] - p.position[1])
+            };
+            // The positives are the query's own town's, so distances compare.
+            let mut nearest = (f64::INFINITY, set.database[q.positives[0]]);
+            for &i in &q.positives {
+                let d = distance(pose(&set.database[i])?);
+                if d < nearest.0 {
+                    nearest = (d, set.database[i]);
+                }
+            }
             let same_town = set.database_scenario.get(top) == Some(&q.scenario);
             out.push(Miss {
                 set: set.name.clone(),
@@ -490,15 +506,15 @@ pub fn descriptor_report_with_misses(
                 index,
                 query_pose: [qp.position[0], qp.position[1], qp.yaw().to_degrees()],
                 top1: [t.sequence, t.scan],
-                top1_distance_m: same_town.then(|| {
-                    (qp.position[0] - tp.position[0]).hypot(qp.position[1] - tp.position[1])
-                }),
+                top1_distance_m: same_town.then(|| distance(tp)),
                 top1_heading_deg: same_town
                     .then(|| tdfa_data::heading_difference(qp.yaw(), tp.yaw()).to_degrees()),
                 first_match_rank: hits
                     .iter()
                     .position(|(i, _)| q.positives.contains(i))
                     .map(|r| r + 1),
+                nearest_match: [nearest.1.sequence, nearest.1.scan],
+                nearest_match_distance_m: nearest.0,
             });
         }
         Ok(retrieved)
