@@ -106,6 +106,15 @@ pub struct TrafficConfig {
     pub cyclists_per_km: f64,
     /// Pedestrians per km.
     pub pedestrians_per_km: f64,
+    /// The road users follow their own paths, not the ego vehicle, so
+    /// without a rule one in the ego's lane could sit inside it or on its
+    /// bumper for many scans and blind the radar (before this rule the
+    /// `demo` world's database traversal 1-1 had a car within 5 m ahead in
+    /// 84 of its 406 scans). A road user whose centre lies in the ego's
+    /// lane (within 2 m sideways) from 3 m behind the radar to this many
+    /// metres ahead is not seen, as if it kept its distance; further ahead
+    /// it is, and occludes what is behind it. 0: the rule is off.
+    pub ego_clearance_m: f64,
 }
 
 /// Which way a traversal drives its scenario's route.
@@ -257,6 +266,7 @@ impl Default for TrafficConfig {
             cars_per_km: 35.0,
             cyclists_per_km: 12.0,
             pedestrians_per_km: 40.0,
+            ego_clearance_m: 8.0,
         }
     }
 }
@@ -539,6 +549,10 @@ impl SimConfig {
         }
         if !(s.occlusion_bin_rad[0] > 0.0 && s.occlusion_bin_rad[1] > 0.0) {
             return bad("sensor.occlusion_bin_rad", "must be positive");
+        }
+        let t = &self.traffic;
+        if !(t.ego_clearance_m.is_finite() && t.ego_clearance_m >= 0.0) {
+            return bad("traffic.ego_clearance_m", "must be finite and not negative");
         }
         let d = &self.driving;
         if !(d.cruise_speed_mps[0] > 0.0 && d.cruise_speed_mps[1] >= d.cruise_speed_mps[0]) {

@@ -147,6 +147,7 @@ pub fn simulate_traversal(
                 index: &scene,
                 facades: &world.facades,
                 movers: &movers,
+                ego_clearance_m: cfg.traffic.ego_clearance_m,
             };
             let s = sensor::scan(&cfg.sensor, &view, &ego, t0 + ego.t, &mut scratch, &mut rng);
             Some((s, ego))

@@ -201,8 +201,9 @@ fn body_points(kind: MoverKind) -> &'static [([f64; 3], f64)] {
 }
 
 impl Mover {
-    /// Each reflector's world position and velocity at time `t`, with RCS.
-    pub fn reflectors(&self, t: f64) -> impl Iterator<Item = ([f64; 3], [f64; 3], f64)> + '_ {
+    /// Where it is at time `t` (its centre on the ground, m) and which way
+    /// it faces (a unit vector).
+    pub fn pose(&self, t: f64) -> ([f64; 2], [f64; 2]) {
         let len = self.path.length().max(1e-6);
         // Back and forth: a triangle wave over the path.
         let u = (self.phase_m + self.speed * t).rem_euclid(2.0 * len);
@@ -218,6 +219,13 @@ impl Mover {
             p[0] + self.lateral_m * left[0],
             p[1] + self.lateral_m * left[1],
         ];
+        (base, fwd)
+    }
+
+    /// Each reflector's world position and velocity at time `t`, with RCS.
+    pub fn reflectors(&self, t: f64) -> impl Iterator<Item = ([f64; 3], [f64; 3], f64)> + '_ {
+        let (base, fwd) = self.pose(t);
+        let left = left_normal(fwd);
         let v = [self.speed * fwd[0], self.speed * fwd[1], 0.0];
         body_points(self.kind).iter().map(move |&(q, rcs)| {
             (

@@ -346,3 +346,45 @@ fn the_demo_lists_its_reversed_traversals_and_validates_on_a_town_of_its_own() {
     assert!(!validation_town.train_only);
     assert!(cfg.train.iter().all(|t| t.starts_with("4-")));
 }
+
+#[test]
+fn no_road_user_sits_on_the_egos_bumper() {
+    // Road users follow their own paths, not the ego. Before the ego
+    // clearance the demo's 1-1 had a car within 5 m ahead in 84 of its 406
+    // scans (61 in a row), blinding the database there.
+    let close = |cfg: &SimConfig| -> Vec<(String, usize, usize, usize)> {
+        simulate(cfg)
+            .unwrap()
+            .iter()
+            .map(|s| {
+                let (mut count, mut run, mut longest) = (0, 0, 0);
+                for (scan, labels) in s.scans.iter().zip(&s.labels) {
+                    let near = (0..scan.len()).any(|i| {
+                        labels[i] == Label::Dynamic as u8
+                            && scan.x()[i] < 5.0
+                            && scan.y()[i].abs() < 1.5
+                    });
+                    (count, run) = if near {
+                        (count + 1, run + 1)
+                    } else {
+                        (count, 0)
+                    };
+                    longest = longest.max(run);
+                }
+                (s.name.clone(), s.scans.len(), count, longest)
+            })
+            .collect()
+    };
+    let demo = SimConfig::preset("demo").unwrap();
+    for (name, scans, count, longest) in close(&demo) {
+        assert!(
+            count * 25 <= scans && longest <= 5,
+            "{name}: {count} of {scans} scans with a road user within 5 m ahead, {longest} in a row"
+        );
+    }
+    // The rule is what does it: off, the same world has such stretches.
+    let mut off = demo.clone();
+    off.traffic.ego_clearance_m = 0.0;
+    let worst = close(&off).iter().map(|c| c.3).max().unwrap();
+    assert!(worst > 20, "{worst}");
+}
