@@ -301,6 +301,11 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
         None
     };
     let recipe = a.recipe.label();
+    // The paper recipe's runs in runs/, another recipe's in runs/<recipe>/.
+    let runs = match &recipe {
+        Some(r) => out.join("runs").join(r),
+        None => out.join("runs"),
+    };
     let mut held_reports: Vec<(String, Report, f64)> = Vec::new();
     let mut reports: Vec<(String, Report, f64)> = Vec::new();
     for (method, slug, model) in experiment.variants(&full, &label) {
@@ -323,10 +328,7 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
             reports.push((method, sc, t.elapsed().as_secs_f64()));
             continue;
         };
-        let dir = match &recipe {
-            Some(r) => out.join("runs").join(r).join(&slug),
-            None => out.join("runs").join(&slug),
-        };
+        let dir = runs.join(&slug);
         let cfg = a.recipe.train_config(a.steps_per_epoch, a.seed);
         let resume = checkpoint::read_meta(&dir, "latest").is_ok();
         let (mut trainer, mut log) = open_run(&dir, resume, || Ok(model), cfg, &seqs, &train)?;

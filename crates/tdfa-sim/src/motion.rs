@@ -20,6 +20,21 @@ pub struct EgoState {
     pub speed: f64,
 }
 
+impl EgoState {
+    /// Whether a road user centred at `p` is in the ego's lane (within 2 m
+    /// sideways) from 3 m behind it to `clearance_m` ahead: one the ego
+    /// would not let so close. Road users follow their own paths, not the
+    /// ego, so the sensor leaves such a one out
+    /// (`TrafficConfig::ego_clearance_m`; 0: never).
+    pub(crate) fn crowded_by(&self, p: [f64; 2], clearance_m: f64) -> bool {
+        let (dx, dy) = (p[0] - self.p[0], p[1] - self.p[1]);
+        let (c, s) = (self.yaw.cos(), self.yaw.sin());
+        let ahead = c * dx + s * dy;
+        let side = -s * dx + c * dy;
+        clearance_m > 0.0 && side.abs() < 2.0 && ahead > -3.0 && ahead < clearance_m
+    }
+}
+
 /// The ego vehicle's lane line for a traversal: the route (reversed for a
 /// `Reverse` traversal), shifted into the right-hand lane, plus a small
 /// sideways wander per traversal.
@@ -222,9 +237,12 @@ impl Mover {
         (base, fwd)
     }
 
-    /// Each reflector's world position and velocity at time `t`, with RCS.
-    pub fn reflectors(&self, t: f64) -> impl Iterator<Item = ([f64; 3], [f64; 3], f64)> + '_ {
-        let (base, fwd) = self.pose(t);
+    /// Each reflector's world position and velocity, with RCS, at
+    /// `(base, fwd)`, its [`Self::pose`] of the moment.
+    pub fn reflectors(
+        &self,
+        (base, fwd): ([f64; 2], [f64; 2]),
+    ) -> impl Iterator<Item = ([f64; 3], [f64; 3], f64)> + '_ {
         let left = left_normal(fwd);
         let v = [self.speed * fwd[0], self.speed * fwd[1], 0.0];
         body_points(self.kind).iter().map(move |&(q, rcs)| {

@@ -150,17 +150,6 @@ pub(crate) struct Scene<'a> {
     pub ego_clearance_m: f64,
 }
 
-/// Whether a road user centred at `p` is in the ego's lane from 3 m behind
-/// it to `clearance_m` ahead: one the ego would not let so close (road
-/// users follow their own paths, not the ego), so it is not seen.
-pub(crate) fn too_close(ego: &EgoState, p: [f64; 2], clearance_m: f64) -> bool {
-    let (dx, dy) = (p[0] - ego.p[0], p[1] - ego.p[1]);
-    let (c, s) = (ego.yaw.cos(), ego.yaw.sin());
-    let ahead = c * dx + s * dy;
-    let side = -s * dx + c * dy;
-    clearance_m > 0.0 && side.abs() < 2.0 && ahead > -3.0 && ahead < clearance_m
-}
-
 /// Simulates one scan of the radar at `ego`.
 pub(crate) fn scan(
     cfg: &SensorConfig,
@@ -235,11 +224,12 @@ pub(crate) fn scan(
         }
     }
     for (k, m) in movers.iter().enumerate() {
-        if too_close(ego, m.pose(ego.t).0, world.ego_clearance_m) {
+        let pose = m.pose(ego.t);
+        if ego.crowded_by(pose.0, world.ego_clearance_m) {
             continue;
         }
         let object = u32::MAX - k as u32;
-        for (p, v, rcs) in m.reflectors(ego.t) {
+        for (p, v, rcs) in m.reflectors(pose) {
             let dx = p[0] - ego.p[0];
             let dy = p[1] - ego.p[1];
             if dx * dx + dy * dy > cfg.max_range_m * cfg.max_range_m {

@@ -447,7 +447,7 @@ pub struct Miss {
     /// The rank (from 1) of the first true match, `None` beyond [`MAX_N`].
     pub first_match_rank: Option<usize>,
     /// The true match nearest to the query (the database frame it should
-    /// have found), and how far it is (m).
+    /// have found): its sequence and scan.
     pub nearest_match: [usize; 2],
     /// How far [`Self::nearest_match`] is from the query (m).
     pub nearest_match_distance_m: f64,
