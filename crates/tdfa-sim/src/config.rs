@@ -109,7 +109,7 @@ pub struct TrafficConfig {
     /// The road users follow their own paths, not the ego vehicle, so
     /// without a rule one in the ego's lane could sit inside it or on its
     /// bumper for many scans and blind the radar (before this rule the
-    /// `demo` world's database traversal 1-1 had a car within 5 m ahead in
+    /// `demo` world's database traversal 1-1 had a road user within 5 m ahead in
     /// 84 of its 406 scans). A road user whose centre lies in the ego's
     /// lane (within 2 m sideways) from 3 m behind the radar to this many
     /// metres ahead is not seen, as if it kept its distance; further ahead

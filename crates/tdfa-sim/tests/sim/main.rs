@@ -350,7 +350,7 @@ fn the_demo_lists_its_reversed_traversals_and_validates_on_a_town_of_its_own() {
 #[test]
 fn no_road_user_sits_on_the_egos_bumper() {
     // Road users follow their own paths, not the ego. Before the ego
-    // clearance the demo's 1-1 had a car within 5 m ahead in 84 of its 406
+    // clearance the demo's 1-1 had a road user within 5 m ahead in 84 of its 406
     // scans (61 in a row), blinding the database there.
     let close = |cfg: &SimConfig| -> Vec<(String, usize, usize, usize)> {
         simulate(cfg)
