@@ -129,6 +129,12 @@ pub struct ValidationSplit {
     pub sequences: Vec<String>,
     /// Every this many-th query was scored.
     pub query_stride: usize,
+    /// FNV-1a of the scored frames' points and poses, hex (absent: not
+    /// recorded, as in checkpoints written before it was), so that a
+    /// split of the same names over other data (a world simulated again
+    /// by a changed simulator) is another split.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data_fnv1a64: Option<String>,
 }
 
 /// A `ChaCha8Rng`'s position, to continue its stream exactly.
@@ -239,7 +245,14 @@ impl Loaded {
 
 /// FNV-1a, 64 bits.
 pub(crate) fn fnv1a64(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    fnv1a64_extend(FNV1A64_OFFSET, bytes)
+}
+
+/// FNV-1a's 64-bit offset basis: the hash of no bytes.
+pub(crate) const FNV1A64_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// FNV-1a of the bytes hashed to `h` followed by `bytes`.
+pub(crate) fn fnv1a64_extend(mut h: u64, bytes: &[u8]) -> u64 {
     for &b in bytes {
         h ^= u64::from(b);
         h = h.wrapping_mul(0x0100_0000_01b3);

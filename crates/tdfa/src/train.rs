@@ -255,6 +255,34 @@ pub struct FitData<'a> {
     pub query_stride: usize,
 }
 
+/// FNV-1a of `frames`' sequence names, poses and points (every field, in
+/// order): what tells two splits of the same names over other data apart.
+fn frames_fingerprint(sequences: &[Sequence], frames: &[tdfa_data::FrameRef]) -> u64 {
+    use checkpoint::fnv1a64_extend as extend;
+    let mut h = checkpoint::FNV1A64_OFFSET;
+    let floats = |h: u64, v: &[f32]| v.iter().fold(h, |h, x| extend(h, &x.to_le_bytes()));
+    for f in frames {
+        let seq = &sequences[f.sequence];
+        h = extend(h, seq.info.name.as_bytes());
+        if let Some(pose) = seq.poses.get(f.scan) {
+            for x in [pose.timestamp_secs]
+                .iter()
+                .chain(&pose.position)
+                .chain(&pose.orientation)
+            {
+                h = extend(h, &x.to_le_bytes());
+            }
+        }
+        if let Some(scan) = seq.scans.get(f.scan) {
+            h = extend(h, &scan.timestamp_secs().to_le_bytes());
+            for v in [scan.x(), scan.y(), scan.z(), scan.v_r(), scan.rcs()] {
+                h = floats(h, v);
+            }
+        }
+    }
+    h
+}
+
 /// Recall@1 of a validation report's "All" set (its one set where it has
 /// no "All").
 fn recall_at_1(report: &Report) -> Option<f64> {
@@ -841,6 +869,10 @@ impl Trainer {
             let key = ValidationSplit {
                 sequences: data.validation.to_vec(),
                 query_stride: data.query_stride,
+                data_fnv1a64: Some(format!(
+                    "{:016x}",
+                    frames_fingerprint(data.sequences, &plan.frames)
+                )),
             };
             (plan, key)
         });

@@ -187,9 +187,19 @@ fn a_run_resumed_on_another_validation_split_scores_its_best_again_first() {
         validate: true,
         query_stride,
     };
+    // The split a sidecar names, without its data's hash (checked apart).
     let split = |query_stride| ValidationSplit {
         sequences: vec![],
         query_stride,
+        data_fnv1a64: None,
+    };
+    let named = |meta: &tdfa::checkpoint::CheckpointMeta| {
+        let v = meta.validation.clone().unwrap();
+        assert!(v.data_fnv1a64.is_some(), "{v:?}");
+        Some(ValidationSplit {
+            data_fnv1a64: None,
+            ..v
+        })
     };
     let mut trainer = Trainer::new(small_model(), cfg.clone(), &seqs, &[0]).unwrap();
     trainer
@@ -202,11 +212,9 @@ fn a_run_resumed_on_another_validation_split_scores_its_best_again_first() {
         )
         .unwrap();
     let chosen = read_meta(dir.path(), "best").unwrap();
-    assert_eq!(chosen.validation, Some(split(10)));
-    assert_eq!(
-        read_meta(dir.path(), "latest").unwrap().validation,
-        Some(split(10))
-    );
+    assert_eq!(named(&chosen), Some(split(10)));
+    let latest = read_meta(dir.path(), "latest").unwrap();
+    assert_eq!(latest.validation, chosen.validation);
     let recall = chosen.metrics["recall@1"];
     // What an independent evaluation of `best` on `stride` gives.
     let independent = |stride| {
@@ -226,20 +234,24 @@ fn a_run_resumed_on_another_validation_split_scores_its_best_again_first() {
     };
     assert_eq!(independent(10), recall);
     // Resumed on the same split, nothing is scored again.
-    let fit = |stride| {
+    let fit_on = |seqs: &[Sequence], stride| {
         let mut log = Vec::new();
-        Trainer::resume(dir.path(), "latest", cfg.clone(), &seqs, &[0])
+        Trainer::resume(dir.path(), "latest", cfg.clone(), seqs, &[0])
             .unwrap()
             .fit(
                 1,
                 dir.path(),
-                &data(stride),
+                &tdfa::FitData {
+                    sequences: seqs,
+                    ..data(stride)
+                },
                 &mut log,
                 &mut tdfa::NoProgress,
             )
             .unwrap();
         String::from_utf8(log).unwrap()
     };
+    let fit = |stride| fit_on(&seqs, stride);
     assert_eq!(fit(10), "");
     // On another stride, `best` is scored again on it first, and its
     // sidecar says so; the weights stay the checkpoint's.
@@ -248,7 +260,7 @@ fn a_run_resumed_on_another_validation_split_scores_its_best_again_first() {
     let record: serde_json::Value = serde_json::from_str(log.trim()).unwrap();
     assert_eq!(record["kind"], "best_validated_again", "{log}");
     let again = read_meta(dir.path(), "best").unwrap();
-    assert_eq!(again.validation, Some(split(3)));
+    assert_eq!(named(&again), Some(split(3)));
     assert_eq!(again.metrics["recall@1"], independent(3));
     assert_eq!(record["recall@1"], again.metrics["recall@1"]);
     assert_eq!(again.step, weights);
@@ -267,6 +279,17 @@ fn a_run_resumed_on_another_validation_split_scores_its_best_again_first() {
     .unwrap();
     assert!(fit(10).contains("best_validated_again"));
     assert_eq!(read_meta(dir.path(), "best").unwrap(), chosen);
+    // The same names and stride over other data (every pose a millimetre
+    // higher, as a world simulated again would differ) are another split.
+    let mut moved = seqs.clone();
+    for pose in moved.iter_mut().flat_map(|s| s.poses.iter_mut()) {
+        pose.position[2] += 1e-3;
+    }
+    assert!(fit_on(&moved, 10).contains("best_validated_again"));
+    let rescored = read_meta(dir.path(), "best").unwrap();
+    assert_eq!(named(&rescored), Some(split(10)));
+    assert_ne!(rescored.validation, chosen.validation);
+    assert_eq!(fit_on(&moved, 10), "");
 }
 
 #[test]
