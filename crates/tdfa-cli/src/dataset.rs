@@ -1,5 +1,6 @@
-//! `tdfa dataset check` and `tdfa dataset merge`: a dataset checked whole
-//! before training, and datasets converted apart made into one.
+//! `tdfa dataset check`, `merge` and `alignment`: a dataset checked whole
+//! before training, datasets converted apart made into one, and how well
+//! the model's alignment lines its windows up against the poses.
 
 use std::path::{Path, PathBuf};
 
@@ -17,6 +18,26 @@ pub(crate) struct CheckArgs {
     /// A step between poses faster than this (m/s) is a jump.
     #[arg(long, default_value_t = 100.0)]
     pub(crate) max_speed_mps: f64,
+}
+
+/// What `tdfa dataset alignment` takes.
+#[derive(clap::Args)]
+pub(crate) struct AlignmentArgs {
+    /// The dataset folder (its poses are the truth).
+    pub(crate) dataset: PathBuf,
+    /// A model config file, or a preset name (tiny, paper): its frames,
+    /// DPR and alignment settings (no weights are involved).
+    #[arg(long, default_value = "tiny")]
+    pub(crate) config: String,
+    /// Only these sequences (repeatable); all of them by default.
+    #[arg(long = "sequence")]
+    pub(crate) sequences: Vec<String>,
+    /// The front ends' RANSAC seed, as `tdfa eval` seeds them.
+    #[arg(long, default_value_t = 0)]
+    pub(crate) seed: u64,
+    /// One JSON object a line per sequence instead of text.
+    #[arg(long)]
+    pub(crate) json: bool,
 }
 
 /// What `tdfa dataset merge` takes.
@@ -139,5 +160,64 @@ pub(crate) fn merge_cmd(a: &MergeArgs) -> Result<()> {
         m.reverse.join(", "),
         m.train_only_scenarios
     );
+    Ok(())
+}
+
+/// `tdfa dataset alignment`: per sequence, how far the newest frame's
+/// static points land from where the poses put them in the window's
+/// oldest frame, unaligned, aligned and by the true translation alone.
+pub(crate) fn alignment_cmd(a: &AlignmentArgs) -> Result<()> {
+    use tdfa::candle::{DType, Device};
+    let ds = open(&a.dataset, "the dataset")?;
+    let cfg = crate::train::model_config(&a.config)?;
+    let vars = tdfa::candle_nn::VarMap::new();
+    let net = tdfa::TdfaNet::new(
+        cfg,
+        tdfa::seeded_var_builder(&vars, 0, DType::F32, &Device::Cpu),
+    )?;
+    let names: Vec<String> = if a.sequences.is_empty() {
+        ds.manifest()
+            .sequences
+            .iter()
+            .map(|s| s.name.clone())
+            .collect()
+    } else {
+        a.sequences.clone()
+    };
+    let text = |r: &tdfa::alignment::Residuals, cell: f64| {
+        format!(
+            "{:.2} / {:.2} m ({:.2} / {:.2} cells)",
+            r.median_m,
+            r.p95_m,
+            r.median_m / cell,
+            r.p95_m / cell
+        )
+    };
+    for (index, name) in names.iter().enumerate() {
+        let seq = ds.read_sequence(name)?;
+        let check = tdfa::alignment::alignment_check(&net, &seq, index, a.seed)
+            .with_context(|| format!("sequence {name}"))?;
+        if a.json {
+            crate::emit(serde_json::to_string(&check)?)?;
+            continue;
+        }
+        let cell = check.cell_m[0].min(check.cell_m[1]);
+        crate::emit(format_args!(
+            "{name}: {} windows ({} skipped), the oldest frame {} scans back; residual median / p95",
+            check.all.aligned.windows, check.skipped, check.lag
+        ))?;
+        for (label, p) in [("all", &check.all), ("turning", &check.turning)] {
+            if p.aligned.windows == 0 {
+                continue;
+            }
+            crate::emit(format_args!(
+                "  {label} ({} windows): unaligned {}, aligned {}, true translation {}",
+                p.aligned.windows,
+                text(&p.unaligned, cell),
+                text(&p.aligned, cell),
+                text(&p.true_translation, cell)
+            ))?;
+        }
+    }
     Ok(())
 }

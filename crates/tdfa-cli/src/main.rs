@@ -194,6 +194,15 @@ enum DatasetCommand {
     ///
     /// Example: tdfa dataset merge merged/ place1/ place2/ --renumber-scenarios
     Merge(dataset::MergeArgs),
+    /// How well the model's trajectory-guided alignment lines each
+    /// window's oldest frame up with its newest, against the dataset's
+    /// poses: the median and 95th percentile of the newest frame's static
+    /// points' misplacement, unaligned, aligned (from the estimated
+    /// ego-velocities) and by the true translation alone, over all windows
+    /// and over the turning ones (docs/ARCHITECTURE.md, tdfa::alignment).
+    ///
+    /// Example: tdfa dataset alignment target/demo --sequence 1-1
+    Alignment(dataset::AlignmentArgs),
 }
 
 #[derive(Subcommand)]
@@ -285,6 +294,7 @@ fn run(command: Command) -> Result<()> {
         Command::Dataset { command } => match command {
             DatasetCommand::Check(a) => dataset::check_cmd(&a),
             DatasetCommand::Merge(a) => dataset::merge_cmd(&a),
+            DatasetCommand::Alignment(a) => dataset::alignment_cmd(&a),
         },
         Command::Demo { run } => experiment::run(experiment::Experiment::Demo, &run),
         Command::Experiment { name, run } => {

@@ -1347,6 +1347,23 @@ fn dataset_check_prints_the_demo_table_and_fails_on_a_query_without_a_database()
     assert!(!out.contains("no validation split"), "{out}");
     assert!(!out.contains("face the other way"), "{out}");
 
+    // The alignment check: 1-1's oldest frames lined up to a small part of
+    // the unaligned misplacement, in text and JSON.
+    let (ok, out, err) = tdfa(&["dataset", "alignment", demo, "--sequence", "1-1"]);
+    assert!(ok, "{out}{err}");
+    assert!(
+        out.starts_with("1-1: 404 windows (0 skipped), the oldest frame 2 scans back"),
+        "{out}"
+    );
+    assert!(out.contains("  all (404 windows): unaligned "), "{out}");
+    let (ok, out, err) = tdfa(&["dataset", "alignment", demo, "--sequence", "1-1", "--json"]);
+    assert!(ok, "{out}{err}");
+    let check: serde_json::Value = serde_json::from_str(out.trim()).expect("one JSON line");
+    let median = |p: &str| check["all"][p]["median_m"].as_f64().expect("a median");
+    assert!(median("aligned") < 0.1 * median("unaligned"), "{check}");
+    let (ok, _, err) = tdfa(&["dataset", "alignment", demo, "--sequence", "9-9"]);
+    assert!(!ok && err.contains("9-9"), "{err}");
+
     // A merge of a dataset with a folder that is none names it.
     let (ok, out, err) = tdfa(&[
         "dataset",

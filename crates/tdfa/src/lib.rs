@@ -35,6 +35,7 @@ pub use tdfa_sim as sim;
 
 use data::{Dataset, MANIFEST_VERSION, Manifest, Pose, SensorInfo, Sequence, SequenceInfo};
 
+pub mod alignment;
 pub mod checkpoint;
 pub mod closure;
 pub mod eval;

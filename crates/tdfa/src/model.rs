@@ -384,6 +384,13 @@ impl TdfaNet {
         }
     }
 
+    /// The trajectory of one window's motion samples, oldest first: where
+    /// the alignment samples each older frame (whether or not alignment is
+    /// on in the config).
+    pub fn trajectory(&self, motions: &[MotionSample]) -> Result<tdfa_align::Trajectory> {
+        Ok(self.aligner.trajectory(motions)?)
+    }
+
     /// The descriptors `[B, d]` of B windows of front-end scans, each
     /// oldest first with `frames` scans. The BEV maps of all B K scans are
     /// one BatchNorm batch; with alignment on, each older frame is warped
@@ -511,8 +518,8 @@ impl TdfaNet {
         if self.cfg.alignment && k > 1 {
             let trajectories = motions
                 .iter()
-                .map(|m| self.aligner.trajectory(m))
-                .collect::<std::result::Result<Vec<_>, _>>()?;
+                .map(|m| self.trajectory(m))
+                .collect::<Result<Vec<_>>>()?;
             for (f, frame) in frames.iter_mut().enumerate().take(k - 1) {
                 let offsets: Vec<FrameOffset> = trajectories.iter().map(|t| t.offsets[f]).collect();
                 *frame = self.aligner.warp(frame, &offsets)?;
