@@ -57,6 +57,7 @@ const LAYERS: &[&str] = &[
     "tdfa-retrieval",
     "tdfa-baselines",
     "tdfa-verify",
+    "tdfa-peers",
     "tdfa",
     "tdfa-cli",
 ];
