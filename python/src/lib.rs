@@ -763,7 +763,7 @@ impl Model {
     /// The descriptor's length.
     #[getter]
     fn descriptor_dim(&self) -> usize {
-        self.inner.net().config().stpdfa.descriptor_dim
+        self.inner.net().config().descriptor_dim()
     }
     /// The descriptors (B, dim) of B windows, each a list of K (points,
     /// timestamp) pairs, oldest first; each scan goes through the front

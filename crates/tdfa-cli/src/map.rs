@@ -110,7 +110,7 @@ fn describe_source(src: &Source) -> Result<(Describer, Vec<Sequence>, Vec<f32>)>
 /// the metadata `sequences` lists `name:count` in order.
 pub(crate) fn describe(src: &Source, out: &Path) -> Result<()> {
     let (model, seqs, d) = describe_source(src)?;
-    let dim = model.net().config().stpdfa.descriptor_dim;
+    let dim = model.net().config().descriptor_dim();
     let n = d.len() / dim;
     let mut scans = Vec::with_capacity(n);
     let mut positions = Vec::with_capacity(n * 3);
@@ -202,7 +202,7 @@ const POINTS_FILE: &str = "points.safetensors";
 pub(crate) fn build(src: &Source, verify: &VerifyArgs, out: &Path) -> Result<()> {
     crate::dataset::expect_folder(out, "--out", "the map folder to write")?;
     let (model, seqs, d, points) = describe_source_with(src, verify.verify)?;
-    let dim = model.net().config().stpdfa.descriptor_dim;
+    let dim = model.net().config().descriptor_dim();
     // A scan earlier than the K-th has no window of its own (its
     // descriptor is the first whole window's): no place.
     let k0 = model.net().config().frames.max(1) - 1;
@@ -448,7 +448,7 @@ pub(crate) fn query(map: &Path, dataset: &Path, names: &[String], o: &QueryOptio
         seed: meta.seed,
     };
     let (model, seqs, d, points) = describe_source_with(&src, settings.is_some())?;
-    let dim = model.net().config().stpdfa.descriptor_dim;
+    let dim = model.net().config().descriptor_dim();
     if dim != index.dim() {
         bail!(
             "the map holds {}-d descriptors, checkpoint `{}` of {} gives {dim}",

@@ -128,6 +128,27 @@ pub(crate) fn model_config(config: &str) -> Result<ModelConfig> {
     ModelConfig::from_toml(&text).with_context(|| format!("in {config}"))
 }
 
+/// A model config with the network `--model` names: `tdfanet` as the
+/// config has it, or `autoplace` (Table I's AutoPlace* on the same front
+/// end), whose sizes are the config's `[autoplace]` table, else the
+/// AutoPlace* preset of the config's preset name, else `tiny`'s.
+pub(crate) fn network_config(config: &str, model: &str) -> Result<ModelConfig> {
+    let cfg = model_config(config)?;
+    match model {
+        "tdfanet" if cfg.autoplace.is_some() => {
+            bail!("--model tdfanet, but {config} has an [autoplace] table: give --model autoplace")
+        }
+        "tdfanet" => Ok(cfg),
+        "autoplace" if cfg.autoplace.is_some() => Ok(cfg),
+        "autoplace" => {
+            let sizes = tdfa::peers::AutoPlaceConfig::preset(config)
+                .unwrap_or_else(tdfa::peers::AutoPlaceConfig::tiny);
+            Ok(cfg.with_autoplace(sizes))
+        }
+        other => bail!("unknown --model `{other}` (tdfanet, autoplace)"),
+    }
+}
+
 /// What `tdfa train` takes.
 #[derive(clap::Args)]
 pub(crate) struct TrainArgs {
@@ -137,6 +158,12 @@ pub(crate) struct TrainArgs {
     /// A model config file, or a preset name (tiny, paper).
     #[arg(long, default_value = "tiny")]
     pub(crate) config: String,
+    /// The network: tdfanet, or autoplace (Table I's AutoPlace*, on the
+    /// same front end, training and evaluation; sizes from the config's
+    /// [autoplace] table or the AutoPlace* preset of --config's name).
+    /// A resumed run keeps the network of its checkpoint.
+    #[arg(long, default_value = "tdfanet")]
+    pub(crate) model: String,
     /// The run folder.
     #[arg(long)]
     pub(crate) out: PathBuf,
@@ -278,7 +305,7 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
     let (ds, seqs) = load(&a.dataset)?;
     let train = training(&ds)?;
     let cfg = a.recipe.train_config(a.steps_per_epoch, a.seed);
-    let model = || model_config(&a.config);
+    let model = || network_config(&a.config, &a.model);
     let (mut trainer, mut log) = open_run(&a.out, a.resume, model, cfg, &seqs, &train)?;
     let data = FitData {
         sequences: &seqs,
@@ -387,7 +414,8 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
         (plan, "")
     };
     let title = format!(
-        "TDFANet ({name}{label}{whitening}) on {}{split}",
+        "{} ({name}{label}{whitening}) on {}{split}",
+        model.net().config().method(),
         dataset.display()
     );
     // The front end seeded as a run of seed 0 seeds it.
@@ -399,7 +427,7 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
         None => model.evaluate(&seqs, &plan, &title, 0, path, &mut bars)?,
         Some(out) => {
             let (fronts, d) = model.describe_plan(&seqs, &plan, 0, path, &mut bars)?;
-            let dim = model.net().config().stpdfa.descriptor_dim;
+            let dim = model.net().config().descriptor_dim();
             let poses: Vec<&[tdfa::data::Pose]> = seqs.iter().map(|s| s.poses.as_slice()).collect();
             let (report, misses) =
                 tdfa::eval::descriptor_report_with_misses(&title, &plan, &d, dim, &poses)?;

@@ -1469,3 +1469,79 @@ fn a_resumed_run_logs_each_step_once() {
         .count();
     assert_eq!(epochs, 2, "{text}");
 }
+
+#[test]
+fn train_model_autoplace_trains_the_peer_and_eval_names_it() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let data = dir.path().join("tiny");
+    let data = data.to_str().expect("utf-8");
+    let (ok, _, err) = tdfa(&["simulate", "--preset", "tiny", "--out", data]);
+    assert!(ok, "{err}");
+    let run = dir.path().join("run");
+    let run = run.to_str().expect("utf-8");
+    let (ok, out, err) = tdfa(&[
+        "train",
+        "--dataset",
+        data,
+        "--model",
+        "autoplace",
+        "--out",
+        run,
+        "--epochs",
+        "1",
+        "--steps-per-epoch",
+        "2",
+        "--no-validate",
+    ]);
+    assert!(ok, "{out}{err}");
+    assert!(out.contains("trained to step 2"), "{out}");
+    let sidecar = std::fs::read_to_string(dir.path().join("run/latest.json")).expect("sidecar");
+    assert!(sidecar.contains("[autoplace]"), "{sidecar}");
+    let (ok, out, err) = tdfa(&[
+        "eval",
+        "--dataset",
+        data,
+        "--run",
+        run,
+        "--checkpoint",
+        "latest",
+        "--query-stride",
+        "10",
+    ]);
+    assert!(ok, "{out}{err}");
+    assert!(out.starts_with("## AutoPlace* (latest"), "{out}");
+    assert!(out.contains("| All |"), "{out}");
+    // A network it does not have, and a TDFANet run asked of a config
+    // with an [autoplace] table, say what to give instead.
+    let other = dir.path().join("other");
+    let other = other.to_str().expect("utf-8");
+    let (ok, _, err) = tdfa(&[
+        "train",
+        "--dataset",
+        data,
+        "--model",
+        "minkloc3d",
+        "--out",
+        other,
+    ]);
+    assert!(
+        !ok && err.contains("unknown --model `minkloc3d` (tdfanet, autoplace)"),
+        "{err}"
+    );
+    let config = dir.path().join("autoplace.toml");
+    let text = tdfa::ModelConfig::tiny()
+        .with_autoplace(tdfa::peers::AutoPlaceConfig::tiny())
+        .to_toml()
+        .expect("toml");
+    std::fs::write(&config, text).expect("write config");
+    let (ok, _, err) = tdfa(&[
+        "train",
+        "--dataset",
+        data,
+        "--config",
+        config.to_str().expect("utf-8"),
+        "--out",
+        other,
+    ]);
+    assert!(!ok && err.contains("give --model autoplace"), "{err}");
+}

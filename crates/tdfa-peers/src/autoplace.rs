@@ -289,10 +289,26 @@ impl AutoPlace {
             )));
         }
         let features = self.encode(images)?;
-        let mut state: LSTMState = self.lstm.zero_state(windows)?;
-        for f in 0..k {
-            let step = features.narrow(0, f * windows, windows)?;
-            state = self.lstm.step(&step, &state)?;
+        let frames = (0..k)
+            .map(|f| features.narrow(0, f * windows, windows))
+            .collect::<candle::Result<Vec<_>>>()?;
+        self.describe_features(&frames)
+    }
+
+    /// The descriptors `[B, descriptor_dim]` from each frame's features
+    /// (`[B, feature_dim]` from [`Self::encode`], oldest first): what a
+    /// streaming caller that keeps each scan's feature runs per window.
+    pub fn describe_features(&self, frames: &[Tensor]) -> Result<Tensor> {
+        let k = self.cfg.frames;
+        if frames.len() != k {
+            return Err(Error::Mismatch(format!(
+                "{} frames' features, the model takes {k}",
+                frames.len()
+            )));
+        }
+        let mut state: LSTMState = self.lstm.zero_state(frames[0].dim(0)?)?;
+        for step in frames {
+            state = self.lstm.step(step, &state)?;
         }
         l2_normalise(state.h())
     }

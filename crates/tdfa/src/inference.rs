@@ -55,7 +55,7 @@ pub fn describe_frames(
 ) -> Result<Vec<f32>> {
     let k = net.config().frames;
     let batch = batch.max(1);
-    let mut out = Vec::with_capacity(frames.len() * net.config().stpdfa.descriptor_dim);
+    let mut out = Vec::with_capacity(frames.len() * net.config().descriptor_dim());
     progress.start("describing", 0, frames.len());
     for (i, chunk) in frames.chunks(batch).enumerate() {
         let windows = chunk
@@ -85,7 +85,7 @@ pub fn describe_frames_cached(
         return Err(Error::Model("frames to describe must be sorted".into()));
     }
     let k = net.config().frames.max(1);
-    let mut out = Vec::with_capacity(frames.len() * net.config().stpdfa.descriptor_dim);
+    let mut out = Vec::with_capacity(frames.len() * net.config().descriptor_dim());
     progress.start("describing", 0, frames.len());
     let mut done = 0;
     let mut start = 0;
@@ -269,7 +269,7 @@ impl Describer {
         progress: &mut dyn Progress,
     ) -> Result<Report> {
         let (_, d) = self.describe_plan(sequences, plan, seed, path, progress)?;
-        descriptor_report(title, plan, &d, self.net.config().stpdfa.descriptor_dim)
+        descriptor_report(title, plan, &d, self.net.config().descriptor_dim())
     }
 
     /// [`Describer::evaluate`] with and without verification, from the
@@ -289,7 +289,7 @@ impl Describer {
         progress: &mut dyn Progress,
     ) -> Result<(Report, Report, Vec<SetClosures>)> {
         let (fronts, d) = self.describe_plan(sequences, plan, seed, path, progress)?;
-        let dim = self.net.config().stpdfa.descriptor_dim;
+        let dim = self.net.config().descriptor_dim();
         let plain = descriptor_report(title, plan, &d, dim)?;
         let k = self.net.config().frames;
         let points = plan

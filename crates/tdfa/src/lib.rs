@@ -61,6 +61,7 @@ pub use recognizer::{LoopCandidate, PlaceRecognizer, Recognition, RecognizerConf
 pub use tdfa_align as align;
 pub use tdfa_baselines as baselines;
 pub use tdfa_bev as bev;
+pub use tdfa_peers as peers;
 pub use tdfa_retrieval as retrieval;
 pub use tdfa_stpdfa as stpdfa;
 pub use tdfa_verify as verify;
@@ -102,6 +103,9 @@ pub enum Error {
     /// From the aggregator.
     #[error(transparent)]
     Stpdfa(#[from] stpdfa::Error),
+    /// From a peer model (AutoPlace*).
+    #[error(transparent)]
+    Peers(#[from] peers::Error),
     /// From a tensor operation.
     #[error(transparent)]
     Candle(#[from] candle::Error),

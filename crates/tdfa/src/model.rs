@@ -8,6 +8,7 @@ use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 use tdfa_align::{AlignConfig, Aligner, FrameOffset, Grid, MotionSample};
 use tdfa_bev::{BevConfig, PillarFeatureNet};
+use tdfa_peers::{AutoPlace, AutoPlaceConfig};
 use tdfa_radar::{
     ChaCha8Rng, EgoVelocityConfig, EgoVelocityEstimator, RadarScan, remove_dynamic_points,
 };
@@ -41,6 +42,15 @@ pub struct ModelConfig {
     /// a config written before it: off.
     #[serde(default)]
     pub whitening: WhiteningConfig,
+    /// The network between the front end and the descriptor. Absent:
+    /// TDFANet (`bev`, the alignment, `stpdfa`). An `[autoplace]` table:
+    /// Table I's AutoPlace* (tdfa-peers) on the same front end (DPR, the
+    /// ego-velocity), the same training and evaluation; it takes the
+    /// front end's scans as they are (`alignment` must be off: its LSTM
+    /// sees the window unaligned, as AutoPlace's does), and `bev` and
+    /// `stpdfa` go unused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub autoplace: Option<AutoPlaceConfig>,
 }
 
 /// Learned whitening ([`tdfa_retrieval::Whitening`]): fitted by the
@@ -89,6 +99,7 @@ impl ModelConfig {
             align: AlignConfig::default(),
             stpdfa: StpdfaConfig::paper(),
             whitening: WhiteningConfig::default(),
+            autoplace: None,
         }
     }
 
@@ -115,6 +126,44 @@ impl ModelConfig {
             "paper" => Some(Self::paper()),
             "tiny" => Some(Self::tiny()),
             _ => None,
+        }
+    }
+
+    /// This config's front end, whitening and window with AutoPlace* of
+    /// `autoplace`'s sizes as the network (alignment off, its `frames`
+    /// this config's).
+    pub fn with_autoplace(mut self, autoplace: AutoPlaceConfig) -> Self {
+        self.alignment = false;
+        self.autoplace = Some(AutoPlaceConfig {
+            frames: self.frames,
+            ..autoplace
+        });
+        self
+    }
+
+    /// The network's name: `tdfanet` or `autoplace`.
+    pub fn network(&self) -> &'static str {
+        if self.autoplace.is_some() {
+            "autoplace"
+        } else {
+            "tdfanet"
+        }
+    }
+
+    /// The network's name in reports: `TDFANet` or `AutoPlace*`.
+    pub fn method(&self) -> &'static str {
+        if self.autoplace.is_some() {
+            "AutoPlace*"
+        } else {
+            "TDFANet"
+        }
+    }
+
+    /// The descriptor's size.
+    pub fn descriptor_dim(&self) -> usize {
+        match &self.autoplace {
+            Some(a) => a.descriptor_dim,
+            None => self.stpdfa.descriptor_dim,
         }
     }
 
@@ -176,6 +225,20 @@ impl ModelConfig {
                 self.whitening.max_windows
             )));
         }
+        if let Some(a) = &self.autoplace {
+            a.validate()?;
+            if a.frames != self.frames {
+                return Err(Error::Config(format!(
+                    "`autoplace.frames` = {} but `frames` = {}",
+                    a.frames, self.frames
+                )));
+            }
+            if self.alignment {
+                return Err(Error::Config(
+                    "AutoPlace* takes its window unaligned: set `alignment = false`".into(),
+                ));
+            }
+        }
         if self.bev.channels != self.stpdfa.channels {
             return Err(Error::Config(format!(
                 "`bev.channels` = {} but `stpdfa.channels` = {}",
@@ -196,6 +259,18 @@ impl ModelConfig {
             cols,
         }
     }
+}
+
+/// The network between the front end and the descriptor.
+#[derive(Debug, Clone)]
+enum Body {
+    /// The BEV encoder and the aggregator.
+    Tdfa {
+        bev: PillarFeatureNet,
+        aggregator: Stpdfa,
+    },
+    /// Table I's AutoPlace*.
+    AutoPlace(AutoPlace),
 }
 
 /// What became of a scan's ego-velocity.
@@ -223,14 +298,15 @@ pub struct FrontEnd {
 
 /// TDFANet: DPR (tdfa-radar), the pillar feature net (tdfa-bev), the
 /// alignment (tdfa-align), the aggregator and head (tdfa-stpdfa).
-/// Variables: `bev.*`, `stpdfa.*`.
+/// Variables: `bev.*`, `stpdfa.*`. With [`ModelConfig::autoplace`] the
+/// network after the same front end is AutoPlace* (variables
+/// `autoplace.*`), trained, whitened, evaluated and streamed the same way.
 #[derive(Debug, Clone)]
 pub struct TdfaNet {
     cfg: ModelConfig,
     estimator: EgoVelocityEstimator,
-    bev: PillarFeatureNet,
+    body: Body,
     aligner: Aligner,
-    aggregator: Stpdfa,
     device: Device,
     /// The learned whitening, with its mean `[1, d]` and transposed
     /// projection `[d, d']` as tensors.
@@ -247,9 +323,14 @@ impl TdfaNet {
         })?;
         Ok(Self {
             estimator,
-            bev: PillarFeatureNet::new(cfg.bev.clone(), vb.pp("bev"))?,
+            body: match &cfg.autoplace {
+                Some(a) => Body::AutoPlace(AutoPlace::new(a.clone(), vb.pp("autoplace"))?),
+                None => Body::Tdfa {
+                    bev: PillarFeatureNet::new(cfg.bev.clone(), vb.pp("bev"))?,
+                    aggregator: Stpdfa::new(cfg.stpdfa.clone(), vb.pp("stpdfa"))?,
+                },
+            },
             aligner: Aligner::new(cfg.align.clone(), cfg.grid())?,
-            aggregator: Stpdfa::new(cfg.stpdfa.clone(), vb.pp("stpdfa"))?,
             device: vb.device().clone(),
             cfg,
             whitening: None,
@@ -262,7 +343,7 @@ impl TdfaNet {
         self.whitening = match whitening {
             None => None,
             Some(w) => {
-                let d = self.cfg.stpdfa.descriptor_dim;
+                let d = self.cfg.descriptor_dim();
                 if w.dim() != d || w.out_dim() != d {
                     return Err(Error::Model(format!(
                         "a whitening from {} to {} dimensions for a {d}-d model",
@@ -413,8 +494,15 @@ impl TdfaNet {
         let scans: Vec<&RadarScan> = (0..k)
             .flat_map(|f| windows.iter().map(move |w| &w.borrow()[f].scan))
             .collect();
-        let (maps, _) = self.bev.encode_per_scan(&scans, train)?;
         let b = windows.len();
+        let bev = match &self.body {
+            Body::AutoPlace(net) => {
+                let (images, _) = net.images(&scans)?;
+                return self.finish(net.describe_images(&images, b)?, train);
+            }
+            Body::Tdfa { bev, .. } => bev,
+        };
+        let (maps, _) = bev.encode_per_scan(&scans, train)?;
         let mut frames = Vec::with_capacity(k);
         for f in 0..k {
             let items = &maps[f * b..(f + 1) * b];
@@ -435,10 +523,19 @@ impl TdfaNet {
     /// mode: what streaming computes once per scan and keeps for the next
     /// K - 1 windows (in evaluation a scan's map does not depend on the
     /// others in its batch).
+    /// With AutoPlace*, the scan's encoded feature `[1, F]` instead.
     pub fn encode(&self, front: &FrontEnd) -> Result<Tensor> {
-        let (mut maps, _) = self.bev.encode_per_scan(&[&front.scan], false)?;
-        maps.pop()
-            .ok_or_else(|| Error::Model("the BEV encoder returned no map".into()))
+        match &self.body {
+            Body::AutoPlace(net) => {
+                let (image, _) = net.images(&[&front.scan])?;
+                Ok(net.encode(&image)?)
+            }
+            Body::Tdfa { bev, .. } => {
+                let (mut maps, _) = bev.encode_per_scan(&[&front.scan], false)?;
+                maps.pop()
+                    .ok_or_else(|| Error::Model("the BEV encoder returned no map".into()))
+            }
+        }
     }
 
     /// The pyramid levels `[1, C_l, H_l, W_l]` of one front-end scan's BEV
@@ -446,7 +543,10 @@ impl TdfaNet {
     /// keeps per scan (just the map when the pyramid is off).
     pub fn encode_levels(&self, front: &FrontEnd) -> Result<Vec<Tensor>> {
         let map = self.encode(front)?;
-        Ok(self.aggregator.levels(&map, false)?)
+        match &self.body {
+            Body::AutoPlace(_) => Ok(vec![map]),
+            Body::Tdfa { aggregator, .. } => Ok(aggregator.levels(&map, false)?),
+        }
     }
 
     /// One window's descriptor `[1, d]` from its scans' cached levels
@@ -469,6 +569,20 @@ impl TdfaNet {
                 motions.len()
             )));
         }
+        let aggregator = match &self.body {
+            Body::AutoPlace(net) => {
+                let frames = levels
+                    .iter()
+                    .map(|lv| {
+                        lv.first()
+                            .cloned()
+                            .ok_or_else(|| Error::Model("a frame without its feature".into()))
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                return self.finish(net.describe_features(&frames)?, false);
+            }
+            Body::Tdfa { aggregator, .. } => aggregator,
+        };
         let n_levels = levels[0].len();
         let offsets = if self.cfg.alignment && k > 1 {
             Some(self.aligner.trajectory(motions)?.offsets)
@@ -494,7 +608,7 @@ impl TdfaNet {
                 .collect::<Result<Vec<Tensor>>>()?;
             per_level.push(Tensor::cat(&frames, 0)?);
         }
-        self.finish(self.aggregator.forward_levels(&per_level, k, None)?, false)
+        self.finish(aggregator.forward_levels(&per_level, k, None)?, false)
     }
 
     /// The second half of [`Self::describe`]: `frames[f]` is frame `f`'s
@@ -526,7 +640,10 @@ impl TdfaNet {
             }
         }
         let train = rng.is_some();
-        self.finish(self.aggregator.forward(&frames, rng)?, train)
+        match &self.body {
+            Body::AutoPlace(net) => self.finish(net.describe_features(&frames)?, train),
+            Body::Tdfa { aggregator, .. } => self.finish(aggregator.forward(&frames, rng)?, train),
+        }
     }
 }
 

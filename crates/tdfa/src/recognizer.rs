@@ -146,7 +146,7 @@ impl PlaceRecognizer {
             cfg.closures.validate()?;
         }
         let consistency = cfg.consistency.map(Consistency::new).transpose()?;
-        let dim = net.config().stpdfa.descriptor_dim;
+        let dim = net.config().descriptor_dim();
         let index = DescriptorIndex::new(dim, cfg.backend)
             .map_err(|e| Error::Model(format!("descriptor index: {e}")))?;
         Ok(Self {

@@ -461,7 +461,7 @@ impl Trainer {
         let rows = self.mining_rows(epoch);
         let frames = self.frames_at(&rows);
         let raw = describe_frames(&self.frozen, &self.fronts, &frames, 8, &mut NoProgress)?;
-        let dim = self.model_cfg.stpdfa.descriptor_dim;
+        let dim = self.model_cfg.descriptor_dim();
         let sample: Vec<f32> = spread(
             raw.chunks_exact(dim.max(1)).collect(),
             self.model_cfg.whitening.max_windows,
@@ -494,7 +494,7 @@ impl Trainer {
     /// Sets on the describing model the whitening fitted on `descriptors`
     /// (unwhitened, `[n, d]` row-major).
     fn set_whitening_fitted_on(&mut self, descriptors: &[f32], shrinkage: f64) -> Result<()> {
-        let dim = self.model_cfg.stpdfa.descriptor_dim;
+        let dim = self.model_cfg.descriptor_dim();
         let w = Whitening::fit(dim, descriptors, dim, shrinkage)
             .map_err(|e| Error::Model(format!("fitting the whitening: {e}")))?;
         self.frozen.set_whitening(Some(w))
@@ -530,7 +530,7 @@ impl Trainer {
         let rows = self.mining_rows(epoch);
         let frames = self.frames_at(&rows);
         let descriptors = describe_frames(&self.frozen, &self.fronts, &frames, 8, &mut NoProgress)?;
-        let dim = self.model_cfg.stpdfa.descriptor_dim;
+        let dim = self.model_cfg.descriptor_dim();
         self.mining = Some(MiningCache::new(epoch, dim, rows, &frames, descriptors));
         Ok(())
     }
@@ -754,7 +754,7 @@ impl Trainer {
             let rows = trainer.mining_rows(epoch);
             let frames = trainer.frames_at(&rows);
             let (n, dim) = t.dims2()?;
-            if n != frames.len() || dim != trainer.model_cfg.stpdfa.descriptor_dim {
+            if n != frames.len() || dim != trainer.model_cfg.descriptor_dim() {
                 return Err(Error::Checkpoint(format!(
                     "the mining cache is {n} x {dim}; on this data and mining_windows its epoch-{epoch} refresh describes {} training frames",
                     frames.len()
@@ -823,7 +823,7 @@ impl Trainer {
         progress: &mut dyn Progress,
     ) -> Result<Report> {
         let all = describe_frames(net, &self.fronts, &plan.frames, 8, progress)?;
-        descriptor_report(title, plan, &all, self.model_cfg.stpdfa.descriptor_dim)
+        descriptor_report(title, plan, &all, self.model_cfg.descriptor_dim())
     }
 
     /// Trains until `epochs` epochs are complete (continuing a resumed

@@ -1,0 +1,111 @@
+//! AutoPlace* as the facade's network: its config, training through the
+//! same `Trainer`, a checkpoint that `Describer` loads, and the streaming
+//! paths (each scan's feature kept) equal to the batch one.
+
+#![allow(clippy::unwrap_used)]
+
+use tdfa::data::Sequence;
+use tdfa::peers::AutoPlaceConfig;
+use tdfa::{Describer, ModelConfig, NoProgress, TrainConfig, Trainer, sequence_from_sim};
+
+fn sequences() -> Vec<Sequence> {
+    let cfg = tdfa::sim::SimConfig::tiny();
+    let mount = cfg.sensor.mount_height_m;
+    tdfa::sim::simulate(&cfg)
+        .unwrap()
+        .into_iter()
+        .map(|s| sequence_from_sim(s, mount))
+        .collect()
+}
+
+/// AutoPlace* on 64 x 64 cells after `tiny`'s front end.
+fn autoplace() -> ModelConfig {
+    ModelConfig::tiny().with_autoplace(AutoPlaceConfig {
+        x_range_m: [0.0, 64.0],
+        y_range_m: [-32.0, 32.0],
+        ..AutoPlaceConfig::tiny()
+    })
+}
+
+#[test]
+fn the_autoplace_config_round_trips_and_refuses_what_it_cannot_run() {
+    let cfg = autoplace();
+    assert_eq!((cfg.network(), cfg.method()), ("autoplace", "AutoPlace*"));
+    assert!(!cfg.alignment);
+    assert_eq!(cfg.descriptor_dim(), 256);
+    let text = cfg.to_toml().unwrap();
+    assert!(text.contains("[autoplace]"), "{text}");
+    assert_eq!(ModelConfig::from_toml(&text).unwrap(), cfg);
+    // TDFANet's config writes no [autoplace] table, as before it existed.
+    let tdfa = ModelConfig::tiny().to_toml().unwrap();
+    assert!(!tdfa.contains("autoplace"), "{tdfa}");
+    assert_eq!(ModelConfig::tiny().network(), "tdfanet");
+    let aligned = ModelConfig {
+        alignment: true,
+        ..autoplace()
+    };
+    let err = aligned.validate().unwrap_err();
+    assert!(err.to_string().contains("alignment = false"), "{err}");
+    let mut other_k = autoplace();
+    other_k.frames = 4;
+    let err = other_k.validate().unwrap_err();
+    assert!(err.to_string().contains("`autoplace.frames` = 3"), "{err}");
+}
+
+#[test]
+fn autoplace_trains_saves_loads_and_streams_like_tdfanet() {
+    let seqs = sequences();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        steps_per_epoch: 4,
+        ..TrainConfig::default()
+    };
+    let mut trainer = Trainer::new(autoplace(), cfg, &seqs, &[0]).unwrap();
+    let before = trainer.weights_hash().unwrap();
+    let data = tdfa::FitData {
+        sequences: &seqs,
+        train_only_scenarios: &[],
+        validation: &[],
+        validate: true,
+        query_stride: 10,
+    };
+    let best = trainer
+        .fit(1, dir.path(), &data, &mut Vec::new(), &mut NoProgress)
+        .unwrap();
+    assert!(best.is_some());
+    assert_ne!(trainer.weights_hash().unwrap(), before);
+    // Only AutoPlace*'s variables: no BEV encoder or aggregator beside it.
+    {
+        let vars = trainer.vars().data().lock().unwrap();
+        assert_eq!(vars.len(), 20);
+        assert!(
+            vars.keys().all(|k| k.starts_with("autoplace.")),
+            "{:?}",
+            vars.keys()
+        );
+    }
+    let meta = tdfa::checkpoint::read_meta(dir.path(), "latest").unwrap();
+    assert!(meta.config_toml.contains("[autoplace]"));
+
+    let model = Describer::from_checkpoint(dir.path(), "latest").unwrap();
+    assert_eq!(model.net().config().network(), "autoplace");
+    let net = model.net();
+    let fronts: Vec<_> = seqs
+        .iter()
+        .enumerate()
+        .map(|(i, s)| tdfa::front_ends(net, s, i, 0))
+        .collect();
+    let frames: Vec<tdfa::data::FrameRef> = (2..60)
+        .step_by(7)
+        .map(|scan| tdfa::data::FrameRef { sequence: 1, scan })
+        .collect();
+    let exact = tdfa::describe_frames(net, &fronts, &frames, 4, &mut NoProgress).unwrap();
+    let cached = tdfa::describe_frames_cached(net, &fronts, &frames, &mut NoProgress).unwrap();
+    assert_eq!(exact.len(), frames.len() * 256);
+    let diff = exact
+        .iter()
+        .zip(&cached)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    assert!(diff < 1e-5, "{diff}");
+}
