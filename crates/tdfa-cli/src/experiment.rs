@@ -205,6 +205,12 @@ impl Experiment {
             m.frames = 1;
             m
         };
+        // Table I's AutoPlace*: the same front end and window, its sizes
+        // the AutoPlace* preset of the model's preset name (else `tiny`'s).
+        let autoplace = full.clone().with_autoplace(
+            tdfa::peers::AutoPlaceConfig::preset(label)
+                .unwrap_or_else(tdfa::peers::AutoPlaceConfig::tiny),
+        );
         let sc = ("ScanContext".to_string(), String::new(), None);
         match self {
             Self::Demo => vec![
@@ -236,6 +242,7 @@ impl Experiment {
             ],
             Self::Baselines => vec![
                 sc,
+                v(&format!("AutoPlace* ({label})"), "autoplace", autoplace),
                 v(&format!("TDFANet, one scan ({label})"), "single", single),
                 v(&format!("plain sequential ({label})"), "plain", plain),
                 v(&format!("TDFANet ({label})"), "tdfanet", full.clone()),

@@ -1077,6 +1077,7 @@ fn the_experiments_train_and_score_every_variant_of_both_tables() {
             &[
                 "TDFANet shipped (step 1)",
                 "ScanContext",
+                "AutoPlace* (small)",
                 "TDFANet, one scan (small)",
                 "plain sequential (small)",
                 "TDFANet (small)",
@@ -1190,7 +1191,7 @@ fn the_experiments_train_and_score_every_variant_of_both_tables() {
         "{stdout}"
     );
     let recipe = "in-batch-p2-t0.1";
-    for slug in ["single", "plain", "tdfanet"] {
+    for slug in ["autoplace", "single", "plain", "tdfanet"] {
         let run = out_dir.join("runs").join(recipe).join(slug);
         assert!(run.join("latest.json").is_file(), "{}", run.display());
     }
