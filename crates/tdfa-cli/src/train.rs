@@ -378,6 +378,12 @@ pub(crate) struct EvalArgs {
     /// how far they missed to stderr, to find where a model fails.
     #[arg(long, value_name = "PATH", conflicts_with = "verify")]
     pub(crate) misses: Option<PathBuf>,
+    /// Re-rank each query's top 25 as AutoPlace does: by `ALPHA` times the
+    /// KL divergence of the newest scans' RCS histograms (1 dB bins over
+    /// [-20, 40] dBsm, of the static points) plus `1 - ALPHA` times the
+    /// descriptor distance. For AutoPlace* runs (any model takes it).
+    #[arg(long, value_name = "ALPHA", conflicts_with_all = ["verify", "misses"])]
+    pub(crate) rcs_rerank: Option<f64>,
 }
 
 pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
@@ -423,6 +429,18 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
     if a.verify.verify {
         return eval_verified(a, &model, &ds, &seqs, &plan, &title, path, &mut bars);
     }
+    if let Some(alpha) = a.rcs_rerank {
+        let cfg = tdfa::peers::rcs::RcsRerankConfig {
+            alpha,
+            ..Default::default()
+        };
+        cfg.validate().context("--rcs-rerank")?;
+        let (fronts, d) = model.describe_plan(&seqs, &plan, 0, path, &mut bars)?;
+        let title = format!("{title}, RCS re-ranked (alpha {alpha})");
+        let dim = model.net().config().descriptor_dim();
+        let report = tdfa::eval::rcs_reranked_report(&title, &plan, &d, dim, &fronts, &cfg)?;
+        return print_report(&report, a.json);
+    }
     let report = match &a.misses {
         None => model.evaluate(&seqs, &plan, &title, 0, path, &mut bars)?,
         Some(out) => {
@@ -435,7 +453,12 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
             report
         }
     };
-    if a.json {
+    print_report(&report, a.json)
+}
+
+/// A report as `tdfa eval` prints it: markdown, or a JSON line a set.
+fn print_report(report: &tdfa::retrieval::Report, json: bool) -> Result<()> {
+    if json {
         for set in &report.sets {
             let e = &set.evaluation;
             let at = |n: usize| e.recall.get(n - 1).copied().unwrap_or(0.0);

@@ -1512,6 +1512,26 @@ fn train_model_autoplace_trains_the_peer_and_eval_names_it() {
     assert!(ok, "{out}{err}");
     assert!(out.starts_with("## AutoPlace* (latest"), "{out}");
     assert!(out.contains("| All |"), "{out}");
+    let eval_rerank = |alpha: &str| {
+        tdfa(&[
+            "eval",
+            "--dataset",
+            data,
+            "--run",
+            run,
+            "--checkpoint",
+            "latest",
+            "--query-stride",
+            "10",
+            "--rcs-rerank",
+            alpha,
+        ])
+    };
+    let (ok, out, err) = eval_rerank("0.1");
+    assert!(ok, "{out}{err}");
+    assert!(out.contains("RCS re-ranked (alpha 0.1)"), "{out}");
+    let (ok, _, err) = eval_rerank("2");
+    assert!(!ok && err.contains("alpha"), "{err}");
     // A network it does not have, and a TDFANet run asked of a config
     // with an [autoplace] table, say what to give instead.
     let other = dir.path().join("other");

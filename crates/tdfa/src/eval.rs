@@ -185,6 +185,61 @@ pub fn descriptor_report(
     })
 }
 
+/// [`descriptor_report`] with AutoPlace's re-ranking: each query's top
+/// [`MAX_N`] re-ordered by `alpha KL + (1 - alpha) d` of the RCS
+/// histograms of the windows' newest scans (`fronts[sequence][scan]`, the
+/// front end's static points, as `Describer::describe_plan` gives them)
+/// and the descriptor distance `d` (not squared, as AutoPlace's).
+pub fn rcs_reranked_report(
+    title: &str,
+    plan: &EvalPlan,
+    descriptors: &[f32],
+    dim: usize,
+    fronts: &[Vec<crate::FrontEnd>],
+    cfg: &tdfa_peers::rcs::RcsRerankConfig,
+) -> Result<Report> {
+    use tdfa_peers::rcs::{RcsHistogram, rerank};
+    cfg.validate()?;
+    let rows = Rows::new(plan, descriptors, dim)?;
+    let histograms = plan
+        .frames
+        .par_iter()
+        .map(|f| {
+            fronts
+                .get(f.sequence)
+                .and_then(|s| s.get(f.scan))
+                .map(|front| RcsHistogram::of(&front.scan, cfg))
+                .ok_or_else(|| Error::Model(format!("no front end for frame {f:?}")))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let histogram = |f: &FrameRef| rows.position(f).map(|p| &histograms[p]);
+    report_by(title, plan, |set| {
+        let index = rows.index(set)?;
+        let database = set
+            .database
+            .iter()
+            .map(histogram)
+            .collect::<Result<Vec<_>>>()?;
+        set.queries
+            .iter()
+            .map(|q| {
+                let candidates: Vec<(usize, f64)> = rows
+                    .search(&index, &q.frame)?
+                    .into_iter()
+                    .map(|(i, d2)| (i, f64::from(d2).max(0.0).sqrt()))
+                    .collect();
+                let order = rerank(
+                    histogram(&q.frame)?,
+                    &candidates,
+                    |i| database.get(i).copied(),
+                    cfg,
+                )?;
+                Ok(order.into_iter().map(|(i, s)| (i, s as f32)).collect())
+            })
+            .collect()
+    })
+}
+
 /// One descriptor row per frame of a plan.
 struct Rows<'a> {
     plan: &'a EvalPlan,

@@ -108,4 +108,38 @@ fn autoplace_trains_saves_loads_and_streams_like_tdfanet() {
         .map(|(a, b)| (a - b).abs())
         .fold(0.0, f32::max);
     assert!(diff < 1e-5, "{diff}");
+
+    // AutoPlace's RCS re-ranking: at alpha 0 the descriptor order (the
+    // report is the plain one's); at 1 the RCS histograms alone order the
+    // top 25, which changes what comes first; a frame without its front
+    // end is an error.
+    use tdfa::eval::{EvalPlan, descriptor_report, rcs_reranked_report};
+    use tdfa::peers::rcs::RcsRerankConfig;
+    let plan = EvalPlan::new(&seqs, &[], tdfa::data::Radii::default(), 5);
+    let (fronts, d) = model
+        .describe_plan(&seqs, &plan, 0, tdfa::DescribePath::Exact, &mut NoProgress)
+        .unwrap();
+    let plain = descriptor_report("plain", &plan, &d, 256).unwrap();
+    let at = |alpha: f64| {
+        let cfg = RcsRerankConfig {
+            alpha,
+            ..Default::default()
+        };
+        rcs_reranked_report("rcs", &plan, &d, 256, &fronts, &cfg).unwrap()
+    };
+    let recall = |r: &tdfa::retrieval::Report| r.sets.last().unwrap().evaluation.recall.clone();
+    assert_eq!(recall(&at(0.0)), recall(&plain));
+    assert_ne!(recall(&at(1.0))[0], recall(&plain)[0]);
+    // Recall@25 is the same set of candidates, re-ordered.
+    assert_eq!(recall(&at(1.0))[24], recall(&plain)[24]);
+    let err = rcs_reranked_report(
+        "rcs",
+        &plan,
+        &d,
+        256,
+        &fronts[..1],
+        &RcsRerankConfig::default(),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("no front end for frame"), "{err}");
 }
