@@ -361,7 +361,22 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
             let model = Describer::from_checkpoint(&dir, "latest")?;
             held_reports.push(held_out(&model, h, &method, a.seed, &mut bars)?);
         }
-        reports.push((method, report, t.elapsed().as_secs_f64()));
+        reports.push((method.clone(), report, t.elapsed().as_secs_f64()));
+        if slug == "autoplace" {
+            let model = Describer::from_checkpoint(&dir, "latest")?;
+            let worlds = RerankWorlds {
+                seqs: &seqs,
+                manifest: ds.manifest(),
+                plan: &plan,
+                held: held.as_ref(),
+            };
+            if let Some((row, held_row)) =
+                rcs_reranked_rows(&model, &method, &worlds, a.seed, a.query_stride, &mut bars)?
+            {
+                reports.push(row);
+                held_reports.extend(held_row);
+            }
+        }
     }
     if matches!(experiment, Experiment::Demo | Experiment::Baselines) {
         shipped(
@@ -386,6 +401,97 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// The re-ranking weights AutoPlace*'s row tries on the validation split.
+const RCS_ALPHAS: [f64; 6] = [0.0, 0.05, 0.1, 0.2, 0.3, 0.5];
+
+/// A table's row: the method, its report, the seconds it took.
+type Row = (String, Report, f64);
+
+/// What the re-ranked AutoPlace* rows are scored on.
+struct RerankWorlds<'a> {
+    seqs: &'a [tdfa::data::Sequence],
+    manifest: &'a tdfa::data::Manifest,
+    plan: &'a EvalPlan,
+    held: Option<&'a (Vec<tdfa::data::Sequence>, EvalPlan)>,
+}
+
+/// AutoPlace*'s rows with its RCS-histogram re-ranking: `alpha` picked
+/// among [`RCS_ALPHAS`] by All Recall@1 on the validation split (the
+/// smallest of a tie), then the test sets (and the held-out world) scored
+/// with it. `None`, with a message, when the dataset has no validation
+/// split: the test queries never pick it.
+fn rcs_reranked_rows(
+    model: &Describer,
+    method: &str,
+    w: &RerankWorlds<'_>,
+    seed: u64,
+    query_stride: usize,
+    bars: &mut Bars,
+) -> Result<Option<(Row, Option<Row>)>> {
+    use tdfa::eval::rcs_reranked_report;
+    use tdfa::peers::rcs::RcsRerankConfig;
+    let t = Instant::now();
+    let Some(validation) =
+        EvalPlan::validation_sets(w.seqs, w.manifest, Radii::default(), query_stride)
+    else {
+        println!(
+            "{method} + RCS re-ranking: the dataset has no validation split to pick alpha on: skipped"
+        );
+        return Ok(None);
+    };
+    let dim = model.net().config().descriptor_dim();
+    let (fronts, d) = model.describe_plan(w.seqs, &validation, seed, DescribePath::Exact, bars)?;
+    let mut best = (f64::NEG_INFINITY, 0.0);
+    for alpha in RCS_ALPHAS {
+        let cfg = RcsRerankConfig {
+            alpha,
+            ..Default::default()
+        };
+        let r1 = all_row(&rcs_reranked_report(
+            method,
+            &validation,
+            &d,
+            dim,
+            &fronts,
+            &cfg,
+        )?)
+        .0;
+        if r1 > best.0 {
+            best = (r1, alpha);
+        }
+    }
+    let cfg = RcsRerankConfig {
+        alpha: best.1,
+        ..Default::default()
+    };
+    let name = format!("{method} + RCS re-ranking (alpha {})", best.1);
+    let score =
+        |seqs: &[tdfa::data::Sequence], plan: &EvalPlan, bars: &mut Bars| -> Result<Report> {
+            let (fronts, d) = model.describe_plan(seqs, plan, seed, DescribePath::Exact, bars)?;
+            Ok(rcs_reranked_report(&name, plan, &d, dim, &fronts, &cfg)?)
+        };
+    let report = score(w.seqs, w.plan, bars)?;
+    let (r1, r5, r10, _) = all_row(&report);
+    println!(
+        "{name}: alpha picked on the validation split (All R@1 {:.1} there) in {:.0} s; All: R@1 {r1:.1}, R@5 {r5:.1}, R@10 {r10:.1}",
+        best.0,
+        t.elapsed().as_secs_f64()
+    );
+    let held = match w.held {
+        Some((hseqs, hplan)) => {
+            let t = Instant::now();
+            let report = score(hseqs, hplan, bars)?;
+            println!(
+                "{name} on the held-out world: All R@1 {:.1}",
+                all_row(&report).0
+            );
+            Some((name.clone(), report, t.elapsed().as_secs_f64()))
+        }
+        None => None,
+    };
+    Ok(Some(((name, report, t.elapsed().as_secs_f64()), held)))
 }
 
 /// `model` scored on the held-out world `(sequences, plan)` as `method`,
@@ -536,4 +642,96 @@ fn write_outputs(
         report_path.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+
+    #[test]
+    fn autoplace_s_rerank_weight_is_the_validation_split_s_best() {
+        // The tiny world with its revisit as the validation split, and a
+        // two-step AutoPlace* run on its first traversal.
+        let sim = SimConfig::preset("tiny").unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let data = dir.path().join("data");
+        tdfa::write_simulated_dataset(&sim, &data).unwrap();
+        let ds = Dataset::open(&data).unwrap();
+        let mut manifest = ds.manifest().clone();
+        manifest.validation = vec!["1-2".into()];
+        let (_, seqs) = load(&data).unwrap();
+        let model_cfg = tdfa::ModelConfig::tiny().with_autoplace(tdfa::peers::AutoPlaceConfig {
+            x_range_m: [0.0, 64.0],
+            y_range_m: [-32.0, 32.0],
+            ..tdfa::peers::AutoPlaceConfig::tiny()
+        });
+        let train_cfg = tdfa::TrainConfig {
+            steps_per_epoch: 2,
+            ..Default::default()
+        };
+        let run = dir.path().join("run");
+        let mut trainer = tdfa::Trainer::new(model_cfg, train_cfg, &seqs, &[0]).unwrap();
+        trainer.step().unwrap();
+        trainer
+            .save(&run, "latest", std::collections::BTreeMap::new())
+            .unwrap();
+        let model = Describer::from_checkpoint(&run, "latest").unwrap();
+        let plan = EvalPlan::test_sets(&seqs, &manifest, Radii::default(), 8);
+        let worlds = RerankWorlds {
+            seqs: &seqs,
+            manifest: &manifest,
+            plan: &plan,
+            held: None,
+        };
+        let mut bars = Bars::new("test");
+        let ((name, report, _), held) =
+            rcs_reranked_rows(&model, "AutoPlace*", &worlds, 0, 8, &mut bars)
+                .unwrap()
+                .unwrap();
+        assert!(held.is_none());
+        let alpha: f64 = name
+            .strip_prefix("AutoPlace* + RCS re-ranking (alpha ")
+            .and_then(|r| r.strip_suffix(')'))
+            .unwrap()
+            .parse()
+            .unwrap();
+        // Each weight scored on the validation split by hand: the row's is
+        // the first of the best.
+        let validation = EvalPlan::validation_sets(&seqs, &manifest, Radii::default(), 8).unwrap();
+        let (fronts, d) = model
+            .describe_plan(&seqs, &validation, 0, DescribePath::Exact, &mut bars)
+            .unwrap();
+        let r1: Vec<f64> = RCS_ALPHAS
+            .iter()
+            .map(|&alpha| {
+                let cfg = tdfa::peers::rcs::RcsRerankConfig {
+                    alpha,
+                    ..Default::default()
+                };
+                all_row(
+                    &tdfa::eval::rcs_reranked_report("v", &validation, &d, 256, &fronts, &cfg)
+                        .unwrap(),
+                )
+                .0
+            })
+            .collect();
+        let best = r1.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let first = RCS_ALPHAS[r1.iter().position(|&r| r == best).unwrap()];
+        assert_eq!(alpha, first, "{r1:?}");
+        assert_eq!(report.title, name);
+        // Without a validation split there is no row.
+        let mut none = manifest.clone();
+        none.validation.clear();
+        let worlds = RerankWorlds {
+            manifest: &none,
+            ..worlds
+        };
+        assert!(
+            rcs_reranked_rows(&model, "AutoPlace*", &worlds, 0, 8, &mut bars)
+                .unwrap()
+                .is_none()
+        );
+    }
 }

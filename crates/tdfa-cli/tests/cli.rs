@@ -1147,6 +1147,12 @@ fn the_experiments_train_and_score_every_variant_of_both_tables() {
             assert_eq!(held.as_array().expect("an array").len(), methods.len());
             let stdout = String::from_utf8_lossy(&out.stdout);
             assert!(stdout.contains("on the held-out world"), "{stdout}");
+            // The tiny world has no validation split to pick AutoPlace*'s
+            // re-ranking weight on, so that row is left out, and says so.
+            assert!(
+                stdout.contains("AutoPlace* (small) + RCS re-ranking: the dataset has no validation split to pick alpha on: skipped"),
+                "{stdout}"
+            );
             // The full model was trained by the ablation, and continued
             // (no step left to take), not trained again.
             assert!(
