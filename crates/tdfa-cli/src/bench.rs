@@ -1,8 +1,9 @@
-//! `tdfa bench`: the performance issue's table. For `tiny` and `paper`:
-//! descriptor inference per window, streaming throughput through the
-//! `PlaceRecognizer`, and one training step on a tuple of query + 1
-//! positive + 2 negatives + 1 other, each in a process of its own so that
-//! its peak resident memory is its own.
+//! `tdfa bench`: the performance issue's table. For `tiny` and `paper`
+//! (and Table I's AutoPlace* at both sizes, `autoplace-tiny` and
+//! `autoplace-paper`): descriptor inference per window, streaming
+//! throughput through the `PlaceRecognizer`, and one training step on a
+//! tuple of query + 1 positive + 2 negatives + 1 other, each in a process
+//! of its own so that its peak resident memory is its own.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -17,7 +18,7 @@ use tdfa::{
 };
 
 /// The cases, in table order: (preset, what).
-const CASES: [(&str, &str); 8] = [
+const CASES: [(&str, &str); 14] = [
     ("tiny", "inference"),
     ("tiny", "streaming"),
     ("tiny", "streaming-cached"),
@@ -26,7 +27,24 @@ const CASES: [(&str, &str); 8] = [
     ("paper", "streaming"),
     ("paper", "streaming-cached"),
     ("paper", "training"),
+    ("autoplace-tiny", "inference"),
+    ("autoplace-tiny", "streaming"),
+    ("autoplace-tiny", "training"),
+    ("autoplace-paper", "inference"),
+    ("autoplace-paper", "streaming"),
+    ("autoplace-paper", "training"),
 ];
+
+/// A bench preset's model: `tiny`, `paper`, or AutoPlace* after either's
+/// front end at its own size (`autoplace-tiny`, `autoplace-paper`).
+fn bench_model(preset: &str) -> Option<ModelConfig> {
+    match preset.strip_prefix("autoplace-") {
+        Some(size) => Some(
+            ModelConfig::preset(size)?.with_autoplace(tdfa::peers::AutoPlaceConfig::preset(size)?),
+        ),
+        None => ModelConfig::preset(preset),
+    }
+}
 
 /// Peak resident memory of this process (`VmHWM`), bytes.
 fn peak_rss() -> Option<u64> {
@@ -67,7 +85,9 @@ fn frozen_net(model: ModelConfig) -> Result<TdfaNet> {
 
 /// Runs one case in this process and prints its JSON line.
 pub(crate) fn case(preset: &str, what: &str, runs: usize) -> Result<()> {
-    let model = ModelConfig::preset(preset).with_context(|| format!("no preset `{preset}`"))?;
+    let model = bench_model(preset).with_context(|| {
+        format!("no preset `{preset}` (tiny, paper, autoplace-tiny, autoplace-paper)")
+    })?;
     let seqs = world()?;
     let runs = runs.max(1);
     let (median_ms, unit) = match what {
@@ -99,7 +119,7 @@ pub(crate) fn case(preset: &str, what: &str, runs: usize) -> Result<()> {
             let scans = &seqs[0].scans;
             let n = (runs * 3).clamp(6, scans.len());
             // The first K - 1 scans fill the history; time the rest.
-            let k = ModelConfig::preset(preset).map_or(3, |m| m.frames);
+            let k = bench_model(preset).map_or(3, |m| m.frames);
             for s in &scans[..k - 1] {
                 rec.push(s, None)?;
             }
@@ -189,7 +209,8 @@ pub(crate) fn all(presets: &[String], runs: usize, out: &Path) -> Result<()> {
 /// What `tdfa bench` takes.
 #[derive(clap::Args)]
 pub(crate) struct BenchArgs {
-    /// Only these presets (repeat it; default: tiny and paper).
+    /// Only these presets (repeat it; default: tiny, paper, autoplace-tiny
+    /// and autoplace-paper).
     #[arg(long)]
     pub(crate) preset: Vec<String>,
     /// Timed runs per case (the median is reported).

@@ -1257,6 +1257,19 @@ fn a_bench_case_prints_its_median_and_peak_memory() {
     );
     let line: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
     assert_eq!(line["case"], "streaming-cached");
+    // Table I's AutoPlace* has its cases too.
+    let out = Command::new(exe)
+        .args(["bench", "--case", "inference", "--preset", "autoplace-tiny"])
+        .args(["--runs", "1"])
+        .output()
+        .expect("run tdfa");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let line: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+    assert_eq!(line["preset"], "autoplace-tiny");
     let out = Command::new(exe)
         .args(["bench", "--case", "juggling", "--preset", "tiny"])
         .output()
