@@ -65,11 +65,7 @@ fn world() -> Result<Vec<Sequence>> {
     let mut cfg = tdfa::sim::SimConfig::preset("demo").context("the demo preset")?;
     cfg.scenarios.truncate(1);
     cfg.scenarios[0].traversals.truncate(2);
-    let mount = cfg.sensor.mount_height_m;
-    Ok(tdfa::sim::simulate(&cfg)?
-        .into_iter()
-        .map(|s| tdfa::sequence_from_sim(s, mount))
-        .collect())
+    Ok(tdfa::simulate_sequences(&cfg)?)
 }
 
 /// A freshly initialised model as inference holds one (as a checkpoint

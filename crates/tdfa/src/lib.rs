@@ -174,11 +174,16 @@ pub fn manifest_for(cfg: &sim::SimConfig) -> Manifest {
     }
 }
 
-/// Simulates `cfg` and writes it as a dataset at `out`.
-pub fn write_simulated_dataset(cfg: &sim::SimConfig, out: &Path) -> Result<Dataset> {
-    let seqs: Vec<Sequence> = sim::simulate(cfg)?
+/// Simulates `cfg`: its traversals as dataset sequences, in memory.
+pub fn simulate_sequences(cfg: &sim::SimConfig) -> Result<Vec<Sequence>> {
+    Ok(sim::simulate(cfg)?
         .into_iter()
         .map(|s| sequence_from_sim(s, cfg.sensor.mount_height_m))
-        .collect();
+        .collect())
+}
+
+/// Simulates `cfg` and writes it as a dataset at `out`.
+pub fn write_simulated_dataset(cfg: &sim::SimConfig, out: &Path) -> Result<Dataset> {
+    let seqs = simulate_sequences(cfg)?;
     Ok(Dataset::write(out, manifest_for(cfg), &seqs)?)
 }

@@ -1036,13 +1036,8 @@ mod tests {
 
     #[test]
     fn an_epoch_end_with_mining_due_fits_the_whitening_on_the_cache_it_makes() {
-        let sim = crate::sim::SimConfig::tiny();
-        let mount = sim.sensor.mount_height_m;
-        let seqs: Vec<_> = crate::sim::simulate(&sim)
-            .expect("the tiny world")
-            .into_iter()
-            .map(|s| crate::sequence_from_sim(s, mount))
-            .collect();
+        let seqs =
+            crate::simulate_sequences(&crate::sim::SimConfig::tiny()).expect("the tiny world");
         let mut model = ModelConfig::tiny();
         model.bev.x_range_m = [0.0, 34.56];
         model.bev.y_range_m = [-19.84, 19.84];

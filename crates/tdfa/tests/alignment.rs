@@ -9,17 +9,11 @@ use tdfa::alignment::alignment_check;
 use tdfa::candle::{DType, Device};
 use tdfa::candle_nn::VarMap;
 use tdfa::data::Sequence;
-use tdfa::{ModelConfig, TdfaNet, seeded_var_builder, sequence_from_sim};
+use tdfa::{ModelConfig, TdfaNet, seeded_var_builder};
 
 fn first_sequence() -> Sequence {
-    let cfg = tdfa::sim::SimConfig::tiny();
-    let mount = cfg.sensor.mount_height_m;
-    let sim = tdfa::sim::simulate(&cfg)
-        .unwrap()
-        .into_iter()
-        .next()
-        .unwrap();
-    sequence_from_sim(sim, mount)
+    let mut seqs = tdfa::simulate_sequences(&tdfa::sim::SimConfig::tiny()).unwrap();
+    seqs.swap_remove(0)
 }
 
 fn net(cfg: ModelConfig) -> TdfaNet {

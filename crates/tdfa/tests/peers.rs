@@ -6,16 +6,10 @@
 
 use tdfa::data::Sequence;
 use tdfa::peers::AutoPlaceConfig;
-use tdfa::{Describer, ModelConfig, NoProgress, TrainConfig, Trainer, sequence_from_sim};
+use tdfa::{Describer, ModelConfig, NoProgress, TrainConfig, Trainer};
 
 fn sequences() -> Vec<Sequence> {
-    let cfg = tdfa::sim::SimConfig::tiny();
-    let mount = cfg.sensor.mount_height_m;
-    tdfa::sim::simulate(&cfg)
-        .unwrap()
-        .into_iter()
-        .map(|s| sequence_from_sim(s, mount))
-        .collect()
+    tdfa::simulate_sequences(&tdfa::sim::SimConfig::tiny()).unwrap()
 }
 
 /// AutoPlace* on 64 x 64 cells after `tiny`'s front end.

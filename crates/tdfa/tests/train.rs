@@ -7,17 +7,11 @@
 use std::collections::BTreeMap;
 
 use tdfa::data::{Sequence, TupleConfig};
-use tdfa::{Augment, ModelConfig, TrainConfig, Trainer, sequence_from_sim};
+use tdfa::{Augment, ModelConfig, TrainConfig, Trainer};
 
 /// Two traversals of the tiny town (the second after appearance change).
 fn sequences() -> Vec<Sequence> {
-    let cfg = tdfa::sim::SimConfig::tiny();
-    let mount = cfg.sensor.mount_height_m;
-    tdfa::sim::simulate(&cfg)
-        .unwrap()
-        .into_iter()
-        .map(|s| sequence_from_sim(s, mount))
-        .collect()
+    tdfa::simulate_sequences(&tdfa::sim::SimConfig::tiny()).unwrap()
 }
 
 /// `tiny` on half the range (54 x 62 cells), so that a step is quick.
