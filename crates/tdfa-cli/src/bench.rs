@@ -70,7 +70,7 @@ fn world() -> Result<Vec<Sequence>> {
 
 /// A freshly initialised model as inference holds one (as a checkpoint
 /// loads: its tensors are not variables, so no gradient graph is built).
-fn frozen_net(model: ModelConfig) -> Result<TdfaNet> {
+pub(crate) fn frozen_net(model: ModelConfig) -> Result<TdfaNet> {
     let vars = VarMap::new();
     TdfaNet::new(
         model.clone(),

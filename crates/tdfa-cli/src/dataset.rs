@@ -167,14 +167,9 @@ pub(crate) fn merge_cmd(a: &MergeArgs) -> Result<()> {
 /// static points land from where the poses put them in the window's
 /// oldest frame, unaligned, aligned and by the true translation alone.
 pub(crate) fn alignment_cmd(a: &AlignmentArgs) -> Result<()> {
-    use tdfa::candle::{DType, Device};
     let ds = open(&a.dataset, "the dataset")?;
-    let cfg = crate::train::model_config(&a.config)?;
-    let vars = tdfa::candle_nn::VarMap::new();
-    let net = tdfa::TdfaNet::new(
-        cfg,
-        tdfa::seeded_var_builder(&vars, 0, DType::F32, &Device::Cpu),
-    )?;
+    // Untrained weights: the check runs the front end and the alignment.
+    let net = crate::bench::frozen_net(crate::train::model_config(&a.config)?)?;
     let names: Vec<String> = if a.sequences.is_empty() {
         ds.manifest()
             .sequences

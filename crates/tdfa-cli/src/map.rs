@@ -608,11 +608,7 @@ impl Graph {
         pose: Option<&tdfa::data::Pose>,
     ) -> usize {
         let id = places + row;
-        let p = pose.map(|p| Se2 {
-            x: p.position[0],
-            y: p.position[1],
-            yaw: p.yaw(),
-        });
+        let p = pose.map(tdfa::closure::planar_pose);
         self.query_rows.push((id, p));
         id
     }

@@ -1258,17 +1258,17 @@ fn a_bench_case_prints_its_median_and_peak_memory() {
     let line: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
     assert_eq!(line["case"], "streaming-cached");
     // Table I's AutoPlace* has its cases too.
-    let out = Command::new(exe)
-        .args(["bench", "--case", "inference", "--preset", "autoplace-tiny"])
-        .args(["--runs", "1"])
-        .output()
-        .expect("run tdfa");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let line: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+    let (ok, out, err) = tdfa(&[
+        "bench",
+        "--case",
+        "inference",
+        "--preset",
+        "autoplace-tiny",
+        "--runs",
+        "1",
+    ]);
+    assert!(ok, "{err}");
+    let line: serde_json::Value = serde_json::from_str(&out).expect("one JSON line");
     assert_eq!(line["preset"], "autoplace-tiny");
     let out = Command::new(exe)
         .args(["bench", "--case", "juggling", "--preset", "tiny"])

@@ -17,7 +17,9 @@
 //! and the radar shows as residual in turns.
 
 use tdfa_data::Sequence;
+use tdfa_verify::Se2;
 
+use crate::closure::planar_pose;
 use crate::inference::front_ends;
 use crate::model::{MotionStatus, TdfaNet};
 use crate::{Error, Result};
@@ -86,16 +88,6 @@ pub struct AlignmentCheck {
     pub cell_m: [f64; 2],
 }
 
-/// A planar pose `(x, y, yaw)` of a ground-truth pose.
-fn planar(p: &tdfa_data::Pose) -> ([f64; 2], f64) {
-    ([p.position[0], p.position[1]], p.yaw())
-}
-
-fn rotate(yaw: f64, p: [f64; 2]) -> [f64; 2] {
-    let (s, c) = yaw.sin_cos();
-    [c * p[0] - s * p[1], s * p[0] + c * p[1]]
-}
-
 /// The alignment check of `seq` (its `index` in the list the front ends'
 /// seeds come from, as in evaluation) under `net`'s front end and
 /// alignment. A model with one frame has nothing to align: an error.
@@ -134,31 +126,31 @@ pub fn alignment_check(
         }
         let motions: Vec<_> = window.iter().map(|f| f.motion).collect();
         let offset = net.trajectory(&motions)?.offsets[0];
-        let (c_old, yaw_old) = planar(&seq.poses[oldest]);
-        let (c_new, yaw_new) = planar(&seq.poses[newest]);
-        let d = [c_new[0] - c_old[0], c_new[1] - c_old[1]];
-        let true_shift = rotate(-yaw_old, d);
-        let true_yaw = yaw_new - yaw_old;
+        // Where the poses put the newest frame's points in the oldest
+        // frame, and the two placements tried against it.
+        let truth = planar_pose(&seq.poses[oldest])
+            .inverse()
+            .compose(&planar_pose(&seq.poses[newest]));
+        let placements = [
+            None,
+            Some(Se2 {
+                x: offset.shift_m[0],
+                y: offset.shift_m[1],
+                yaw: offset.yaw_rad,
+            }),
+            Some(Se2 { yaw: 0.0, ..truth }),
+        ];
         let mut sums = [0.0; 3];
         for (&x, &y) in points.x().iter().zip(points.y()) {
             let p = [f64::from(x), f64::from(y)];
-            let r = rotate(true_yaw, p);
-            let truth = [r[0] + true_shift[0], r[1] + true_shift[1]];
-            let r = rotate(offset.yaw_rad, p);
-            let placed = [
-                p,
-                [r[0] + offset.shift_m[0], r[1] + offset.shift_m[1]],
-                [p[0] + true_shift[0], p[1] + true_shift[1]],
-            ];
-            for (sum, q) in sums.iter_mut().zip(placed) {
-                *sum += (q[0] - truth[0]).hypot(q[1] - truth[1]);
+            let t = truth.apply(p);
+            for (sum, placement) in sums.iter_mut().zip(&placements) {
+                let q = placement.map_or(p, |m| m.apply(p));
+                *sum += (q[0] - t[0]).hypot(q[1] - t[1]);
             }
         }
         let n = points.len() as f64;
-        let turning = tdfa_data::heading_difference(yaw_new, yaw_old)
-            .abs()
-            .to_degrees()
-            > TURNING_DEG;
+        let turning = truth.yaw.abs().to_degrees() > TURNING_DEG;
         rows.push((turning, sums.map(|s| s / n)));
     }
     let placements = |keep: &dyn Fn(bool) -> bool| {

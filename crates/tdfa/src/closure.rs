@@ -130,6 +130,16 @@ pub fn score(distance_sq: f32, inlier_ratio: f64, candidate_inlier_ratio: f64) -
     overlap * similarity
 }
 
+/// A pose on the ground plane (position x, y and heading): the frame a
+/// relative pose between two scans is taken in.
+pub fn planar_pose(p: &tdfa_data::Pose) -> Se2 {
+    Se2 {
+        x: p.position[0],
+        y: p.position[1],
+        yaw: p.yaw(),
+    }
+}
+
 /// The static points of a window of front ends (oldest first) in its
 /// newest scan's frame, by their estimated ego-velocities
 /// ([`Points::from_window`]); the points are the ones the BEV encoder

@@ -367,15 +367,11 @@ pub fn verified_report(
         )));
     }
     let pose_of = |f: &FrameRef| -> Result<Se2> {
-        let p = poses
+        poses
             .get(f.sequence)
             .and_then(|s| s.get(f.scan.max(frames.max(1) - 1)))
-            .ok_or_else(|| Error::Model(format!("no pose for frame {f:?}")))?;
-        Ok(Se2 {
-            x: p.position[0],
-            y: p.position[1],
-            yaw: p.yaw(),
-        })
+            .map(crate::closure::planar_pose)
+            .ok_or_else(|| Error::Model(format!("no pose for frame {f:?}")))
     };
     let mut closures = Vec::new();
     let report = report_by(title, plan, |set| {
