@@ -162,7 +162,7 @@ pub struct AutoPlace {
 
 /// `x / |x|` over dimension 1, with a floor under the norm as PyTorch's
 /// `F.normalize` has (a zero vector stays zero, with a finite gradient).
-fn l2_normalise(x: &Tensor) -> Result<Tensor> {
+pub(crate) fn l2_normalise(x: &Tensor) -> Result<Tensor> {
     let norm = (x.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?;
     Ok(x.broadcast_div(&norm)?)
 }

@@ -9,8 +9,14 @@
 //! - [`rcs`]: AutoPlace's re-ranking of the top candidates by the KL
 //!   divergence of the scans' RCS histograms.
 //!
-//! SeqOT* and MinkLoc3D (with its sparse convolution) are planned here
-//! (docs/ARCHITECTURE.md).
+//! - [`SeqOt`]: SeqOT* (Ma et al., IEEE TIE 2022): a range image per
+//!   scan, OverlapTransformer's encoder (convolutions over the elevation,
+//!   a transformer over the azimuth), a temporal transformer over the
+//!   window, GeM.
+//! - [`MinkLoc3d`]: MinkLoc3D (Komorowski, WACV 2021): a sparse 3D
+//!   convolutional feature pyramid on the newest scan's voxels, GeM; on
+//!   [`sparse`]'s convolution (a custom op with its own backward).
+//! - [`Peer`]: any of them behind one interface, as the facade runs them.
 //!
 //! ```
 //! use candle::{DType, Device};
@@ -31,7 +37,14 @@
 
 mod autoplace;
 mod error;
+mod minkloc;
+mod peer;
 pub mod rcs;
+mod seqot;
+pub mod sparse;
 
 pub use autoplace::{AutoPlace, AutoPlaceConfig, IMAGE_CHANNELS, RasterReport};
 pub use error::{Error, Result};
+pub use minkloc::{MinkLoc3d, MinkLoc3dConfig, VOXEL_FEATURES, Voxelised};
+pub use peer::{PEERS, Peer, PeerConfig};
+pub use seqot::{RANGE_CHANNELS, SeqOt, SeqOtConfig};

@@ -1,12 +1,12 @@
 //! AutoPlace*: the image of a scan, every variable's gradient, and a few
 //! places overfitted.
 
-use candle::{DType, Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
 use tdfa_peers::{AutoPlace, AutoPlaceConfig, Error, IMAGE_CHANNELS};
 use tdfa_radar::{RadarPoint, RadarScan};
 
-use crate::{scan_of, scene};
+use crate::{assert_every_gradient, assert_overfits, two_windows};
 
 fn build(cfg: AutoPlaceConfig) -> (VarMap, AutoPlace) {
     let vars = VarMap::new();
@@ -78,100 +78,19 @@ fn a_scan_becomes_an_image_of_occupancy_and_the_strongest_rcs() {
 #[test]
 fn every_trainable_variable_gets_a_gradient() {
     let (vars, net) = build(small());
-    let windows: Vec<Vec<RadarScan>> = (0..2)
-        .map(|w| {
-            let s = scene(200, 10 + w);
-            (0..3)
-                .map(|k| scan_of(&s, k as f32, 0.9, 0.1, 100 * w + k))
-                .collect()
-        })
-        .collect();
+    let windows = two_windows();
     let refs: Vec<&[RadarScan]> = windows.iter().map(Vec::as_slice).collect();
     let (d, reports) = net.describe(&refs).unwrap();
     assert_eq!(d.dims(), &[2, 256]);
     assert_eq!(reports.len(), 6);
-    let norms: Vec<f32> = d.sqr().unwrap().sum(1).unwrap().to_vec1().unwrap();
-    assert!(norms.iter().all(|n| (n - 1.0).abs() < 1e-4), "{norms:?}");
-    let probe = Tensor::rand(-1f32, 1.0, (2, 256), &Device::Cpu).unwrap();
-    let grads = (&d * &probe)
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .backward()
-        .unwrap();
-    let data = vars.data().lock().unwrap();
     // 8 convolutions with a bias each, and the LSTM's two weights and biases.
-    assert_eq!(data.len(), 20, "{:?}", data.keys().collect::<Vec<_>>());
-    for (name, v) in data.iter() {
-        let g = grads
-            .get(v.as_tensor())
-            .unwrap_or_else(|| panic!("{name}: no gradient"));
-        let max = g
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(max > 0.0, "{name}: zero gradient");
-    }
+    assert_every_gradient(&vars, &d, 20);
 }
 
 #[test]
 fn twenty_adam_steps_tell_a_handful_of_places_apart() {
-    // Four places, each driven twice: the second drive drops a fifth of
-    // the points and moves the rest by up to 0.3 m. An InfoNCE loss over
-    // the batch pulls a place's two windows together.
     let (vars, net) = build(small());
-    let drive = |place: u64, second: bool| -> Vec<RadarScan> {
-        let s = scene(150, place);
-        let (keep, jitter) = if second { (0.8, 0.3) } else { (1.0, 0.0) };
-        (0..3)
-            .map(|k| {
-                scan_of(
-                    &s,
-                    k as f32,
-                    keep,
-                    jitter,
-                    1000 * place + 10 * u64::from(second) + k,
-                )
-            })
-            .collect()
-    };
-    let first: Vec<Vec<RadarScan>> = (0..4).map(|p| drive(p, false)).collect();
-    let second: Vec<Vec<RadarScan>> = (0..4).map(|p| drive(p, true)).collect();
-    let a: Vec<&[RadarScan]> = first.iter().map(Vec::as_slice).collect();
-    let b: Vec<&[RadarScan]> = second.iter().map(Vec::as_slice).collect();
-    let loss = || {
-        let (da, _) = net.describe(&a).unwrap();
-        let (db, _) = net.describe(&b).unwrap();
-        let logits = (da.matmul(&db.t().unwrap()).unwrap() / 0.1).unwrap();
-        let targets = Tensor::new(&[0u32, 1, 2, 3], &Device::Cpu).unwrap();
-        candle_nn::loss::cross_entropy(&logits, &targets).unwrap()
-    };
-    let vars: Vec<Var> = vars.all_vars();
-    let mut opt = AdamW::new(
-        vars,
-        ParamsAdamW {
-            lr: 1e-3,
-            weight_decay: 0.0,
-            ..Default::default()
-        },
-    )
-    .unwrap();
-    let start = loss().to_scalar::<f32>().unwrap();
-    for _ in 0..20 {
-        opt.backward_step(&loss()).unwrap();
-    }
-    let end = loss().to_scalar::<f32>().unwrap();
-    assert!(end < 0.05 * start, "loss {start} -> {end}");
-    let (da, _) = net.describe(&a).unwrap();
-    let (db, _) = net.describe(&b).unwrap();
-    let sim: Vec<Vec<f32>> = da.matmul(&db.t().unwrap()).unwrap().to_vec2().unwrap();
-    for (p, row) in sim.iter().enumerate() {
-        let best = (0..4).max_by(|&i, &j| row[i].total_cmp(&row[j])).unwrap();
-        assert_eq!(best, p, "{sim:?}");
-    }
+    assert_overfits(&vars, |w| net.describe(w).unwrap().0, 20, 1e-3);
 }
 
 #[test]

@@ -1,11 +1,17 @@
-//! Integration tests of tdfa-peers: AutoPlace*'s images, gradients and an
-//! overfitting run; the RCS-histogram re-ranking.
+//! Integration tests of tdfa-peers: each peer's input, gradients and an
+//! overfitting run; the sparse convolution against a dense one; the
+//! RCS-histogram re-ranking.
 
 #![allow(clippy::unwrap_used)]
 
 mod autoplace;
+mod minkloc;
 mod rcs;
+mod seqot;
+mod sparse;
 
+use candle::{Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use tdfa_radar::{RadarPoint, RadarScan};
 
 /// A xorshift stream of values in [0, 1).
@@ -59,4 +65,99 @@ pub fn scan_of(scene: &[[f32; 3]], ahead_m: f32, keep: f32, jitter_m: f32, seed:
         })
         .collect();
     RadarScan::from_points(&points, f64::from(ahead_m))
+}
+
+/// Two windows of 3 scans of two scenes, for the gradient tests.
+pub fn two_windows() -> Vec<Vec<RadarScan>> {
+    (0..2)
+        .map(|w| {
+            let s = scene(200, 10 + w);
+            (0..3)
+                .map(|k| scan_of(&s, k as f32, 0.9, 0.1, 100 * w + k))
+                .collect()
+        })
+        .collect()
+}
+
+/// Asserts that the descriptors `d` `[B, d]` are unit rows and that a
+/// loss of them gives every one of the `expected` variables of `vars` a
+/// non-zero gradient.
+pub fn assert_every_gradient(vars: &VarMap, d: &Tensor, expected: usize) {
+    let norms: Vec<f32> = d.sqr().unwrap().sum(1).unwrap().to_vec1().unwrap();
+    assert!(norms.iter().all(|n| (n - 1.0).abs() < 1e-4), "{norms:?}");
+    let probe = Tensor::rand(-1f32, 1.0, d.dims(), &Device::Cpu).unwrap();
+    let grads = (d * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+    let data = vars.data().lock().unwrap();
+    assert_eq!(
+        data.len(),
+        expected,
+        "{:?}",
+        data.keys().collect::<Vec<_>>()
+    );
+    for (name, v) in data.iter() {
+        let g = grads
+            .get(v.as_tensor())
+            .unwrap_or_else(|| panic!("{name}: no gradient"));
+        let max = g
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(max > 0.0, "{name}: zero gradient");
+    }
+}
+
+/// Four places, each driven twice (the second drive drops a fifth of the
+/// points and moves the rest by up to 0.3 m); `steps` Adam steps of an
+/// InfoNCE loss over the batch must cut the loss to a twentieth and tell
+/// every place's second drive by its first.
+pub fn assert_overfits<F>(vars: &VarMap, describe: F, steps: usize, lr: f64)
+where
+    F: Fn(&[&[RadarScan]]) -> Tensor,
+{
+    let drive = |place: u64, second: bool| -> Vec<RadarScan> {
+        let s = scene(150, place);
+        let (keep, jitter) = if second { (0.8, 0.3) } else { (1.0, 0.0) };
+        (0..3)
+            .map(|k| {
+                let seed = 1000 * place + 10 * u64::from(second) + k;
+                scan_of(&s, k as f32, keep, jitter, seed)
+            })
+            .collect()
+    };
+    let first: Vec<Vec<RadarScan>> = (0..4).map(|p| drive(p, false)).collect();
+    let second: Vec<Vec<RadarScan>> = (0..4).map(|p| drive(p, true)).collect();
+    let a: Vec<&[RadarScan]> = first.iter().map(Vec::as_slice).collect();
+    let b: Vec<&[RadarScan]> = second.iter().map(Vec::as_slice).collect();
+    let loss = || {
+        let logits = (describe(&a).matmul(&describe(&b).t().unwrap()).unwrap() / 0.1).unwrap();
+        let targets = Tensor::new(&[0u32, 1, 2, 3], &Device::Cpu).unwrap();
+        candle_nn::loss::cross_entropy(&logits, &targets).unwrap()
+    };
+    let mut opt = AdamW::new(
+        vars.all_vars(),
+        ParamsAdamW {
+            lr,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let start = loss().to_scalar::<f32>().unwrap();
+    for _ in 0..steps {
+        opt.backward_step(&loss()).unwrap();
+    }
+    let end = loss().to_scalar::<f32>().unwrap();
+    assert!(end < 0.05 * start, "loss {start} -> {end}");
+    let sim: Vec<Vec<f32>> = describe(&a)
+        .matmul(&describe(&b).t().unwrap())
+        .unwrap()
+        .to_vec2()
+        .unwrap();
+    for (p, row) in sim.iter().enumerate() {
+        let best = (0..4).max_by(|&i, &j| row[i].total_cmp(&row[j])).unwrap();
+        assert_eq!(best, p, "{sim:?}");
+    }
 }
