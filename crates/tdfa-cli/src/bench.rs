@@ -18,7 +18,7 @@ use tdfa::{
 };
 
 /// The cases, in table order: (preset, what).
-const CASES: [(&str, &str); 14] = [
+const CASES: [(&str, &str); 26] = [
     ("tiny", "inference"),
     ("tiny", "streaming"),
     ("tiny", "streaming-cached"),
@@ -27,21 +27,34 @@ const CASES: [(&str, &str); 14] = [
     ("paper", "streaming"),
     ("paper", "streaming-cached"),
     ("paper", "training"),
+    ("minkloc3d-tiny", "inference"),
+    ("minkloc3d-tiny", "streaming"),
+    ("minkloc3d-tiny", "training"),
+    ("minkloc3d-paper", "inference"),
+    ("minkloc3d-paper", "streaming"),
+    ("minkloc3d-paper", "training"),
     ("autoplace-tiny", "inference"),
     ("autoplace-tiny", "streaming"),
     ("autoplace-tiny", "training"),
     ("autoplace-paper", "inference"),
     ("autoplace-paper", "streaming"),
     ("autoplace-paper", "training"),
+    ("seqot-tiny", "inference"),
+    ("seqot-tiny", "streaming"),
+    ("seqot-tiny", "training"),
+    ("seqot-paper", "inference"),
+    ("seqot-paper", "streaming"),
+    ("seqot-paper", "training"),
 ];
 
-/// A bench preset's model: `tiny`, `paper`, or AutoPlace* after either's
-/// front end at its own size (`autoplace-tiny`, `autoplace-paper`).
+/// A bench preset's model: `tiny`, `paper`, or a peer of Table I after
+/// either's front end at its own size (`autoplace-tiny`, `seqot-paper`,
+/// `minkloc3d-tiny`, ...).
 fn bench_model(preset: &str) -> Option<ModelConfig> {
-    match preset.strip_prefix("autoplace-") {
-        Some(size) => Some(
-            ModelConfig::preset(size)?.with_autoplace(tdfa::peers::AutoPlaceConfig::preset(size)?),
-        ),
+    match preset.split_once('-') {
+        Some((peer, size)) => {
+            Some(ModelConfig::preset(size)?.with_peer(tdfa::peers::PeerConfig::preset(peer, size)?))
+        }
         None => ModelConfig::preset(preset),
     }
 }
@@ -82,7 +95,10 @@ pub(crate) fn frozen_net(model: ModelConfig) -> Result<TdfaNet> {
 /// Runs one case in this process and prints its JSON line.
 pub(crate) fn case(preset: &str, what: &str, runs: usize) -> Result<()> {
     let model = bench_model(preset).with_context(|| {
-        format!("no preset `{preset}` (tiny, paper, autoplace-tiny, autoplace-paper)")
+        format!(
+            "no preset `{preset}` (tiny, paper, or {}, each -tiny or -paper)",
+            tdfa::peers::PEERS.join(", ")
+        )
     })?;
     let seqs = world()?;
     let runs = runs.max(1);

@@ -205,12 +205,16 @@ impl Experiment {
             m.frames = 1;
             m
         };
-        // Table I's AutoPlace*: the same front end and window, its sizes
-        // the AutoPlace* preset of the model's preset name (else `tiny`'s).
-        let autoplace = full.clone().with_autoplace(
-            tdfa::peers::AutoPlaceConfig::preset(label)
-                .unwrap_or_else(tdfa::peers::AutoPlaceConfig::tiny),
-        );
+        // Table I's peers: the same front end and window, their sizes the
+        // peer's preset of the model's preset name (else `tiny`'s).
+        let peers: Vec<_> = tdfa::peers::PEERS
+            .iter()
+            .filter_map(|name| tdfa::peers::PeerConfig::preset_or_tiny(name, label))
+            .map(|sizes| {
+                let cfg = full.clone().with_peer(sizes);
+                v(&format!("{} ({label})", cfg.method()), cfg.network(), cfg)
+            })
+            .collect();
         let sc = ("ScanContext".to_string(), String::new(), None);
         match self {
             Self::Demo => vec![
@@ -240,13 +244,16 @@ impl Experiment {
                 ),
                 v("TDFANet-DPR-FA-TSP-DA", "tdfanet", full.clone()),
             ],
-            Self::Baselines => vec![
-                sc,
-                v(&format!("AutoPlace* ({label})"), "autoplace", autoplace),
-                v(&format!("TDFANet, one scan ({label})"), "single", single),
-                v(&format!("plain sequential ({label})"), "plain", plain),
-                v(&format!("TDFANet ({label})"), "tdfanet", full.clone()),
-            ],
+            Self::Baselines => [
+                vec![sc],
+                peers,
+                vec![
+                    v(&format!("TDFANet, one scan ({label})"), "single", single),
+                    v(&format!("plain sequential ({label})"), "plain", plain),
+                    v(&format!("TDFANet ({label})"), "tdfanet", full.clone()),
+                ],
+            ]
+            .concat(),
         }
     }
 }
@@ -662,11 +669,13 @@ mod tests {
         let mut manifest = ds.manifest().clone();
         manifest.validation = vec!["1-2".into()];
         let (_, seqs) = load(&data).unwrap();
-        let model_cfg = tdfa::ModelConfig::tiny().with_autoplace(tdfa::peers::AutoPlaceConfig {
-            x_range_m: [0.0, 64.0],
-            y_range_m: [-32.0, 32.0],
-            ..tdfa::peers::AutoPlaceConfig::tiny()
-        });
+        let model_cfg = tdfa::ModelConfig::tiny().with_peer(tdfa::peers::PeerConfig::AutoPlace(
+            tdfa::peers::AutoPlaceConfig {
+                x_range_m: [0.0, 64.0],
+                y_range_m: [-32.0, 32.0],
+                ..tdfa::peers::AutoPlaceConfig::tiny()
+            },
+        ));
         let train_cfg = tdfa::TrainConfig {
             steps_per_epoch: 2,
             ..Default::default()

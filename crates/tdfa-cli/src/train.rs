@@ -129,23 +129,30 @@ pub(crate) fn model_config(config: &str) -> Result<ModelConfig> {
 }
 
 /// A model config with the network `--model` names: `tdfanet` as the
-/// config has it, or `autoplace` (Table I's AutoPlace* on the same front
-/// end), whose sizes are the config's `[autoplace]` table, else the
-/// AutoPlace* preset of the config's preset name, else `tiny`'s.
+/// config has it, or a peer of Table I on the same front end (`autoplace`,
+/// `seqot`, `minkloc3d`), whose sizes are the config's table of that name,
+/// else the peer's preset of the config's preset name, else `tiny`'s.
 pub(crate) fn network_config(config: &str, model: &str) -> Result<ModelConfig> {
     let cfg = model_config(config)?;
+    let given = cfg.network();
     match model {
-        "tdfanet" if cfg.autoplace.is_some() => {
-            bail!("--model tdfanet, but {config} has an [autoplace] table: give --model autoplace")
+        "tdfanet" if given != "tdfanet" => {
+            bail!("--model tdfanet, but {config} has a [{given}] table: give --model {given}")
         }
         "tdfanet" => Ok(cfg),
-        "autoplace" if cfg.autoplace.is_some() => Ok(cfg),
-        "autoplace" => {
-            let sizes = tdfa::peers::AutoPlaceConfig::preset(config)
-                .unwrap_or_else(tdfa::peers::AutoPlaceConfig::tiny);
-            Ok(cfg.with_autoplace(sizes))
+        peer if peer == given => Ok(cfg),
+        peer if tdfa::peers::PEERS.contains(&peer) => {
+            if given != "tdfanet" {
+                bail!("--model {peer}, but {config} has a [{given}] table");
+            }
+            let sizes = tdfa::peers::PeerConfig::preset_or_tiny(peer, config)
+                .context("every peer has a tiny preset")?;
+            Ok(cfg.with_peer(sizes))
         }
-        other => bail!("unknown --model `{other}` (tdfanet, autoplace)"),
+        other => bail!(
+            "unknown --model `{other}` (tdfanet, {})",
+            tdfa::peers::PEERS.join(", ")
+        ),
     }
 }
 
@@ -158,9 +165,10 @@ pub(crate) struct TrainArgs {
     /// A model config file, or a preset name (tiny, paper).
     #[arg(long, default_value = "tiny")]
     pub(crate) config: String,
-    /// The network: tdfanet, or autoplace (Table I's AutoPlace*, on the
-    /// same front end, training and evaluation; sizes from the config's
-    /// [autoplace] table or the AutoPlace* preset of --config's name).
+    /// The network: tdfanet, or one of Table I's peers on the same front
+    /// end, training and evaluation: minkloc3d, autoplace (AutoPlace*),
+    /// seqot (SeqOT*); sizes from the config's table of that name or the
+    /// peer's preset of --config's name.
     /// A resumed run keeps the network of its checkpoint.
     #[arg(long, default_value = "tdfanet")]
     pub(crate) model: String,

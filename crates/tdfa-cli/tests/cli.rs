@@ -1560,17 +1560,19 @@ fn train_model_autoplace_trains_the_peer_and_eval_names_it() {
         "--dataset",
         data,
         "--model",
-        "minkloc3d",
+        "pptnet",
         "--out",
         other,
     ]);
     assert!(
-        !ok && err.contains("unknown --model `minkloc3d` (tdfanet, autoplace)"),
+        !ok && err.contains("unknown --model `pptnet` (tdfanet, minkloc3d, autoplace, seqot)"),
         "{err}"
     );
     let config = dir.path().join("autoplace.toml");
     let text = tdfa::ModelConfig::tiny()
-        .with_autoplace(tdfa::peers::AutoPlaceConfig::tiny())
+        .with_peer(tdfa::peers::PeerConfig::AutoPlace(
+            tdfa::peers::AutoPlaceConfig::tiny(),
+        ))
         .to_toml()
         .expect("toml");
     std::fs::write(&config, text).expect("write config");
@@ -1584,4 +1586,48 @@ fn train_model_autoplace_trains_the_peer_and_eval_names_it() {
         other,
     ]);
     assert!(!ok && err.contains("give --model autoplace"), "{err}");
+}
+
+#[test]
+fn train_model_seqot_and_minkloc3d_train_the_peers_and_eval_names_them() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let data = dir.path().join("tiny");
+    let data = data.to_str().expect("utf-8");
+    let (ok, _, err) = tdfa(&["simulate", "--preset", "tiny", "--out", data]);
+    assert!(ok, "{err}");
+    for (model, method) in [("seqot", "SeqOT*"), ("minkloc3d", "MinkLoc3D")] {
+        let run = dir.path().join(model);
+        let run = run.to_str().expect("utf-8");
+        let (ok, out, err) = tdfa(&[
+            "train",
+            "--dataset",
+            data,
+            "--model",
+            model,
+            "--out",
+            run,
+            "--epochs",
+            "1",
+            "--steps-per-epoch",
+            "2",
+            "--no-validate",
+        ]);
+        assert!(ok, "{out}{err}");
+        assert!(out.contains("trained to step 2"), "{out}");
+        let sidecar = std::fs::read_to_string(format!("{run}/latest.json")).expect("sidecar");
+        assert!(sidecar.contains(&format!("[{model}]")), "{sidecar}");
+        let (ok, out, err) = tdfa(&[
+            "eval",
+            "--dataset",
+            data,
+            "--run",
+            run,
+            "--checkpoint",
+            "latest",
+            "--query-stride",
+            "10",
+        ]);
+        assert!(ok, "{out}{err}");
+        assert!(out.starts_with(&format!("## {method} (latest")), "{out}");
+    }
 }

@@ -8,7 +8,7 @@ use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 use tdfa_align::{AlignConfig, Aligner, FrameOffset, Grid, MotionSample};
 use tdfa_bev::{BevConfig, PillarFeatureNet};
-use tdfa_peers::{AutoPlace, AutoPlaceConfig};
+use tdfa_peers::{AutoPlaceConfig, MinkLoc3dConfig, Peer, PeerConfig, SeqOtConfig};
 use tdfa_radar::{
     ChaCha8Rng, EgoVelocityConfig, EgoVelocityEstimator, RadarScan, remove_dynamic_points,
 };
@@ -51,6 +51,14 @@ pub struct ModelConfig {
     /// `stpdfa` go unused.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub autoplace: Option<AutoPlaceConfig>,
+    /// A `[seqot]` table: Table I's SeqOT* instead, the same way
+    /// (alignment off: it sees the window unaligned, as SeqOT does).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seqot: Option<SeqOtConfig>,
+    /// A `[minkloc3d]` table: Table I's MinkLoc3D instead, the same way; a
+    /// single-scan method, it describes each window by its newest scan.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub minkloc3d: Option<MinkLoc3dConfig>,
 }
 
 /// Learned whitening ([`tdfa_retrieval::Whitening`]): fitted by the
@@ -100,6 +108,8 @@ impl ModelConfig {
             stpdfa: StpdfaConfig::paper(),
             whitening: WhiteningConfig::default(),
             autoplace: None,
+            seqot: None,
+            minkloc3d: None,
         }
     }
 
@@ -129,42 +139,51 @@ impl ModelConfig {
         }
     }
 
-    /// This config's front end, whitening and window with AutoPlace* of
-    /// `autoplace`'s sizes as the network (alignment off, its `frames`
-    /// this config's).
-    pub fn with_autoplace(mut self, autoplace: AutoPlaceConfig) -> Self {
+    /// This config's front end, whitening and window with `peer` as the
+    /// network (alignment off, the peer's window this config's `frames`).
+    pub fn with_peer(mut self, peer: PeerConfig) -> Self {
         self.alignment = false;
-        self.autoplace = Some(AutoPlaceConfig {
-            frames: self.frames,
-            ..autoplace
-        });
+        self.autoplace = None;
+        self.seqot = None;
+        self.minkloc3d = None;
+        match peer.with_frames(self.frames) {
+            PeerConfig::AutoPlace(c) => self.autoplace = Some(c),
+            PeerConfig::SeqOt(c) => self.seqot = Some(c),
+            PeerConfig::MinkLoc3d(c) => self.minkloc3d = Some(c),
+        }
         self
     }
 
-    /// The network's name: `tdfanet` or `autoplace`.
-    pub fn network(&self) -> &'static str {
-        if self.autoplace.is_some() {
-            "autoplace"
-        } else {
-            "tdfanet"
-        }
+    /// The peer that is the network, if one is (the first of the tables
+    /// given; [`Self::validate`] refuses two).
+    pub fn peer(&self) -> Option<PeerConfig> {
+        self.peers().into_iter().next()
     }
 
-    /// The network's name in reports: `TDFANet` or `AutoPlace*`.
+    fn peers(&self) -> Vec<PeerConfig> {
+        let mut peers = Vec::new();
+        peers.extend(self.autoplace.clone().map(PeerConfig::AutoPlace));
+        peers.extend(self.seqot.clone().map(PeerConfig::SeqOt));
+        peers.extend(self.minkloc3d.clone().map(PeerConfig::MinkLoc3d));
+        peers
+    }
+
+    /// The network's name: `tdfanet`, or the peer's (`autoplace`, `seqot`,
+    /// `minkloc3d`).
+    pub fn network(&self) -> &'static str {
+        self.peer().map_or("tdfanet", |p| p.name())
+    }
+
+    /// The network's name in reports: `TDFANet`, `AutoPlace*`, `SeqOT*`,
+    /// `MinkLoc3D`.
     pub fn method(&self) -> &'static str {
-        if self.autoplace.is_some() {
-            "AutoPlace*"
-        } else {
-            "TDFANet"
-        }
+        self.peer().map_or("TDFANet", |p| p.method())
     }
 
     /// The descriptor's size.
     pub fn descriptor_dim(&self) -> usize {
-        match &self.autoplace {
-            Some(a) => a.descriptor_dim,
-            None => self.stpdfa.descriptor_dim,
-        }
+        self.peer()
+            .map_or(self.stpdfa.descriptor_dim, |p| p.descriptor_dim())
     }
 
     /// The plain variant of Table II: every component off.
@@ -225,18 +244,33 @@ impl ModelConfig {
                 self.whitening.max_windows
             )));
         }
-        if let Some(a) = &self.autoplace {
-            a.validate()?;
-            if a.frames != self.frames {
+        let peers = self.peers();
+        if peers.len() > 1 {
+            return Err(Error::Config(format!(
+                "one network at a time: [{}] are all given",
+                peers
+                    .iter()
+                    .map(|p| p.name())
+                    .collect::<Vec<_>>()
+                    .join("], [")
+            )));
+        }
+        if let Some(p) = peers.first() {
+            p.validate()?;
+            if let Some(frames) = p.frames()
+                && frames != self.frames
+            {
                 return Err(Error::Config(format!(
-                    "`autoplace.frames` = {} but `frames` = {}",
-                    a.frames, self.frames
+                    "`{}.frames` = {frames} but `frames` = {}",
+                    p.name(),
+                    self.frames
                 )));
             }
             if self.alignment {
-                return Err(Error::Config(
-                    "AutoPlace* takes its window unaligned: set `alignment = false`".into(),
-                ));
+                return Err(Error::Config(format!(
+                    "{} takes its window unaligned: set `alignment = false`",
+                    p.method()
+                )));
             }
         }
         if self.bev.channels != self.stpdfa.channels {
@@ -269,8 +303,8 @@ enum Body {
         bev: PillarFeatureNet,
         aggregator: Stpdfa,
     },
-    /// Table I's AutoPlace*.
-    AutoPlace(AutoPlace),
+    /// One of Table I's peers.
+    Peer(Peer),
 }
 
 /// What became of a scan's ego-velocity.
@@ -300,7 +334,8 @@ pub struct FrontEnd {
 /// alignment (tdfa-align), the aggregator and head (tdfa-stpdfa).
 /// Variables: `bev.*`, `stpdfa.*`. With [`ModelConfig::autoplace`] the
 /// network after the same front end is AutoPlace* (variables
-/// `autoplace.*`), trained, whitened, evaluated and streamed the same way.
+/// `autoplace.*`; SeqOT*'s `seqot.*`, MinkLoc3D's `minkloc3d.*`), trained,
+/// whitened, evaluated and streamed the same way.
 #[derive(Debug, Clone)]
 pub struct TdfaNet {
     cfg: ModelConfig,
@@ -323,8 +358,8 @@ impl TdfaNet {
         })?;
         Ok(Self {
             estimator,
-            body: match &cfg.autoplace {
-                Some(a) => Body::AutoPlace(AutoPlace::new(a.clone(), vb.pp("autoplace"))?),
+            body: match cfg.peer() {
+                Some(p) => Body::Peer(Peer::new(&p, vb.pp(p.name()))?),
                 None => Body::Tdfa {
                     bev: PillarFeatureNet::new(cfg.bev.clone(), vb.pp("bev"))?,
                     aggregator: Stpdfa::new(cfg.stpdfa.clone(), vb.pp("stpdfa"))?,
@@ -496,9 +531,8 @@ impl TdfaNet {
             .collect();
         let b = windows.len();
         let bev = match &self.body {
-            Body::AutoPlace(net) => {
-                let (images, _) = net.images(&scans)?;
-                return self.finish(net.describe_images(&images, b)?, train);
+            Body::Peer(net) => {
+                return self.finish(net.describe_scans(&scans, b)?, train);
             }
             Body::Tdfa { bev, .. } => bev,
         };
@@ -523,13 +557,10 @@ impl TdfaNet {
     /// mode: what streaming computes once per scan and keeps for the next
     /// K - 1 windows (in evaluation a scan's map does not depend on the
     /// others in its batch).
-    /// With AutoPlace*, the scan's encoded feature `[1, F]` instead.
+    /// With a peer, the scan's feature instead ([`Peer::encode`]).
     pub fn encode(&self, front: &FrontEnd) -> Result<Tensor> {
         match &self.body {
-            Body::AutoPlace(net) => {
-                let (image, _) = net.images(&[&front.scan])?;
-                Ok(net.encode(&image)?)
-            }
+            Body::Peer(net) => Ok(net.encode(&front.scan)?),
             Body::Tdfa { bev, .. } => {
                 let (mut maps, _) = bev.encode_per_scan(&[&front.scan], false)?;
                 maps.pop()
@@ -544,7 +575,7 @@ impl TdfaNet {
     pub fn encode_levels(&self, front: &FrontEnd) -> Result<Vec<Tensor>> {
         let map = self.encode(front)?;
         match &self.body {
-            Body::AutoPlace(_) => Ok(vec![map]),
+            Body::Peer(_) => Ok(vec![map]),
             Body::Tdfa { aggregator, .. } => Ok(aggregator.levels(&map, false)?),
         }
     }
@@ -570,7 +601,7 @@ impl TdfaNet {
             )));
         }
         let aggregator = match &self.body {
-            Body::AutoPlace(net) => {
+            Body::Peer(net) => {
                 let frames = levels
                     .iter()
                     .map(|lv| {
@@ -641,7 +672,7 @@ impl TdfaNet {
         }
         let train = rng.is_some();
         match &self.body {
-            Body::AutoPlace(net) => self.finish(net.describe_features(&frames)?, train),
+            Body::Peer(net) => self.finish(net.describe_features(&frames)?, train),
             Body::Tdfa { aggregator, .. } => self.finish(aggregator.forward(&frames, rng)?, train),
         }
     }

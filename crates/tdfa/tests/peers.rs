@@ -1,11 +1,11 @@
-//! AutoPlace* as the facade's network: its config, training through the
-//! same `Trainer`, a checkpoint that `Describer` loads, and the streaming
-//! paths (each scan's feature kept) equal to the batch one.
+//! Table I's peers as the facade's network: their configs, training
+//! through the same `Trainer`, a checkpoint that `Describer` loads, and
+//! the streaming paths (each scan's feature kept) equal to the batch one.
 
 #![allow(clippy::unwrap_used)]
 
 use tdfa::data::Sequence;
-use tdfa::peers::AutoPlaceConfig;
+use tdfa::peers::{AutoPlaceConfig, PeerConfig};
 use tdfa::{Describer, ModelConfig, NoProgress, TrainConfig, Trainer};
 
 fn sequences() -> Vec<Sequence> {
@@ -14,11 +14,11 @@ fn sequences() -> Vec<Sequence> {
 
 /// AutoPlace* on 64 x 64 cells after `tiny`'s front end.
 fn autoplace() -> ModelConfig {
-    ModelConfig::tiny().with_autoplace(AutoPlaceConfig {
+    ModelConfig::tiny().with_peer(PeerConfig::AutoPlace(AutoPlaceConfig {
         x_range_m: [0.0, 64.0],
         y_range_m: [-32.0, 32.0],
         ..AutoPlaceConfig::tiny()
-    })
+    }))
 }
 
 #[test]
@@ -47,14 +47,45 @@ fn the_autoplace_config_round_trips_and_refuses_what_it_cannot_run() {
 }
 
 #[test]
-fn autoplace_trains_saves_loads_and_streams_like_tdfanet() {
+fn seqot_and_minkloc3d_configs_round_trip_and_one_network_is_given() {
+    for (name, method) in [("seqot", "SeqOT*"), ("minkloc3d", "MinkLoc3D")] {
+        let cfg = ModelConfig::tiny().with_peer(PeerConfig::preset(name, "tiny").unwrap());
+        assert_eq!((cfg.network(), cfg.method()), (name, method));
+        let text = cfg.to_toml().unwrap();
+        assert!(text.contains(&format!("[{name}]")), "{text}");
+        assert_eq!(ModelConfig::from_toml(&text).unwrap(), cfg);
+    }
+    // Two tables at once are refused; with_peer replaces the one before.
+    let mut two = autoplace();
+    two.seqot = PeerConfig::preset("seqot", "tiny").and_then(|p| match p {
+        PeerConfig::SeqOt(c) => Some(c),
+        _ => None,
+    });
+    let err = two.validate().unwrap_err();
+    assert!(err.to_string().contains("one network at a time"), "{err}");
+    let replaced = autoplace().with_peer(PeerConfig::preset("minkloc3d", "tiny").unwrap());
+    assert!(replaced.autoplace.is_none() && replaced.validate().is_ok());
+    // MinkLoc3D takes any window (it describes the newest scan).
+    let mut five = replaced;
+    five.frames = 5;
+    assert!(five.validate().is_ok());
+}
+
+/// Trains `cfg` 4 steps, checks its variables are `prefix.*` (`vars` of
+/// them), loads the checkpoint, and compares the cached streaming path
+/// with the exact one; returns the loaded model and the sequences.
+fn trains_saves_loads_and_streams(
+    cfg: ModelConfig,
+    prefix: &str,
+    vars: usize,
+) -> (Describer, Vec<Sequence>) {
     let seqs = sequences();
     let dir = tempfile::tempdir().unwrap();
-    let cfg = TrainConfig {
+    let train = TrainConfig {
         steps_per_epoch: 4,
         ..TrainConfig::default()
     };
-    let mut trainer = Trainer::new(autoplace(), cfg, &seqs, &[0]).unwrap();
+    let mut trainer = Trainer::new(cfg, train, &seqs, &[0]).unwrap();
     let before = trainer.weights_hash().unwrap();
     let data = tdfa::FitData {
         sequences: &seqs,
@@ -68,21 +99,21 @@ fn autoplace_trains_saves_loads_and_streams_like_tdfanet() {
         .unwrap();
     assert!(best.is_some());
     assert_ne!(trainer.weights_hash().unwrap(), before);
-    // Only AutoPlace*'s variables: no BEV encoder or aggregator beside it.
+    // Only the peer's variables: no BEV encoder or aggregator beside it.
     {
-        let vars = trainer.vars().data().lock().unwrap();
-        assert_eq!(vars.len(), 20);
+        let names = trainer.vars().data().lock().unwrap();
+        assert_eq!(names.len(), vars);
         assert!(
-            vars.keys().all(|k| k.starts_with("autoplace.")),
+            names.keys().all(|k| k.starts_with(&format!("{prefix}."))),
             "{:?}",
-            vars.keys()
+            names.keys()
         );
     }
     let meta = tdfa::checkpoint::read_meta(dir.path(), "latest").unwrap();
-    assert!(meta.config_toml.contains("[autoplace]"));
+    assert!(meta.config_toml.contains(&format!("[{prefix}]")));
 
     let model = Describer::from_checkpoint(dir.path(), "latest").unwrap();
-    assert_eq!(model.net().config().network(), "autoplace");
+    assert_eq!(model.net().config().network(), prefix);
     let net = model.net();
     let fronts: Vec<_> = seqs
         .iter()
@@ -102,6 +133,19 @@ fn autoplace_trains_saves_loads_and_streams_like_tdfanet() {
         .map(|(a, b)| (a - b).abs())
         .fold(0.0, f32::max);
     assert!(diff < 1e-5, "{diff}");
+    (model, seqs)
+}
+
+#[test]
+fn seqot_and_minkloc3d_train_save_load_and_stream_like_tdfanet() {
+    let peer = |name| ModelConfig::tiny().with_peer(PeerConfig::preset(name, "tiny").unwrap());
+    trains_saves_loads_and_streams(peer("seqot"), "seqot", 37);
+    trains_saves_loads_and_streams(peer("minkloc3d"), "minkloc3d", 29);
+}
+
+#[test]
+fn autoplace_trains_saves_loads_and_streams_like_tdfanet() {
+    let (model, seqs) = trains_saves_loads_and_streams(autoplace(), "autoplace", 20);
 
     // AutoPlace's RCS re-ranking: at alpha 0 the descriptor order (the
     // report is the plain one's); at 1 the RCS histograms alone order the
