@@ -92,6 +92,25 @@ pub(crate) fn frozen_net(model: ModelConfig) -> Result<TdfaNet> {
     Ok(TdfaNet::frozen(model, &vars)?)
 }
 
+/// The model's trainable parameters (BatchNorm's running statistics left
+/// out), counted from a fresh variable map.
+fn parameters(model: &ModelConfig) -> Result<usize> {
+    let vars = VarMap::new();
+    TdfaNet::new(
+        model.clone(),
+        seeded_var_builder(&vars, 0, DType::F32, &Device::Cpu),
+    )?;
+    let data = vars
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("the variable map's lock is poisoned"))?;
+    Ok(data
+        .iter()
+        .filter(|(k, _)| !tdfa::bev::is_buffer(k))
+        .map(|(_, v)| v.elem_count())
+        .sum())
+}
+
 /// Runs one case in this process and prints its JSON line.
 pub(crate) fn case(preset: &str, what: &str, runs: usize) -> Result<()> {
     let model = bench_model(preset).with_context(|| {
@@ -102,6 +121,7 @@ pub(crate) fn case(preset: &str, what: &str, runs: usize) -> Result<()> {
     })?;
     let seqs = world()?;
     let runs = runs.max(1);
+    let params = parameters(&model)?;
     let (median_ms, unit) = match what {
         "inference" => {
             let net = frozen_net(model)?;
@@ -167,7 +187,7 @@ pub(crate) fn case(preset: &str, what: &str, runs: usize) -> Result<()> {
     };
     let line = serde_json::json!({
         "preset": preset, "case": what, "median_ms": median_ms, "unit": unit,
-        "runs": runs, "peak_rss_bytes": peak_rss(),
+        "runs": runs, "peak_rss_bytes": peak_rss(), "parameters": params,
         "threads": rayon::current_num_threads(),
     });
     crate::emit(line)
@@ -198,17 +218,18 @@ pub(crate) fn all(presets: &[String], runs: usize, out: &Path) -> Result<()> {
             .with_context(|| format!("the output of case {preset} {what}"))?;
         rows.push(line);
     }
-    println!("| preset | case | median | peak RSS |\n|---|---|---|---|");
+    println!("| preset | case | median | peak RSS | parameters |\n|---|---|---|---|---|");
     for r in &rows {
         let rss = r["peak_rss_bytes"]
             .as_f64()
             .map_or("-".to_string(), |b| format!("{:.2} GB", b / 1e9));
         println!(
-            "| {} | {} | {:.1} {} | {rss} |",
+            "| {} | {} | {:.1} {} | {rss} | {} |",
             r["preset"].as_str().unwrap_or("?"),
             r["case"].as_str().unwrap_or("?"),
             r["median_ms"].as_f64().unwrap_or(f64::NAN),
             r["unit"].as_str().unwrap_or(""),
+            r["parameters"].as_u64().unwrap_or(0),
         );
     }
     let text: String = rows.iter().map(|r| format!("{r}\n")).collect();

@@ -112,8 +112,9 @@ enum Command {
     /// report.md and summary.json in `<out>/<name>/` (default out
     /// target/experiments: the two tables share its world and runs).
     /// `ablation` is Table II (plain, -DPR, -DPR-FA, -DPR-FA-TSP, the full
-    /// model); `baselines` is Table I (ScanContext, a single-scan model,
-    /// the plain sequential variant, the full model).
+    /// model); `baselines` is Table I (ScanContext, the peers MinkLoc3D,
+    /// AutoPlace* and SeqOT*, a single-scan model, the plain sequential
+    /// variant, the full model).
     ///
     /// Example: tdfa experiment ablation --epochs 6 --steps-per-epoch 100
     Experiment {
@@ -146,10 +147,12 @@ enum Command {
         #[command(subcommand)]
         command: MapCommand,
     },
-    /// Time the model for `tiny` and `paper`: inference per window,
-    /// streaming through the PlaceRecognizer, one training step (query, 1
-    /// positive, 2 negatives, 1 other), each case in its own process with
-    /// its peak resident memory; a table, and JSON lines to `--out`.
+    /// Time the model for `tiny` and `paper`, and Table I's peers at both
+    /// sizes (`seqot-tiny`, ...): inference per window, streaming through
+    /// the PlaceRecognizer, one training step (query, 1 positive, 2
+    /// negatives, 1 other), each case in its own process with its peak
+    /// resident memory and the model's parameters; a table, and JSON lines
+    /// to `--out`.
     ///
     /// Example: tdfa bench --preset tiny --runs 5
     Bench(bench::BenchArgs),

@@ -1238,6 +1238,8 @@ fn a_bench_case_prints_its_median_and_peak_memory() {
     assert_eq!(line["case"], "inference");
     assert!(line["median_ms"].as_f64().expect("median") > 0.0);
     assert!(line["peak_rss_bytes"].as_u64().expect("peak RSS") > 1 << 20);
+    // TDFANet `tiny`'s trainable parameters (docs/benchmarks.md).
+    assert_eq!(line["parameters"], 664_689);
     let out = Command::new(exe)
         .args([
             "bench",
@@ -1257,19 +1259,22 @@ fn a_bench_case_prints_its_median_and_peak_memory() {
     );
     let line: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
     assert_eq!(line["case"], "streaming-cached");
-    // Table I's AutoPlace* has its cases too.
-    let (ok, out, err) = tdfa(&[
-        "bench",
-        "--case",
-        "inference",
-        "--preset",
-        "autoplace-tiny",
-        "--runs",
-        "1",
-    ]);
-    assert!(ok, "{err}");
-    let line: serde_json::Value = serde_json::from_str(&out).expect("one JSON line");
-    assert_eq!(line["preset"], "autoplace-tiny");
+    // Table I's peers have their cases too.
+    for preset in ["minkloc3d-tiny", "autoplace-tiny", "seqot-tiny"] {
+        let (ok, out, err) = tdfa(&[
+            "bench",
+            "--case",
+            "inference",
+            "--preset",
+            preset,
+            "--runs",
+            "1",
+        ]);
+        assert!(ok, "{err}");
+        let line: serde_json::Value = serde_json::from_str(&out).expect("one JSON line");
+        assert_eq!(line["preset"], preset);
+        assert!(line["parameters"].as_u64().expect("parameters") > 10_000);
+    }
     let out = Command::new(exe)
         .args(["bench", "--case", "juggling", "--preset", "tiny"])
         .output()

@@ -47,6 +47,18 @@ fn the_autoplace_config_round_trips_and_refuses_what_it_cannot_run() {
 }
 
 #[test]
+fn the_peer_config_files_are_the_peers_tiny_presets() {
+    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    for name in tdfa::peers::PEERS {
+        let path = repo.join(format!("configs/{name}-tiny.toml"));
+        let text = std::fs::read_to_string(&path).unwrap();
+        let cfg = ModelConfig::from_toml(&text).unwrap();
+        let preset = ModelConfig::tiny().with_peer(PeerConfig::preset(name, "tiny").unwrap());
+        assert_eq!(cfg, preset, "{}", path.display());
+    }
+}
+
+#[test]
 fn seqot_and_minkloc3d_configs_round_trip_and_one_network_is_given() {
     for (name, method) in [("seqot", "SeqOT*"), ("minkloc3d", "MinkLoc3D")] {
         let cfg = ModelConfig::tiny().with_peer(PeerConfig::preset(name, "tiny").unwrap());
