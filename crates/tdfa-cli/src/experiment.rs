@@ -146,8 +146,9 @@ pub(crate) enum Experiment {
     Demo,
     /// Table II: plain, +DPR, +DPR+FA, +DPR+FA+TSP, the full model.
     Ablation,
-    /// Table I: ScanContext, a single-scan model (K = 1), the plain
-    /// sequential variant, the full model.
+    /// Table I: ScanContext, the peers (MinkLoc3D, AutoPlace*, SeqOT*), a
+    /// single-scan model (K = 1), the plain sequential variant, the full
+    /// model.
     Baselines,
 }
 
@@ -285,6 +286,10 @@ fn static_scans(seqs: &[tdfa::data::Sequence], seed: u64) -> Result<Vec<Vec<Rada
 /// the same plan, and writes the report.
 pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
     let started = Instant::now();
+    let shipped_model = match experiment {
+        Experiment::Demo | Experiment::Baselines => load_shipped(a)?,
+        Experiment::Ablation => None,
+    };
     let out = a.out.clone().unwrap_or_else(|| experiment.default_out());
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let dataset = out.join("dataset");
@@ -385,9 +390,10 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
             }
         }
     }
-    if matches!(experiment, Experiment::Demo | Experiment::Baselines) {
+    if let Some(model) = shipped_model {
         shipped(
             a,
+            model,
             &seqs,
             &plan,
             held.as_ref(),
@@ -517,17 +523,10 @@ fn held_out(
     Ok((method.to_string(), report, t.elapsed().as_secs_f64()))
 }
 
-/// The shipped model of `a.shipped` scored by the demo's plan (and the
-/// held-out world's), its rows first; a message and nothing else when
-/// the folder holds no `best` checkpoint.
-fn shipped(
-    a: &DemoArgs,
-    seqs: &[tdfa::data::Sequence],
-    plan: &EvalPlan,
-    held: Option<&(Vec<tdfa::data::Sequence>, EvalPlan)>,
-    reports: &mut Vec<(String, Report, f64)>,
-    held_reports: &mut Vec<(String, Report, f64)>,
-) -> Result<()> {
+/// The shipped model of `a.shipped`, loaded when the experiment starts (a
+/// checkpoint replaced while it runs does not enter its table), with its
+/// step; `None` and a message when the folder holds no `best` checkpoint.
+fn load_shipped(a: &DemoArgs) -> Result<Option<(Describer, usize)>> {
     // Absent, it is skipped; there but unreadable (corrupt, or written by
     // a newer build), it is an error, not a silent gap in the table.
     if !a.shipped.join("best.json").is_file() {
@@ -535,14 +534,28 @@ fn shipped(
             "shipped model: no `best` checkpoint in {} (run from the repository root, or give --shipped DIR): skipped",
             a.shipped.display()
         );
-        return Ok(());
+        return Ok(None);
     }
     let meta = checkpoint::read_meta(&a.shipped, "best")
         .with_context(|| format!("reading the shipped model of {}", a.shipped.display()))?;
-    let t = Instant::now();
     let model = Describer::from_checkpoint(&a.shipped, "best")
         .with_context(|| format!("loading the shipped model of {}", a.shipped.display()))?;
-    let method = format!("TDFANet shipped (step {})", meta.step);
+    Ok(Some((model, meta.step)))
+}
+
+/// The shipped model (from [`load_shipped`]) scored by the demo's plan
+/// (and the held-out world's), its rows first.
+fn shipped(
+    a: &DemoArgs,
+    (model, step): (Describer, usize),
+    seqs: &[tdfa::data::Sequence],
+    plan: &EvalPlan,
+    held: Option<&(Vec<tdfa::data::Sequence>, EvalPlan)>,
+    reports: &mut Vec<(String, Report, f64)>,
+    held_reports: &mut Vec<(String, Report, f64)>,
+) -> Result<()> {
+    let t = Instant::now();
+    let method = format!("TDFANet shipped (step {step})");
     let mut bars = Bars::new(&method);
     let report = model.evaluate(seqs, plan, &method, a.seed, DescribePath::Exact, &mut bars)?;
     let (r1, r5, r10, _) = all_row(&report);
