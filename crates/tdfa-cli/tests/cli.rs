@@ -1495,23 +1495,19 @@ fn a_resumed_run_logs_each_step_once() {
     assert_eq!(epochs, 2, "{text}");
 }
 
-#[test]
-fn train_model_autoplace_trains_the_peer_and_eval_names_it() {
-    let dir = tempfile::tempdir().expect("temp dir");
-    let data = dir.path().join("tiny");
-    let data = data.to_str().expect("utf-8");
-    let (ok, _, err) = tdfa(&["simulate", "--preset", "tiny", "--out", data]);
-    assert!(ok, "{err}");
-    let run = dir.path().join("run");
-    let run = run.to_str().expect("utf-8");
+/// Trains peer `model` 2 steps on `data` into `dir/model` by `tdfa train
+/// --model`, checks its sidecar names the network and that `tdfa eval`
+/// names the method; returns the run folder.
+fn train_and_eval_peer(dir: &std::path::Path, data: &str, model: &str, method: &str) -> String {
+    let run = dir.join(model).to_str().expect("utf-8").to_string();
     let (ok, out, err) = tdfa(&[
         "train",
         "--dataset",
         data,
         "--model",
-        "autoplace",
+        model,
         "--out",
-        run,
+        &run,
         "--epochs",
         "1",
         "--steps-per-epoch",
@@ -1520,22 +1516,34 @@ fn train_model_autoplace_trains_the_peer_and_eval_names_it() {
     ]);
     assert!(ok, "{out}{err}");
     assert!(out.contains("trained to step 2"), "{out}");
-    let sidecar = std::fs::read_to_string(dir.path().join("run/latest.json")).expect("sidecar");
-    assert!(sidecar.contains("[autoplace]"), "{sidecar}");
+    let sidecar = std::fs::read_to_string(format!("{run}/latest.json")).expect("sidecar");
+    assert!(sidecar.contains(&format!("[{model}]")), "{sidecar}");
     let (ok, out, err) = tdfa(&[
         "eval",
         "--dataset",
         data,
         "--run",
-        run,
+        &run,
         "--checkpoint",
         "latest",
         "--query-stride",
         "10",
     ]);
     assert!(ok, "{out}{err}");
-    assert!(out.starts_with("## AutoPlace* (latest"), "{out}");
+    assert!(out.starts_with(&format!("## {method} (latest")), "{out}");
     assert!(out.contains("| All |"), "{out}");
+    run
+}
+
+#[test]
+fn train_model_autoplace_trains_the_peer_and_eval_names_it() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let data = dir.path().join("tiny");
+    let data = data.to_str().expect("utf-8");
+    let (ok, _, err) = tdfa(&["simulate", "--preset", "tiny", "--out", data]);
+    assert!(ok, "{err}");
+    let run = train_and_eval_peer(dir.path(), data, "autoplace", "AutoPlace*");
+    let run = run.as_str();
     let eval_rerank = |alpha: &str| {
         tdfa(&[
             "eval",
@@ -1601,38 +1609,6 @@ fn train_model_seqot_and_minkloc3d_train_the_peers_and_eval_names_them() {
     let (ok, _, err) = tdfa(&["simulate", "--preset", "tiny", "--out", data]);
     assert!(ok, "{err}");
     for (model, method) in [("seqot", "SeqOT*"), ("minkloc3d", "MinkLoc3D")] {
-        let run = dir.path().join(model);
-        let run = run.to_str().expect("utf-8");
-        let (ok, out, err) = tdfa(&[
-            "train",
-            "--dataset",
-            data,
-            "--model",
-            model,
-            "--out",
-            run,
-            "--epochs",
-            "1",
-            "--steps-per-epoch",
-            "2",
-            "--no-validate",
-        ]);
-        assert!(ok, "{out}{err}");
-        assert!(out.contains("trained to step 2"), "{out}");
-        let sidecar = std::fs::read_to_string(format!("{run}/latest.json")).expect("sidecar");
-        assert!(sidecar.contains(&format!("[{model}]")), "{sidecar}");
-        let (ok, out, err) = tdfa(&[
-            "eval",
-            "--dataset",
-            data,
-            "--run",
-            run,
-            "--checkpoint",
-            "latest",
-            "--query-stride",
-            "10",
-        ]);
-        assert!(ok, "{out}{err}");
-        assert!(out.starts_with(&format!("## {method} (latest")), "{out}");
+        train_and_eval_peer(dir.path(), data, model, method);
     }
 }

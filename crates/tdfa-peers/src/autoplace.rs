@@ -160,6 +160,47 @@ pub struct AutoPlace {
     device: Device,
 }
 
+/// The images `[N, C, H, W]` of `scans`, each written by `raster` into its
+/// `C H W` values, with where each scan's points went: AutoPlace*'s BEV
+/// images and SeqOT*'s range images alike.
+pub(crate) fn image_batch<F>(
+    scans: &[&RadarScan],
+    (c, h, w): (usize, usize, usize),
+    device: &Device,
+    raster: F,
+) -> Result<(Tensor, Vec<RasterReport>)>
+where
+    F: Fn(&RadarScan, &mut [f32]) -> Result<RasterReport>,
+{
+    let size = c * h * w;
+    let mut data = vec![0f32; scans.len() * size];
+    let reports = scans
+        .iter()
+        .zip(data.chunks_mut(size))
+        .map(|(scan, out)| raster(scan, out))
+        .collect::<Result<Vec<_>>>()?;
+    let images = Tensor::from_vec(data, (scans.len(), c, h, w), device)?;
+    Ok((images, reports))
+}
+
+/// Checks that frame-major `images` `[K B, ..]` hold K frames of B windows.
+pub(crate) fn check_frames(images: &Tensor, k: usize, windows: usize) -> Result<()> {
+    if images.dim(0)? != k * windows {
+        return Err(Error::Mismatch(format!(
+            "{} images for {windows} windows of {k} scans",
+            images.dim(0)?
+        )));
+    }
+    Ok(())
+}
+
+/// Frame-major features `[K B, ..]` split into the K frames' `[B, ..]`.
+pub(crate) fn split_frames(features: &Tensor, k: usize, windows: usize) -> Result<Vec<Tensor>> {
+    Ok((0..k)
+        .map(|f| features.narrow(0, f * windows, windows))
+        .collect::<candle::Result<Vec<_>>>()?)
+}
+
 /// `x / |x|` over dimension 1, with a floor under the norm as PyTorch's
 /// `F.normalize` has (a zero vector stays zero, with a finite gradient).
 pub(crate) fn l2_normalise(x: &Tensor) -> Result<Tensor> {
@@ -243,19 +284,8 @@ impl AutoPlace {
     /// points went.
     pub fn images(&self, scans: &[&RadarScan]) -> Result<(Tensor, Vec<RasterReport>)> {
         let (rows, cols) = self.cfg.grid();
-        let size = IMAGE_CHANNELS * rows * cols;
-        let mut data = vec![0f32; scans.len() * size];
-        let reports = scans
-            .iter()
-            .zip(data.chunks_mut(size))
-            .map(|(scan, out)| self.raster(scan, out))
-            .collect::<Result<Vec<_>>>()?;
-        let images = Tensor::from_vec(
-            data,
-            (scans.len(), IMAGE_CHANNELS, rows, cols),
-            &self.device,
-        )?;
-        Ok((images, reports))
+        let shape = (IMAGE_CHANNELS, rows, cols);
+        image_batch(scans, shape, &self.device, |s, out| self.raster(s, out))
     }
 
     /// Each image's feature `[N, feature_dim]`: the encoder, the per-pixel
@@ -281,18 +311,9 @@ impl AutoPlace {
     /// frame-major (`[K B, 2, H, W]`: every window's oldest scan first):
     /// the LSTM over each window's K features, its last output normalised.
     pub fn describe_images(&self, images: &Tensor, windows: usize) -> Result<Tensor> {
-        let k = self.cfg.frames;
-        if images.dim(0)? != k * windows {
-            return Err(Error::Mismatch(format!(
-                "{} images for {windows} windows of {k} scans",
-                images.dim(0)?
-            )));
-        }
+        check_frames(images, self.cfg.frames, windows)?;
         let features = self.encode(images)?;
-        let frames = (0..k)
-            .map(|f| features.narrow(0, f * windows, windows))
-            .collect::<candle::Result<Vec<_>>>()?;
-        self.describe_features(&frames)
+        self.describe_features(&split_frames(&features, self.cfg.frames, windows)?)
     }
 
     /// The descriptors `[B, descriptor_dim]` from each frame's features

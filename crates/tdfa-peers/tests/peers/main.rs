@@ -67,6 +67,16 @@ pub fn scan_of(scene: &[[f32; 3]], ahead_m: f32, keep: f32, jitter_m: f32, seed:
     RadarScan::from_points(&points, f64::from(ahead_m))
 }
 
+/// The largest absolute value of `t`.
+pub fn max_abs(t: &Tensor) -> f32 {
+    t.abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 /// Two windows of 3 scans of two scenes, for the gradient tests.
 pub fn two_windows() -> Vec<Vec<RadarScan>> {
     (0..2)
@@ -98,14 +108,7 @@ pub fn assert_every_gradient(vars: &VarMap, d: &Tensor, expected: usize) {
         let g = grads
             .get(v.as_tensor())
             .unwrap_or_else(|| panic!("{name}: no gradient"));
-        let max = g
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(max > 0.0, "{name}: zero gradient");
+        assert!(max_abs(g) > 0.0, "{name}: zero gradient");
     }
 }
 

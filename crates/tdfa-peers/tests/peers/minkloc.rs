@@ -6,7 +6,7 @@ use candle_nn::{VarBuilder, VarMap};
 use tdfa_peers::{MinkLoc3d, MinkLoc3dConfig, Peer, PeerConfig};
 use tdfa_radar::{RadarPoint, RadarScan};
 
-use crate::{assert_every_gradient, assert_overfits, two_windows};
+use crate::{assert_every_gradient, assert_overfits, max_abs, two_windows};
 
 fn build(cfg: MinkLoc3dConfig) -> (VarMap, MinkLoc3d) {
     let vars = VarMap::new();
@@ -101,14 +101,7 @@ fn a_window_s_descriptor_is_its_newest_scan_s() {
             Tensor::cat(&one, 0).unwrap(),
         ])
         .unwrap();
-    let diff = (batch - streamed)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = max_abs(&(batch - streamed).unwrap());
     assert!(diff < 1e-5, "{diff}");
 }
 

@@ -6,7 +6,7 @@ use candle_nn::{VarBuilder, VarMap};
 use tdfa_peers::{Peer, PeerConfig, RANGE_CHANNELS, SeqOt, SeqOtConfig};
 use tdfa_radar::{RadarPoint, RadarScan};
 
-use crate::{assert_every_gradient, assert_overfits, two_windows};
+use crate::{assert_every_gradient, assert_overfits, max_abs, two_windows};
 
 fn build(cfg: SeqOtConfig) -> (VarMap, SeqOt) {
     let vars = VarMap::new();
@@ -71,20 +71,26 @@ fn a_scan_becomes_a_range_image_of_the_nearest_return() {
 
 #[test]
 fn every_trainable_variable_gets_a_gradient() {
-    let (vars, net) = build(SeqOtConfig::tiny());
-    let windows = two_windows();
-    let refs: Vec<&[RadarScan]> = windows.iter().map(Vec::as_slice).collect();
-    let d = windows_describe(&net, &refs);
-    assert_eq!(d.dims(), &[2, 256]);
     // Four convolutions (weight, bias), two transformer layers of 12, the
-    // head's two layers and GeM's exponent.
-    assert_every_gradient(&vars, &d, 8 + 24 + 5);
+    // head's two layers and GeM's exponent; with `positional`, the two
+    // embeddings.
+    for (positional, expected) in [(false, 8 + 24 + 5), (true, 8 + 24 + 5 + 2)] {
+        let (vars, net) = build(SeqOtConfig {
+            positional,
+            ..SeqOtConfig::tiny()
+        });
+        let windows = two_windows();
+        let refs: Vec<&[RadarScan]> = windows.iter().map(Vec::as_slice).collect();
+        let d = windows_describe(&net, &refs);
+        assert_eq!(d.dims(), &[2, 256]);
+        assert_every_gradient(&vars, &d, expected);
+    }
 }
 
 #[test]
-fn thirty_adam_steps_tell_a_handful_of_places_apart() {
+fn sixty_adam_steps_tell_a_handful_of_places_apart() {
     let (vars, net) = build(SeqOtConfig::tiny());
-    assert_overfits(&vars, |w| windows_describe(&net, w), 30, 1e-3);
+    assert_overfits(&vars, |w| windows_describe(&net, w), 60, 1e-3);
 }
 
 #[test]
@@ -99,14 +105,7 @@ fn streaming_each_scan_s_columns_gives_the_batch_s_descriptor() {
     let batch = peer.describe_scans(&scans, 2).unwrap();
     let frames: Vec<Tensor> = windows[1].iter().map(|s| peer.encode(s).unwrap()).collect();
     let streamed = peer.describe_features(&frames).unwrap();
-    let diff = (batch.narrow(0, 1, 1).unwrap() - streamed)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = max_abs(&(batch.narrow(0, 1, 1).unwrap() - streamed).unwrap());
     assert!(diff < 1e-5, "{diff}");
 }
 

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use candle::{DType, Device, Tensor, Var};
 use tdfa_peers::sparse::{KernelMap, SparseCoords, sparse_conv};
 
-use crate::Stream;
+use crate::{Stream, max_abs};
 
 const GRID: [usize; 3] = [6, 4, 4];
 
@@ -96,21 +96,8 @@ fn plane(weight: &Tensor, k: usize, dz: usize) -> Tensor {
 }
 
 fn assert_close(a: &Tensor, b: &Tensor, what: &str) {
-    let diff = (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
-    let size = b
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = max_abs(&(a - b).unwrap());
+    let size = max_abs(b);
     assert!(size > 0.1, "{what}: nothing to compare ({size})");
     assert!(
         diff <= 1e-5,
