@@ -242,8 +242,8 @@ pub(crate) fn all(presets: &[String], runs: usize, out: &Path) -> Result<()> {
 /// What `tdfa bench` takes.
 #[derive(clap::Args)]
 pub(crate) struct BenchArgs {
-    /// Only these presets (repeat it; default: tiny, paper, autoplace-tiny
-    /// and autoplace-paper).
+    /// Only these presets (repeat it; default: all of tiny, paper and each
+    /// peer at both sizes: minkloc3d-tiny, ..., seqot-paper).
     #[arg(long)]
     pub(crate) preset: Vec<String>,
     /// Timed runs per case (the median is reported).

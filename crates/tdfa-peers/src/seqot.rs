@@ -13,9 +13,9 @@
 //! Adapted, and said so in the config: the image is the radar's 112 x 30
 //! degrees at 1 x ~2 degree pixels (SeqOT's LiDAR images were 900 x 64
 //! over 360 degrees), four convolution blocks instead of eleven, one
-//! transformer layer of each kind, no positional encoding (as
-//! OverlapTransformer: the columns' order is not told to the attention),
-//! and no dropout.
+//! transformer layer of each kind, no dropout. Beyond SeqOT, the config's
+//! `positional` (off in both presets) adds learned azimuth and frame
+//! embeddings; measured, it does not pay (docs/results.md).
 
 use candle::{D, Device, Tensor};
 use candle_nn::{Init, Linear, Module, VarBuilder};
@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use tdfa_radar::RadarScan;
 use tdfa_stpdfa::{Conv, GemHead, LayerNorm, StpdfaConfig};
 
-use crate::autoplace::RasterReport;
+use crate::autoplace::{RasterReport, check_frames, image_batch, split_frames};
 use crate::error::{Error, Result};
 
 /// Channels of a range image: closeness, then RCS.
@@ -60,6 +60,13 @@ pub struct SeqOtConfig {
     pub descriptor_dim: usize,
     /// GeM's initial exponent (learned).
     pub gem_p: f64,
+    /// Beyond SeqOT: learned embeddings of each column's azimuth (added
+    /// before the spatial transformer) and of each frame (before the
+    /// temporal one). Off (SeqOT's): the attention and GeM see a bag of
+    /// columns, blind to where each column looks (yaw-invariant by design
+    /// for a 360-degree LiDAR; a 112-degree radar has no wrap-around to be
+    /// invariant to). On did not pay (docs/results.md).
+    pub positional: bool,
 }
 
 impl SeqOtConfig {
@@ -78,6 +85,7 @@ impl SeqOtConfig {
             ffn_ratio: 4,
             descriptor_dim: 256,
             gem_p: 3.0,
+            positional: false,
         }
     }
 
@@ -204,7 +212,8 @@ impl EncoderLayer {
 }
 
 /// SeqOT*. Variables `encoder.{b}.weight` and `.bias` (block b),
-/// `spatial.*` and `temporal.*` (the two transformer layers), `head.*`.
+/// `spatial.*` and `temporal.*` (the two transformer layers), `head.*`,
+/// and with `positional` `azimuth_embedding` and `frame_embedding`.
 #[derive(Debug, Clone)]
 pub struct SeqOt {
     cfg: SeqOtConfig,
@@ -212,6 +221,8 @@ pub struct SeqOt {
     spatial: EncoderLayer,
     temporal: EncoderLayer,
     head: GemHead,
+    /// The azimuth `[1, cols, C]` and frame `[K, 1, C]` embeddings.
+    positions: Option<(Tensor, Tensor)>,
     device: Device,
 }
 
@@ -236,7 +247,20 @@ impl SeqOt {
             gem_regions: [1, 1],
             ..StpdfaConfig::tiny()
         };
+        let init = Init::Randn {
+            mean: 0.0,
+            stdev: 0.02,
+        };
+        let positions = if cfg.positional {
+            Some((
+                vb.get_with_hints((1, cfg.azimuth_bins, c), "azimuth_embedding", init)?,
+                vb.get_with_hints((cfg.frames, 1, c), "frame_embedding", init)?,
+            ))
+        } else {
+            None
+        };
         Ok(Self {
+            positions,
             spatial: EncoderLayer::new(c, cfg.heads, ffn, vb.pp("spatial"))?,
             temporal: EncoderLayer::new(c, cfg.heads, ffn, vb.pp("temporal"))?,
             head: GemHead::new(c, &head_cfg, vb.pp("head"))?,
@@ -307,20 +331,14 @@ impl SeqOt {
     /// The range images `[N, 2, rows, cols]` of `scans`, with where each
     /// scan's points went.
     pub fn images(&self, scans: &[&RadarScan]) -> Result<(Tensor, Vec<RasterReport>)> {
-        let (rows, cols) = (self.cfg.elevation_bins, self.cfg.azimuth_bins);
-        let size = RANGE_CHANNELS * rows * cols;
-        let mut data = vec![0f32; scans.len() * size];
-        let reports = scans
-            .iter()
-            .zip(data.chunks_mut(size))
-            .map(|(scan, out)| self.range_image(scan, out))
-            .collect::<Result<Vec<_>>>()?;
-        let images = Tensor::from_vec(
-            data,
-            (scans.len(), RANGE_CHANNELS, rows, cols),
-            &self.device,
-        )?;
-        Ok((images, reports))
+        let shape = (
+            RANGE_CHANNELS,
+            self.cfg.elevation_bins,
+            self.cfg.azimuth_bins,
+        );
+        image_batch(scans, shape, &self.device, |s, out| {
+            self.range_image(s, out)
+        })
     }
 
     /// Each image's column features `[N, cols, C]`: the four blocks (3x3
@@ -340,7 +358,10 @@ impl SeqOt {
             }
         }
         // [N, C, rows, cols] -> [N, cols, C].
-        let columns = x.max(2)?.transpose(1, 2)?.contiguous()?;
+        let mut columns = x.max(2)?.transpose(1, 2)?.contiguous()?;
+        if let Some((azimuth, _)) = &self.positions {
+            columns = columns.broadcast_add(azimuth)?;
+        }
         self.spatial.forward(&columns)
     }
 
@@ -356,7 +377,17 @@ impl SeqOt {
                 frames.len()
             )));
         }
-        let tokens = Tensor::cat(frames, 1)?;
+        let tokens = match &self.positions {
+            Some((_, frame)) => {
+                let placed = frames
+                    .iter()
+                    .enumerate()
+                    .map(|(f, x)| x.broadcast_add(&frame.get(f)?))
+                    .collect::<candle::Result<Vec<_>>>()?;
+                Tensor::cat(&placed, 1)?
+            }
+            None => Tensor::cat(frames, 1)?,
+        };
         Ok(self.head.forward(&self.temporal.forward(&tokens)?)?)
     }
 
@@ -364,17 +395,8 @@ impl SeqOt {
     /// frame-major (`[K B, 2, rows, cols]`: every window's oldest scan
     /// first).
     pub fn describe_images(&self, images: &Tensor, windows: usize) -> Result<Tensor> {
-        let k = self.cfg.frames;
-        if images.dim(0)? != k * windows {
-            return Err(Error::Mismatch(format!(
-                "{} images for {windows} windows of {k} scans",
-                images.dim(0)?
-            )));
-        }
+        check_frames(images, self.cfg.frames, windows)?;
         let features = self.encode(images)?;
-        let frames = (0..k)
-            .map(|f| features.narrow(0, f * windows, windows))
-            .collect::<candle::Result<Vec<_>>>()?;
-        self.describe_features(&frames)
+        self.describe_features(&split_frames(&features, self.cfg.frames, windows)?)
     }
 }
