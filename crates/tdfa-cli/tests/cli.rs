@@ -1077,7 +1077,9 @@ fn the_experiments_train_and_score_every_variant_of_both_tables() {
             &[
                 "TDFANet shipped (step 1)",
                 "ScanContext",
+                "MinkLoc3D (small)",
                 "AutoPlace* (small)",
+                "SeqOT* (small)",
                 "TDFANet, one scan (small)",
                 "plain sequential (small)",
                 "TDFANet (small)",
