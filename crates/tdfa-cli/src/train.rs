@@ -240,6 +240,10 @@ pub(crate) struct RecipeArgs {
     /// The softmax temperature of `--loss in-batch`, on cosine similarities.
     #[arg(long, default_value_t = 0.1)]
     pub(crate) temperature: f64,
+    /// Adam's learning rate at the first epoch (each epoch multiplies it by
+    /// the recipe's decay); the default is every table's.
+    #[arg(long, default_value_t = TrainConfig::default().lr)]
+    pub(crate) lr: f64,
 }
 
 /// `--loss`.
@@ -278,6 +282,7 @@ impl RecipeArgs {
                 drop: self.augment_drop,
             },
             loss: self.loss(),
+            lr: self.lr,
             ..Default::default()
         }
     }
@@ -293,6 +298,9 @@ impl RecipeArgs {
         }
         if let Some(every) = self.mine_every {
             parts.push(format!("mine{every}-w{}", self.mine_windows));
+        }
+        if self.lr != TrainConfig::default().lr {
+            parts.push(format!("lr{}", self.lr));
         }
         if self.augment_yaw_deg != 0.0 || self.augment_shift_m != 0.0 || self.augment_drop != 0.0 {
             parts.push(format!(

@@ -1613,4 +1613,30 @@ fn train_model_seqot_and_minkloc3d_train_the_peers_and_eval_names_them() {
     for (model, method) in [("seqot", "SeqOT*"), ("minkloc3d", "MinkLoc3D")] {
         train_and_eval_peer(dir.path(), data, model, method);
     }
+    // `--lr` sets the first learning rate; one that is not above zero is
+    // refused before anything trains.
+    let run = dir.path().join("lr");
+    let run = run.to_str().expect("utf-8");
+    let train = |lr: &str| {
+        tdfa(&[
+            "train",
+            "--dataset",
+            data,
+            "--model",
+            "minkloc3d",
+            "--out",
+            run,
+            "--epochs",
+            "1",
+            "--steps-per-epoch",
+            "1",
+            "--no-validate",
+            "--lr",
+            lr,
+        ])
+    };
+    let (ok, _, err) = train("0");
+    assert!(!ok && err.contains("lr and lr_decay above zero"), "{err}");
+    let (ok, out, err) = train("1e-4");
+    assert!(ok && out.contains("trained to step 1"), "{out}{err}");
 }
