@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use tdfa_radar::RadarScan;
 use tdfa_stpdfa::Conv;
 
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, check_interval, check_positive};
 
 /// Channels of a scan's image: occupancy, then the cell's strongest RCS.
 pub const IMAGE_CHANNELS: usize = 2;
@@ -104,22 +104,15 @@ impl AutoPlaceConfig {
         if self.frames == 0 {
             return bad("frames", "a window has at least one scan".into());
         }
-        if !(self.cell_m.is_finite() && self.cell_m > 0.0) {
-            return bad("cell_m", format!("{} is not a positive size", self.cell_m));
-        }
+        check_positive("cell_m", self.cell_m, "size")?;
         for (key, r) in [("x_range_m", self.x_range_m), ("y_range_m", self.y_range_m)] {
-            if !(r[0].is_finite() && r[1].is_finite() && r[1] > r[0]) {
-                return bad(key, format!("{r:?} is not an interval"));
-            }
+            check_interval(key, r)?;
             let cells = (r[1] - r[0]) / self.cell_m;
             if (cells - cells.round()).abs() > 1e-3 {
                 return bad(key, format!("{cells} cells of {} m", self.cell_m));
             }
         }
-        let r = self.rcs_range_dbsm;
-        if !(r[0].is_finite() && r[1].is_finite() && r[1] > r[0]) {
-            return bad("rcs_range_dbsm", format!("{r:?} is not an interval"));
-        }
+        check_interval("rcs_range_dbsm", self.rcs_range_dbsm)?;
         if self.channels.contains(&0) || self.descriptor_dim == 0 {
             return bad("channels", "every width must be above zero".into());
         }

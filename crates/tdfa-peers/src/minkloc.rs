@@ -18,7 +18,6 @@
 //! (the batch of one place's voxels is small and uneven), and the
 //! descriptor is L2-normalised, as every row of the table is searched.
 
-use std::collections::HashMap;
 use std::sync::Arc;
 
 use candle::{Device, Tensor};
@@ -27,7 +26,7 @@ use serde::{Deserialize, Serialize};
 use tdfa_radar::RadarScan;
 
 use crate::autoplace::{RasterReport, l2_normalise};
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, check_interval, check_positive};
 use crate::sparse::{KernelMap, SparseCoords, sparse_conv};
 
 /// Features of a voxel: occupancy, then the strongest normalised RCS.
@@ -35,7 +34,7 @@ pub const VOXEL_FEATURES: usize = 2;
 
 /// [`MinkLoc3d::voxelise`]'s voxels `[item, x, y, z]`, their features
 /// (row-major, [`VOXEL_FEATURES`] a voxel) and each scan's report.
-pub type Voxelised = (Vec<[i32; 4]>, Vec<f32>, Vec<RasterReport>);
+pub type Voxelised = (SparseCoords, Vec<f32>, Vec<RasterReport>);
 
 /// MinkLoc3D's sizes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -106,16 +105,9 @@ impl MinkLoc3dConfig {
             ("z_range_m", self.z_range_m),
             ("rcs_range_dbsm", self.rcs_range_dbsm),
         ] {
-            if !(r[0].is_finite() && r[1].is_finite() && r[1] > r[0]) {
-                return bad(key, format!("{r:?} is not an interval"));
-            }
+            check_interval(key, r)?;
         }
-        if !(self.voxel_m.is_finite() && self.voxel_m > 0.0) {
-            return bad(
-                "voxel_m",
-                format!("{} is not a positive size", self.voxel_m),
-            );
-        }
+        check_positive("voxel_m", self.voxel_m, "size")?;
         let extent = [self.x_range_m, self.y_range_m, self.z_range_m]
             .iter()
             .map(|r| (r[1] - r[0]) / self.voxel_m)
@@ -138,13 +130,7 @@ impl MinkLoc3dConfig {
         if self.planes.contains(&0) || self.descriptor_dim == 0 {
             return bad("planes", "every width must be above zero".into());
         }
-        if !(self.gem_p.is_finite() && self.gem_p > 0.0) {
-            return bad(
-                "gem_p",
-                format!("{} is not a positive exponent", self.gem_p),
-            );
-        }
-        Ok(())
+        check_positive("gem_p", self.gem_p, "exponent")
     }
 }
 
@@ -280,14 +266,14 @@ impl MinkLoc3d {
     /// points went. A scan with no voxel gets one empty voxel (zero
     /// features) at its origin, so that every item has a descriptor; its
     /// report says `kept: 0`.
-    pub fn voxelise(&self, scans: &[&RadarScan]) -> Result<Voxelised> {
+    pub fn voxelise(&self, scans: &[&RadarScan]) -> Voxelised {
         let cfg = &self.cfg;
         let [lo, hi] = cfg.rcs_range_dbsm;
-        let mut coords = Vec::new();
+        let mut coords = SparseCoords::default();
         let mut features: Vec<f32> = Vec::new();
         let mut reports = Vec::with_capacity(scans.len());
         for (item, scan) in scans.iter().enumerate() {
-            let mut index: HashMap<[i32; 4], usize> = HashMap::new();
+            let first = coords.len();
             let mut report = RasterReport {
                 points: scan.len(),
                 ..Default::default()
@@ -314,33 +300,31 @@ impl MinkLoc3d {
                     cell(z, cfg.z_range_m),
                 ];
                 let rcs = (r.clamp(lo, hi) - lo) / (hi - lo);
-                let at = *index.entry(c).or_insert_with(|| {
-                    coords.push(c);
+                let at = coords.insert(c);
+                if at == features.len() / VOXEL_FEATURES {
                     features.extend([1.0, 0.0]);
-                    coords.len() - 1
-                });
+                }
                 features[2 * at + 1] = features[2 * at + 1].max(rcs);
                 report.kept += 1;
             }
-            if index.is_empty() {
-                coords.push([item as i32, 0, 0, 0]);
+            if coords.len() == first {
+                coords.insert([item as i32, 0, 0, 0]);
                 features.extend([0.0, 0.0]);
             }
             reports.push(report);
         }
-        Ok((coords, features, reports))
+        (coords, features, reports)
     }
 
     fn voxels(&self, scans: &[&RadarScan]) -> Result<(Voxels, Vec<RasterReport>)> {
-        let (coords, features, reports) = self.voxelise(scans)?;
-        let n = coords.len();
-        let level0 = SparseCoords::new(coords)?;
+        let (level0, features, reports) = self.voxelise(scans);
+        let n = level0.len();
         let conv0 = Arc::new(KernelMap::submanifold(&level0, self.cfg.conv0_kernel)?);
         let mut levels = vec![level0];
         let mut down = Vec::new();
         let mut sub = Vec::new();
         for _ in &self.cfg.planes {
-            let (coarse, map) = levels[levels.len() - 1].downsample()?;
+            let (coarse, map) = levels[levels.len() - 1].downsample();
             sub.push(Arc::new(KernelMap::submanifold(&coarse, 3)?));
             down.push(Arc::new(map));
             levels.push(coarse);

@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 use tdfa_radar::RadarScan;
 
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, check_interval, check_positive};
 
 /// Added to every bin before normalising, as AutoPlace does, so that an
 /// empty bin does not make the divergence infinite.
@@ -40,19 +40,13 @@ impl Default for RcsRerankConfig {
 impl RcsRerankConfig {
     /// Checks every value.
     pub fn validate(&self) -> Result<()> {
-        let bad = |key, reason: String| Err(Error::InvalidConfig { key, reason });
-        let r = self.range_dbsm;
-        if !(r[0].is_finite() && r[1].is_finite() && r[1] > r[0]) {
-            return bad("range_dbsm", format!("{r:?} is not an interval"));
-        }
-        if !(self.bin_dbsm.is_finite() && self.bin_dbsm > 0.0) {
-            return bad(
-                "bin_dbsm",
-                format!("{} is not a positive width", self.bin_dbsm),
-            );
-        }
+        check_interval("range_dbsm", self.range_dbsm)?;
+        check_positive("bin_dbsm", self.bin_dbsm, "width")?;
         if !(0.0..=1.0).contains(&self.alpha) {
-            return bad("alpha", format!("{} is not in [0, 1]", self.alpha));
+            return Err(Error::InvalidConfig {
+                key: "alpha",
+                reason: format!("{} is not in [0, 1]", self.alpha),
+            });
         }
         Ok(())
     }

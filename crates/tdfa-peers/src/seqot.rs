@@ -24,7 +24,7 @@ use tdfa_radar::RadarScan;
 use tdfa_stpdfa::{Conv, GemHead, LayerNorm, StpdfaConfig};
 
 use crate::autoplace::{RasterReport, check_frames, image_batch, split_frames};
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, check_interval, check_positive};
 
 /// Channels of a range image: closeness, then RCS.
 pub const RANGE_CHANNELS: usize = 2;
@@ -120,16 +120,8 @@ impl SeqOtConfig {
                 return bad(key, format!("{v} is not in (0, 180]"));
             }
         }
-        if !(self.max_range_m.is_finite() && self.max_range_m > 0.0) {
-            return bad(
-                "max_range_m",
-                format!("{} is not positive", self.max_range_m),
-            );
-        }
-        let r = self.rcs_range_dbsm;
-        if !(r[0].is_finite() && r[1].is_finite() && r[1] > r[0]) {
-            return bad("rcs_range_dbsm", format!("{r:?} is not an interval"));
-        }
+        check_positive("max_range_m", self.max_range_m, "range")?;
+        check_interval("rcs_range_dbsm", self.rcs_range_dbsm)?;
         if self.azimuth_bins == 0 || self.azimuth_bins > 4096 {
             return bad("azimuth_bins", format!("{}: 1 to 4096", self.azimuth_bins));
         }
@@ -148,13 +140,7 @@ impl SeqOtConfig {
                 format!("{} heads do not divide {}", self.heads, self.channels[3]),
             );
         }
-        if !(self.gem_p.is_finite() && self.gem_p > 0.0) {
-            return bad(
-                "gem_p",
-                format!("{} is not a positive exponent", self.gem_p),
-            );
-        }
-        Ok(())
+        check_positive("gem_p", self.gem_p, "exponent")
     }
 }
 

@@ -17,9 +17,9 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use candle::backend::BackendStorage;
 use candle::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
+use tdfa_stpdfa::kernel::{contiguous, float_slices};
 
 use crate::error::{Error, Result};
 
@@ -59,6 +59,16 @@ impl SparseCoords {
         self.coords.is_empty()
     }
 
+    /// Where voxel `c` is, appending it first if it is not there yet.
+    pub fn insert(&mut self, c: [i32; 4]) -> usize {
+        let next = self.coords.len() as u32;
+        let at = *self.index.entry(c).or_insert(next);
+        if at == next {
+            self.coords.push(c);
+        }
+        at as usize
+    }
+
     /// Where voxel `c` is, if occupied.
     pub fn find(&self, c: &[i32; 4]) -> Option<usize> {
         self.index.get(c).map(|&i| i as usize)
@@ -68,9 +78,8 @@ impl SparseCoords {
     /// order their first child comes, and the kernel-2 stride-2 map from
     /// these voxels to them: offset `dx + 2 dy + 4 dz` joins child
     /// `2 o + d` to parent `o`.
-    pub fn downsample(&self) -> Result<(Self, KernelMap)> {
-        let mut parents = Vec::new();
-        let mut index: HashMap<[i32; 4], u32> = HashMap::new();
+    pub fn downsample(&self) -> (Self, KernelMap) {
+        let mut coarse = Self::default();
         let mut pairs = vec![Vec::new(); 8];
         for (i, c) in self.coords.iter().enumerate() {
             let p = [
@@ -79,19 +88,12 @@ impl SparseCoords {
                 c[2].div_euclid(2),
                 c[3].div_euclid(2),
             ];
-            let o = *index.entry(p).or_insert_with(|| {
-                parents.push(p);
-                (parents.len() - 1) as u32
-            });
+            let o = coarse.insert(p) as u32;
             let k = (c[1] - 2 * p[1]) + 2 * (c[2] - 2 * p[2]) + 4 * (c[3] - 2 * p[3]);
             pairs[k as usize].push((i as u32, o));
         }
-        let coarse = Self {
-            coords: parents,
-            index,
-        };
         let map = KernelMap::from_pairs(pairs, self.len(), coarse.len());
-        Ok((coarse, map))
+        (coarse, map)
     }
 }
 
@@ -218,14 +220,6 @@ struct SparseConv {
 
 const OP: &str = "sparse-conv";
 
-fn f32s<'a>(s: &'a CpuStorage, l: &Layout) -> candle::Result<&'a [f32]> {
-    match (s, l.contiguous_offsets()) {
-        (CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
-        (CpuStorage::F32(_), None) => Err(candle::Error::Msg(format!("{OP}: non-contiguous"))),
-        _ => Err(candle::Error::UnsupportedDTypeForOp(s.dtype(), OP).bt()),
-    }
-}
-
 /// `acc += a * row`, the inner loop of every product here.
 fn axpy(acc: &mut [f32], a: f32, row: &[f32]) {
     for (s, &w) in acc.iter_mut().zip(row) {
@@ -300,7 +294,7 @@ impl CustomOp2 for SparseConv {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle::Result<(CpuStorage, Shape)> {
-        let out = self.forward(f32s(s1, l1)?, f32s(s2, l2)?);
+        let out = self.forward(contiguous(s1, l1, OP)?, contiguous(s2, l2, OP)?);
         Ok((
             CpuStorage::F32(out),
             Shape::from((self.map.outputs, self.cout)),
@@ -314,12 +308,20 @@ impl CustomOp2 for SparseConv {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>)> {
-        let f = features.flatten_all()?.to_vec1::<f32>()?;
-        let w = weight.flatten_all()?.to_vec1::<f32>()?;
-        let g = grad.flatten_all()?.to_vec1::<f32>()?;
+        // The inputs read in place (they were made contiguous before the
+        // op); the gradient made so if it is not.
+        let grad = grad.contiguous()?;
+        let guards = [features, weight, &grad].map(|t| t.storage_and_layout());
+        let slices = float_slices::<f32, _>(&guards, OP)?;
+        let [f, w, g] = slices.as_slice() else {
+            return Err(candle::Error::Msg(format!(
+                "{OP}: three tensors, not three slices"
+            )));
+        };
+        let (gf, gw) = (self.grad_features(g, w), self.grad_weights(f, g));
         let device = features.device();
-        let gf = Tensor::from_vec(self.grad_features(&g, &w), features.shape(), device)?;
-        let gw = Tensor::from_vec(self.grad_weights(&f, &g), weight.shape(), device)?;
+        let gf = Tensor::from_vec(gf, features.shape(), device)?;
+        let gw = Tensor::from_vec(gw, weight.shape(), device)?;
         Ok((Some(gf), Some(gw)))
     }
 }

@@ -3,7 +3,7 @@
 use candle::{CpuStorage, Layout, WithDType};
 
 /// The contiguous `T` values of a kernel's input, or an error naming `op`.
-pub(crate) fn contiguous<'a, T: WithDType>(
+pub fn contiguous<'a, T: WithDType>(
     s: &'a CpuStorage,
     l: &Layout,
     op: &'static str,
@@ -39,7 +39,7 @@ pub(crate) use on_float;
 
 /// The contiguous CPU slices of tensors of one element type `T`, in
 /// order, from their storage guards (`Tensor::storage_and_layout`).
-pub(crate) fn float_slices<'a, T: WithDType, G: std::ops::Deref<Target = candle::Storage>>(
+pub fn float_slices<'a, T: WithDType, G: std::ops::Deref<Target = candle::Storage>>(
     guards: &'a [(G, &Layout)],
     op: &'static str,
 ) -> candle::Result<Vec<&'a [T]>> {

@@ -66,5 +66,12 @@ pub use op::{
     OpPath, deformable_sample, deformable_sample_from_cells, deformable_sample_reference,
 };
 pub use pyramid::{BasicBlock, Pyramid};
+
+/// What a hand-written CPU kernel (a candle custom op) needs to read its
+/// inputs in place, shared with the other model crates' ops (tdfa-peers'
+/// sparse convolution).
+pub mod kernel {
+    pub use crate::cpu::{contiguous, float_slices};
+}
 /// The generator that training takes (dropout masks).
 pub use rand_chacha::ChaCha8Rng;

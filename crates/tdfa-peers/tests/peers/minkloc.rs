@@ -39,13 +39,16 @@ fn a_scan_becomes_voxels_of_occupancy_and_the_strongest_rcs() {
         0.0,
     );
     let empty = RadarScan::empty(0.1);
-    let (coords, features, reports) = net.voxelise(&[&scan, &empty]).unwrap();
+    let (coords, features, reports) = net.voxelise(&[&scan, &empty]);
     let r = reports[0];
     assert_eq!((r.points, r.kept, r.outside, r.non_finite), (6, 3, 2, 1));
     // Two points share the voxel (20, 80, 6): the stronger RCS (the top
     // of the range) wins; the corner's RCS is clamped to 0. The empty scan
     // gets one empty voxel.
-    assert_eq!(coords, vec![[0, 20, 80, 6], [0, 143, 0, 0], [1, 0, 0, 0]]);
+    assert_eq!(
+        coords.coords(),
+        [[0, 20, 80, 6], [0, 143, 0, 0], [1, 0, 0, 0]]
+    );
     assert_eq!(features, vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0]);
     assert_eq!(reports[1].kept, 0);
     let (d, _) = net.describe_scans(&[&scan, &empty]).unwrap();

@@ -174,7 +174,7 @@ fn a_stride_two_convolution_equals_the_dense_one_at_the_coarse_voxels() {
     for (seed, density) in [(4, 0.3), (5, 0.7)] {
         let (coords, f) = random_voxels(density, 2, seed);
         let w = random((8, 2, 3), 0.5, 10 + seed);
-        let (coarse, map) = coords.downsample().unwrap();
+        let (coarse, map) = coords.downsample();
         let map = Arc::new(map);
         assert_eq!((map.inputs(), map.outputs()), (coords.len(), coarse.len()));
         let sparse = sparse_conv(f.as_tensor(), w.as_tensor(), &map).unwrap();
@@ -206,7 +206,7 @@ fn a_stride_two_convolution_equals_the_dense_one_at_the_coarse_voxels() {
 fn the_transposed_map_is_the_downsample_s_adjoint() {
     // <down(x), y> = <x, up(y)> with each offset's weights transposed.
     let (coords, x) = random_voxels(0.5, 3, 6);
-    let (coarse, map) = coords.downsample().unwrap();
+    let (coarse, map) = coords.downsample();
     let map = Arc::new(map);
     let up = Arc::new(map.transposed());
     assert_eq!((up.inputs(), up.outputs()), (coarse.len(), coords.len()));
