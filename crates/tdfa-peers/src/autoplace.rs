@@ -23,6 +23,7 @@ use tdfa_radar::RadarScan;
 use tdfa_stpdfa::Conv;
 
 use crate::error::{Error, Result, check_interval, check_positive};
+use crate::pool::max_pool2d;
 
 /// Channels of a scan's image: occupancy, then the cell's strongest RCS.
 pub const IMAGE_CHANNELS: usize = 2;
@@ -293,10 +294,10 @@ impl AutoPlace {
                 .broadcast_add(&bias.reshape((1, c, 1, 1))?)?
                 .relu()?;
             if k % 2 == 1 {
-                x = x.max_pool2d(2)?;
+                x = max_pool2d(&x, (2, 2))?;
             }
         }
-        let x = l2_normalise(&l2_normalise(&x)?.max_pool2d(2)?)?;
+        let x = l2_normalise(&max_pool2d(&l2_normalise(&x)?, (2, 2))?)?;
         Ok(x.flatten_from(1)?)
     }
 

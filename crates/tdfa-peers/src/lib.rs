@@ -17,6 +17,8 @@
 //!   convolutional feature pyramid on the newest scan's voxels, GeM; on
 //!   [`sparse`]'s convolution (a custom op with its own backward).
 //! - [`Peer`]: any of them behind one interface, as the facade runs them.
+//! - [`pool`]: the max-pool AutoPlace* and SeqOT* run, with the gradient
+//!   candle's `max_pool2d` gets wrong.
 //!
 //! ```
 //! use candle::{DType, Device};
@@ -39,6 +41,7 @@ mod autoplace;
 mod error;
 mod minkloc;
 mod peer;
+pub mod pool;
 pub mod rcs;
 mod seqot;
 pub mod sparse;

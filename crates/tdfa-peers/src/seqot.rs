@@ -25,6 +25,7 @@ use tdfa_stpdfa::{Conv, GemHead, LayerNorm, StpdfaConfig};
 
 use crate::autoplace::{RasterReport, check_frames, image_batch, split_frames};
 use crate::error::{Error, Result, check_interval, check_positive};
+use crate::pool::max_pool2d;
 
 /// Channels of a range image: closeness, then RCS.
 pub const RANGE_CHANNELS: usize = 2;
@@ -340,7 +341,7 @@ impl SeqOt {
                 .broadcast_add(&bias.reshape((1, c, 1, 1))?)?
                 .relu()?;
             if x.dim(2)? >= 2 {
-                x = x.max_pool2d_with_stride((2, 1), (2, 1))?;
+                x = max_pool2d(&x, (2, 1))?;
             }
         }
         // [N, C, rows, cols] -> [N, cols, C].

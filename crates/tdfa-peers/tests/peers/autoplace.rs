@@ -6,7 +6,9 @@ use candle_nn::{VarBuilder, VarMap};
 use tdfa_peers::{AutoPlace, AutoPlaceConfig, Error, IMAGE_CHANNELS};
 use tdfa_radar::{RadarPoint, RadarScan};
 
-use crate::{assert_every_gradient, assert_overfits, two_windows};
+use crate::{
+    assert_every_gradient, assert_gradients_match_differences, assert_overfits, two_windows,
+};
 
 fn build(cfg: AutoPlaceConfig) -> (VarMap, AutoPlace) {
     let vars = VarMap::new();
@@ -85,6 +87,14 @@ fn every_trainable_variable_gets_a_gradient() {
     assert_eq!(reports.len(), 6);
     // 8 convolutions with a bias each, and the LSTM's two weights and biases.
     assert_every_gradient(&vars, &d, 20);
+}
+
+#[test]
+fn the_gradients_are_the_finite_differences() {
+    let (vars, net) = build(small());
+    let windows = two_windows();
+    let refs: Vec<&[RadarScan]> = windows.iter().map(Vec::as_slice).collect();
+    assert_gradients_match_differences(&vars, &|| net.describe(&refs).unwrap().0);
 }
 
 #[test]

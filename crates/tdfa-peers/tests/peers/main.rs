@@ -6,6 +6,7 @@
 
 mod autoplace;
 mod minkloc;
+mod pool;
 mod rcs;
 mod seqot;
 mod sparse;
@@ -110,6 +111,75 @@ pub fn assert_every_gradient(vars: &VarMap, d: &Tensor, expected: usize) {
             .unwrap_or_else(|| panic!("{name}: no gradient"));
         assert!(max_abs(g) > 0.0, "{name}: zero gradient");
     }
+}
+
+/// Seeded values in [-1, 1) of `dims`.
+pub fn uniform(dims: &[usize], seed: u64) -> Tensor {
+    let mut s = Stream::new(seed);
+    let v: Vec<f32> = (0..dims.iter().product())
+        .map(|_| 2.0 * s.draw() - 1.0)
+        .collect();
+    Tensor::from_vec(v, dims, &Device::Cpu).unwrap()
+}
+
+/// Asserts that the gradient of `sum(describe() * probe)` (a seeded
+/// random probe) is the central difference of that loss along the
+/// gradient itself, in each variable of `vars`, to 10 %: what "every
+/// variable gets a gradient" cannot see, a gradient of the wrong size
+/// (candle's max-pool's was a half per pool) or direction. The encoder's
+/// biases are first moved to 0.1, off the ReLUs' kink that a zero bias
+/// puts every empty pixel on.
+pub fn assert_gradients_match_differences(vars: &VarMap, describe: &dyn Fn() -> Tensor) {
+    let data = vars.data().lock().unwrap();
+    for (name, v) in data.iter() {
+        if name.starts_with("encoder") && name.ends_with("bias") {
+            v.set(&(v.as_tensor() + 0.1).unwrap()).unwrap();
+        }
+    }
+    let d = describe();
+    let probe = uniform(d.dims(), 1);
+    let loss = || -> f64 {
+        let v: Vec<f32> = (describe() * &probe)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        v.iter().map(|&x| f64::from(x)).sum()
+    };
+    let grads = (d * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+    let mut bad = Vec::new();
+    for (name, v) in data.iter() {
+        let g = grads.get(v.as_tensor()).unwrap();
+        let at = v.as_tensor().copy().unwrap();
+        // The gradient scaled to entries of about 1: the analytic
+        // derivative along it is its norm times sqrt(n).
+        let n = at.elem_count() as f64;
+        let norm = f64::from(
+            g.sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap(),
+        )
+        .sqrt();
+        assert!(norm > 0.0, "{name}: zero gradient");
+        let dir = (g * (n.sqrt() / norm)).unwrap();
+        let analytic = norm * n.sqrt();
+        let mean: f32 = at.abs().unwrap().mean_all().unwrap().to_scalar().unwrap();
+        let eps = 1e-3 * f64::from(mean.max(1e-2));
+        let moved = |by: f64| {
+            v.set(&(&at + (&dir * by).unwrap()).unwrap()).unwrap();
+            loss()
+        };
+        let numeric = (moved(eps) - moved(-eps)) / (2.0 * eps);
+        v.set(&at).unwrap();
+        if (analytic - numeric).abs() > 0.1 * analytic {
+            bad.push(format!("{name}: {analytic} against {numeric}"));
+        }
+    }
+    assert!(bad.is_empty(), "{bad:#?}");
 }
 
 /// Four places, each driven twice (the second drive drops a fifth of the

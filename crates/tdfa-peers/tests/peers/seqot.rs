@@ -6,7 +6,10 @@ use candle_nn::{VarBuilder, VarMap};
 use tdfa_peers::{Peer, PeerConfig, RANGE_CHANNELS, SeqOt, SeqOtConfig};
 use tdfa_radar::{RadarPoint, RadarScan};
 
-use crate::{assert_every_gradient, assert_overfits, max_abs, two_windows};
+use crate::{
+    assert_every_gradient, assert_gradients_match_differences, assert_overfits, max_abs,
+    two_windows,
+};
 
 fn build(cfg: SeqOtConfig) -> (VarMap, SeqOt) {
     let vars = VarMap::new();
@@ -85,6 +88,14 @@ fn every_trainable_variable_gets_a_gradient() {
         assert_eq!(d.dims(), &[2, 256]);
         assert_every_gradient(&vars, &d, expected);
     }
+}
+
+#[test]
+fn the_gradients_are_the_finite_differences() {
+    let (vars, net) = build(SeqOtConfig::tiny());
+    let windows = two_windows();
+    let refs: Vec<&[RadarScan]> = windows.iter().map(Vec::as_slice).collect();
+    assert_gradients_match_differences(&vars, &|| windows_describe(&net, &refs));
 }
 
 #[test]
