@@ -32,6 +32,39 @@ impl MaxPool {
         (h / self.kernel.0, w / self.kernel.1)
     }
 
+    /// Each output's window's maximum, plane by plane (`[N C, oh ow]`):
+    /// the value at [`Self::argmax`], in one pass.
+    fn maxima(&self, x: &[f32]) -> Vec<f32> {
+        let [_, _, h, w] = self.dims;
+        let (kh, kw) = self.kernel;
+        let (oh, ow) = self.out_hw();
+        let mut out = vec![0f32; x.len() / (h * w).max(1) * oh * ow];
+        if oh * ow == 0 {
+            return out;
+        }
+        out.par_chunks_mut(oh * ow)
+            .zip(x.par_chunks(h * w))
+            .for_each(|(out, plane)| {
+                for (i, row) in out.chunks_mut(ow).enumerate() {
+                    let rows = &plane[i * kh * w..(i * kh + kh) * w];
+                    for (j, slot) in row.iter_mut().enumerate() {
+                        // Row-major over the window, `>`: the value of
+                        // `argmax`'s first maximum.
+                        let mut best = rows[j * kw];
+                        for r in rows.chunks_exact(w) {
+                            for &v in &r[j * kw..j * kw + kw] {
+                                if v > best {
+                                    best = v;
+                                }
+                            }
+                        }
+                        *slot = best;
+                    }
+                }
+            });
+        out
+    }
+
     /// The index within a plane of the first maximum of each output's
     /// window, plane by plane (`[N C, oh ow]`).
     fn argmax(&self, x: &[f32]) -> Vec<u32> {
@@ -72,14 +105,8 @@ impl CustomOp1 for MaxPool {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle::Result<(CpuStorage, Shape)> {
         let x = contiguous::<f32>(s, l, OP)?;
         let (oh, ow) = self.out_hw();
-        let [n, c, h, w] = self.dims;
-        let out: Vec<f32> = self
-            .argmax(x)
-            .iter()
-            .enumerate()
-            .map(|(o, &a)| x[o / (oh * ow) * h * w + a as usize])
-            .collect();
-        Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))
+        let [n, c, _, _] = self.dims;
+        Ok((CpuStorage::F32(self.maxima(x)), Shape::from((n, c, oh, ow))))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle::Result<Option<Tensor>> {
