@@ -4,11 +4,13 @@
 //! by the count: a unique maximum of a 2 x 2 window gets a quarter of its
 //! gradient, and a window of equal values (an empty stretch of a sparse
 //! radar image after a ReLU with a positive bias) gives every one of its
-//! cells the whole gradient. Four 2 x 1 pools left SeqOT*'s first layer
-//! with a sixteenth of its gradient where a point was and the full one
-//! where none was, measured by finite differences
-//! (`tests/peers/pool.rs`). [`max_pool2d`] is PyTorch's: each output's
-//! gradient goes to its window's first maximum, whole.
+//! cells the whole gradient (`tests/peers/pool.rs` pins both, 2 x 1). Through
+//! SeqOT*'s four 2 x 1 pools its first layer's gradient was 1/16 of the
+//! finite difference, and AutoPlace*'s about 1/250 through five 2 x 2
+//! ones (the models' finite-difference tests, run against candle's
+//! pool). [`max_pool2d`] is PyTorch's: each output's gradient goes to its
+//! window's first maximum, whole. The workspace's `clippy.toml` refuses
+//! candle's.
 
 use candle::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
@@ -32,68 +34,40 @@ impl MaxPool {
         (h / self.kernel.0, w / self.kernel.1)
     }
 
-    /// Each output's window's maximum, plane by plane (`[N C, oh ow]`):
-    /// the value at [`Self::argmax`], in one pass.
-    fn maxima(&self, x: &[f32]) -> Vec<f32> {
-        let [_, _, h, w] = self.dims;
+    /// `pick(plane, k)` for each output, `k` the index within its plane
+    /// of the output's window's first maximum, plane by plane (`[N C, oh
+    /// ow]`): the forward picks the value, the backward the index.
+    fn per_window<T, F>(&self, x: &[f32], pick: F) -> Vec<T>
+    where
+        T: Copy + Default + Send,
+        F: Fn(&[f32], usize) -> T + Sync,
+    {
+        let [n, c, h, w] = self.dims;
         let (kh, kw) = self.kernel;
         let (oh, ow) = self.out_hw();
-        let mut out = vec![0f32; x.len() / (h * w).max(1) * oh * ow];
-        if oh * ow == 0 {
+        let mut out = vec![T::default(); n * c * oh * ow];
+        if out.is_empty() {
             return out;
         }
         out.par_chunks_mut(oh * ow)
             .zip(x.par_chunks(h * w))
             .for_each(|(out, plane)| {
-                for (i, row) in out.chunks_mut(ow).enumerate() {
-                    let rows = &plane[i * kh * w..(i * kh + kh) * w];
-                    for (j, slot) in row.iter_mut().enumerate() {
-                        // Row-major over the window, `>`: the value of
-                        // `argmax`'s first maximum.
-                        let mut best = rows[j * kw];
-                        for r in rows.chunks_exact(w) {
-                            for &v in &r[j * kw..j * kw + kw] {
-                                if v > best {
-                                    best = v;
-                                }
-                            }
-                        }
-                        *slot = best;
-                    }
-                }
-            });
-        out
-    }
-
-    /// The index within a plane of the first maximum of each output's
-    /// window, plane by plane (`[N C, oh ow]`).
-    fn argmax(&self, x: &[f32]) -> Vec<u32> {
-        let [_, _, h, w] = self.dims;
-        let (kh, kw) = self.kernel;
-        let (oh, ow) = self.out_hw();
-        let mut at = vec![0u32; x.len() / (h * w).max(1) * oh * ow];
-        if oh * ow == 0 {
-            return at;
-        }
-        at.par_chunks_mut(oh * ow)
-            .zip(x.par_chunks(h * w))
-            .for_each(|(at, plane)| {
-                for (o, slot) in at.iter_mut().enumerate() {
+                for (o, slot) in out.iter_mut().enumerate() {
                     let (i0, j0) = ((o / ow) * kh, (o % ow) * kw);
                     let mut best = i0 * w + j0;
                     for i in i0..i0 + kh {
-                        for j in j0..j0 + kw {
+                        for k in i * w + j0..i * w + j0 + kw {
                             // `>`: the first of equal values wins; a NaN
                             // anywhere but first never does.
-                            if plane[i * w + j] > plane[best] {
-                                best = i * w + j;
+                            if plane[k] > plane[best] {
+                                best = k;
                             }
                         }
                     }
-                    *slot = best as u32;
+                    *slot = pick(plane, best);
                 }
             });
-        at
+        out
     }
 }
 
@@ -106,7 +80,8 @@ impl CustomOp1 for MaxPool {
         let x = contiguous::<f32>(s, l, OP)?;
         let (oh, ow) = self.out_hw();
         let [n, c, _, _] = self.dims;
-        Ok((CpuStorage::F32(self.maxima(x)), Shape::from((n, c, oh, ow))))
+        let maxima = self.per_window(x, |plane, k| plane[k]);
+        Ok((CpuStorage::F32(maxima), Shape::from((n, c, oh, ow))))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle::Result<Option<Tensor>> {
@@ -118,7 +93,7 @@ impl CustomOp1 for MaxPool {
         };
         let [_, _, h, w] = self.dims;
         let (oh, ow) = self.out_hw();
-        let at = self.argmax(x);
+        let at = self.per_window(x, |_, k| k as u32);
         let mut gx = vec![0f32; x.len()];
         if oh * ow > 0 {
             gx.par_chunks_mut(h * w)

@@ -1,5 +1,8 @@
 //! The max-pool against candle's values and against finite differences,
-//! and what candle's own backward gets wrong.
+//! and what candle's own backward gets wrong (candle's pool is called
+//! here on purpose: the workspace's clippy refuses it elsewhere).
+
+#![allow(clippy::disallowed_methods)]
 
 use candle::{Device, Tensor, Var};
 use tdfa_peers::pool::max_pool2d;
