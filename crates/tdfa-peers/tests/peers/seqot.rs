@@ -105,7 +105,7 @@ fn rows_left_after_the_blocks_pass_one_gradient_each() {
     // the border equal, and equal under any change of the weights, so the
     // true gradient is one row's. candle's reduce-max gives each tied row
     // the whole gradient: with it, four encoder variables' derivatives
-    // were 11-13 % above the finite differences.
+    // were 11-15 % above the finite differences.
     let (vars, net) = build(SeqOtConfig {
         elevation_bins: 256,
         ..SeqOtConfig::tiny()
