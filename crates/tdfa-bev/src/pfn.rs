@@ -195,7 +195,11 @@ impl PillarFeatureNet {
         let pad = Tensor::full(-1e30f32, (1, c), &self.device)?.to_dtype(self.dtype)?;
         let slots = Tensor::from_vec(slots, p * widest, &self.device)?;
         let padded = Tensor::cat(&[&x, &pad], 0)?.index_select(&slots, 0)?;
-        Ok(padded.reshape((p, widest, c))?.max(1)?.relu()?)
+        // The padding never ties a point; two points tie only when they
+        // are the same point twice.
+        #[allow(clippy::disallowed_methods)]
+        let pooled = padded.reshape((p, widest, c))?.max(1)?;
+        Ok(pooled.relu()?)
     }
 
     /// The BEV maps `[B, C, H, W]` of a pillarized batch.

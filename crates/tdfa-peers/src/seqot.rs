@@ -344,15 +344,15 @@ impl SeqOt {
                 x = max_pool2d(&x, (2, 1))?;
             }
         }
-        // The rows left (one at 16 elevation bins) pooled by the same op:
-        // candle's reduce-max backward gives each tied maximum (an empty
-        // stretch of the image) the whole gradient. [N, C, rows, cols] ->
-        // [N, cols, C].
+        // The rows left (one at 16 elevation bins) pooled by the same op,
+        // not candle's reduce-max, whose backward gives each tied maximum
+        // (an empty stretch of the image) the whole gradient. [N, C, rows,
+        // cols] -> [N, cols, C].
         let rows = x.dim(2)?;
-        if rows > 1 {
-            x = max_pool2d(&x, (rows, 1))?;
-        }
-        let mut columns = x.squeeze(2)?.transpose(1, 2)?.contiguous()?;
+        let mut columns = max_pool2d(&x, (rows, 1))?
+            .squeeze(2)?
+            .transpose(1, 2)?
+            .contiguous()?;
         if let Some((azimuth, _)) = &self.positions {
             columns = columns.broadcast_add(azimuth)?;
         }

@@ -182,6 +182,8 @@ impl Stpdfa {
 fn occupied_cells(level0: &Tensor, k: usize) -> Result<Vec<Vec<u32>>> {
     let (kb, _, h, w) = level0.dims4()?;
     let b = kb / k;
+    // Detached: no gradient.
+    #[allow(clippy::disallowed_methods)]
     let any = level0
         .detach()
         .abs()?

@@ -269,6 +269,7 @@ pub(crate) fn max_rel_diff(want: &candle::Tensor, got: &candle::Tensor, floor: f
 /// The largest absolute difference of two tensors of one shape, in f64
 /// (the unit tests' comparison).
 #[cfg(test)]
+#[allow(clippy::disallowed_methods)] // a comparison, no gradient
 pub(crate) fn max_abs_diff(a: &candle::Tensor, b: &candle::Tensor) -> f64 {
     (a - b)
         .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_dtype(candle::DType::F64))

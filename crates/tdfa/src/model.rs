@@ -684,6 +684,10 @@ impl TdfaNet {
 /// plus `max_j [beta + d(q, p) - d(o, n_j)]_+` with the other negative `o`.
 /// `query` `[1, d]`, `positives` `[P, d]`, `negatives` `[N, d]`, `other`
 /// `[1, d]`.
+// Its reduce-max and -min: the hinges tie at zero, where the ReLU passes
+// no gradient, and two windows' distances tie only when their
+// descriptors are equal.
+#[allow(clippy::disallowed_methods)]
 pub fn lazy_quadruplet_loss(
     query: &Tensor,
     positives: &Tensor,
@@ -716,6 +720,7 @@ pub fn in_batch_loss(queries: &Tensor, positives: &Tensor, temperature: f64) -> 
     // logsumexp with the (constant) row maximum taken out, from primitive
     // ops that all have a backward.
     let logsumexp = |x: &Tensor| -> candle::Result<Tensor> {
+        #[allow(clippy::disallowed_methods)] // detached: no gradient
         let m = x.max_keepdim(1)?.detach();
         x.broadcast_sub(&m)?
             .exp()?

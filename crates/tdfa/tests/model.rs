@@ -305,6 +305,7 @@ fn a_frozen_net_describes_as_the_tracked_one_and_follows_its_variables() {
     let frozen = TdfaNet::frozen(ModelConfig::tiny(), &vars).unwrap();
     let fronts = front_ends(&tracked);
     let windows: Vec<&[FrontEnd]> = [20, 60].iter().map(|&t| &fronts[t - 2..=t]).collect();
+    #[allow(clippy::disallowed_methods)] // a comparison, no gradient
     let diff = |a: &Tensor, b: &Tensor| {
         (a - b)
             .unwrap()
