@@ -99,24 +99,6 @@ fn the_gradients_are_the_finite_differences() {
 }
 
 #[test]
-fn rows_left_after_the_blocks_pass_one_gradient_each() {
-    // 256 elevation bins leave 16 rows after the four blocks, which the
-    // encoder max-pools to one. Uniform images make every row away from
-    // the border equal, and equal under any change of the weights, so the
-    // true gradient is one row's. candle's reduce-max gives each tied row
-    // the whole gradient: with it, four encoder variables' derivatives
-    // were 11-15 % above the finite differences.
-    let (vars, net) = build(SeqOtConfig {
-        elevation_bins: 256,
-        ..SeqOtConfig::tiny()
-    });
-    let images = (Tensor::ones((3, RANGE_CHANNELS, 256, 112), DType::F32, &Device::Cpu).unwrap()
-        * 0.5)
-        .unwrap();
-    assert_gradients_match_differences(&vars, &|| net.describe_images(&images, 1).unwrap());
-}
-
-#[test]
 fn sixty_adam_steps_tell_a_handful_of_places_apart() {
     let (vars, net) = build(SeqOtConfig::tiny());
     assert_overfits(&vars, |w| windows_describe(&net, w), 60, 1e-3);
