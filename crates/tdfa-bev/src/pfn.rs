@@ -194,11 +194,15 @@ impl PillarFeatureNet {
         let x = self.norm.forward(&x, &ones, n, train)?;
         let pad = Tensor::full(-1e30f32, (1, c), &self.device)?.to_dtype(self.dtype)?;
         let slots = Tensor::from_vec(slots, p * widest, &self.device)?;
-        let padded = Tensor::cat(&[&x, &pad], 0)?.index_select(&slots, 0)?;
-        // The padding never ties a point; two points tie only when they
-        // are the same point twice.
-        #[allow(clippy::disallowed_methods)]
-        let pooled = padded.reshape((p, widest, c))?.max(1)?;
+        let padded = Tensor::cat(&[&x, &pad], 0)?
+            .index_select(&slots, 0)?
+            .reshape((p, widest, c))?;
+        // The max as the first maximum, gathered: two points tie when they
+        // are the same point twice (a recording that repeats a point), and
+        // candle's reduce-max would give each copy the whole gradient. The
+        // padding never ties a point.
+        let first = padded.detach().argmax_keepdim(1)?;
+        let pooled = padded.gather(&first, 1)?.squeeze(1)?;
         Ok(pooled.relu()?)
     }
 

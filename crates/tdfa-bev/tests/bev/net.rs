@@ -167,6 +167,33 @@ fn padding_never_wins_the_max() {
 }
 
 #[test]
+fn a_repeated_point_passes_the_gradient_of_one() {
+    // A pillar of one point, and of the same point twice (a recording
+    // that repeats a point): the same feature, so the same gradient. A
+    // reduce-max would give both copies the whole gradient, twice one's.
+    let (vars, net) = net(BevConfig::tiny(), DType::F32);
+    let a = pt(10.0, 1.0, 0.5, 3.0, 5.0);
+    let b = pt(20.0, 2.0, 0.5, -1.0, 2.0);
+    let grad = |points: &[tdfa_radar::RadarPoint]| {
+        let batch = net.pillarizer().pillarize(&scan(points)).unwrap();
+        assert_eq!(batch.len(), 2, "two pillars");
+        // Evaluation: the BatchNorm's running statistics, so that the
+        // repeat does not move the normalisation.
+        let f = net.pillar_features(&batch, false).unwrap();
+        let g = f.sum_all().unwrap().backward().unwrap();
+        (
+            to_vec(&f),
+            to_vec(g.get(&var(&vars, "linear.weight")).unwrap()),
+        )
+    };
+    let (f1, g1) = grad(&[a, b]);
+    let (f2, g2) = grad(&[a, a, b]);
+    assert_eq!(f1, f2, "the pillars' features");
+    assert!(g1.iter().any(|&v| v != 0.0), "a gradient at all");
+    assert_close(&g2, &g1, 1e-5, "linear.weight's gradient");
+}
+
+#[test]
 fn a_mixed_batch_equals_its_scans_encoded_alone() {
     let (_vars, net) = net(BevConfig::tiny(), DType::F32);
     let mut scans = scans();
