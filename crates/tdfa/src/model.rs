@@ -35,6 +35,17 @@ pub struct ModelConfig {
     pub bev: BevConfig,
     /// The alignment.
     pub align: AlignConfig,
+    /// Beyond the paper, off by default: the alignment translates each of
+    /// the pyramid's levels `l` by the trajectory's offset over `2^l`
+    /// instead of the BEV map before the pyramid, so that each scan's
+    /// pyramid depends on that scan alone. Streaming's cached pyramid
+    /// ([`TdfaNet::describe_cached`]) is then this model's exact path, and
+    /// the pyramid runs once per scan. Translation only
+    /// (`align.use_yaw_rate` off); without the pyramid it is the map's
+    /// alignment. Absent in a config written before it: off (and written
+    /// only when on, so that other configs read as before).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub align_levels: bool,
     /// The aggregator and the head (its `pyramid` and `deformable` are
     /// Table II's TSP and DA).
     pub stpdfa: StpdfaConfig,
@@ -105,6 +116,7 @@ impl ModelConfig {
             alignment: true,
             bev: BevConfig::paper(),
             align: AlignConfig::default(),
+            align_levels: false,
             stpdfa: StpdfaConfig::paper(),
             whitening: WhiteningConfig::default(),
             autoplace: None,
@@ -232,6 +244,13 @@ impl ModelConfig {
         self.bev.validate()?;
         self.align.validate()?;
         self.stpdfa.validate()?;
+        if self.align_levels && self.align.use_yaw_rate {
+            return Err(Error::Config(
+                "`align_levels` translates the pyramid's levels, and `align.use_yaw_rate` rotates: \
+                 turn one off"
+                    .into(),
+            ));
+        }
         if !(self.whitening.shrinkage.is_finite() && self.whitening.shrinkage >= 0.0) {
             return Err(Error::Config(format!(
                 "`whitening.shrinkage` = {} must be at least 0",
@@ -583,10 +602,11 @@ impl TdfaNet {
     /// One window's descriptor `[1, d]` from its scans' cached levels
     /// (`levels[f]` from [`Self::encode_levels`], oldest first): each older
     /// frame's level `l` is translated by its offset divided by `2^l`
-    /// instead of re-running the pyramid on the aligned map. An
-    /// approximation of [`Self::describe`] (a stride-2 pyramid is not
-    /// shift-equivariant), so the recall it keeps is measured
-    /// (docs/results.md, "Streaming"); a trajectory with rotation is an error.
+    /// instead of re-running the pyramid on the aligned map. For a model
+    /// of `align_levels` that is [`Self::describe`]'s own path; otherwise
+    /// an approximation of it (a stride-2 pyramid is not shift-equivariant),
+    /// so the recall it keeps is measured (docs/results.md, "Streaming"); a
+    /// trajectory with rotation is an error.
     pub fn describe_cached(
         &self,
         levels: &[Vec<Tensor>],
@@ -660,17 +680,44 @@ impl TdfaNet {
                 motions.iter().map(Vec::len).collect::<Vec<_>>()
             )));
         }
+        let train = rng.is_some();
         if self.cfg.alignment && k > 1 {
             let trajectories = motions
                 .iter()
                 .map(|m| self.trajectory(m))
                 .collect::<Result<Vec<_>>>()?;
+            if let (true, Body::Tdfa { aggregator, .. }) = (self.cfg.align_levels, &self.body) {
+                // Each scan's levels, then the older frames' translated:
+                // what `describe_cached` computes from cached levels.
+                let levels = aggregator.levels(&Tensor::cat(&frames, 0)?, train)?;
+                let b = motions.len();
+                let mut aligned = Vec::with_capacity(levels.len());
+                for (l, level) in levels.iter().enumerate() {
+                    let mut parts = Vec::with_capacity(k);
+                    for (f, part) in level.chunk(k, 0)?.into_iter().enumerate() {
+                        if part.dim(0)? != b {
+                            return Err(Error::Model(format!(
+                                "level {l} of {:?} for {k} frames of {b} windows",
+                                level.dims()
+                            )));
+                        }
+                        parts.push(if f + 1 < k {
+                            let offsets: Vec<FrameOffset> =
+                                trajectories.iter().map(|t| t.offsets[f]).collect();
+                            self.aligner.warp_level(&part, &offsets, l as u32)?
+                        } else {
+                            part
+                        });
+                    }
+                    aligned.push(Tensor::cat(&parts, 0)?);
+                }
+                return self.finish(aggregator.forward_levels(&aligned, k, rng)?, train);
+            }
             for (f, frame) in frames.iter_mut().enumerate().take(k - 1) {
                 let offsets: Vec<FrameOffset> = trajectories.iter().map(|t| t.offsets[f]).collect();
                 *frame = self.aligner.warp(frame, &offsets)?;
             }
         }
-        let train = rng.is_some();
         match &self.body {
             Body::Peer(net) => self.finish(net.describe_features(&frames)?, train),
             Body::Tdfa { aggregator, .. } => self.finish(aggregator.forward(&frames, rng)?, train),

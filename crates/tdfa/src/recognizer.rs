@@ -28,8 +28,10 @@ pub struct RecognizerConfig {
     /// Keep each scan's pyramid levels and translate them per level
     /// ([`TdfaNet::describe_cached`]) instead of keeping its BEV map and
     /// re-running the pyramid on every aligned window: the pyramid runs
-    /// once per scan, not K times. An approximation; its recall against
-    /// the exact path is in docs/results.md ("Streaming").
+    /// once per scan, not K times. Exact for a model of
+    /// [`crate::ModelConfig::align_levels`]; otherwise an approximation,
+    /// whose recall against the exact path is in docs/results.md
+    /// ("Streaming").
     pub cached_pyramid: bool,
     /// A gap between consecutive scans longer than this (s) starts the
     /// window over, as the dataset's windows never cross one

@@ -141,8 +141,12 @@ fn the_lazy_quadruplet_loss_matches_its_definition() {
 
 /// After four steps of `loss` (of the descriptors of the windows ending
 /// at `at`), a non-zero gradient reaches every trainable variable.
-fn every_variable_gets_a_gradient(at: &[usize], loss: impl Fn(&Tensor) -> Tensor) {
-    let (vars, model) = net(ModelConfig::tiny());
+fn every_variable_gets_a_gradient(
+    cfg: ModelConfig,
+    at: &[usize],
+    loss: impl Fn(&Tensor) -> Tensor,
+) {
+    let (vars, model) = net(cfg);
     let fronts = front_ends(&model);
     let windows: Vec<&[FrontEnd]> = at.iter().map(|&t| &fronts[t - 2..=t]).collect();
     let mut rng = tdfa::radar::scan_rng(4, 0);
@@ -196,7 +200,7 @@ fn every_variable_gets_a_gradient(at: &[usize], loss: impl Fn(&Tensor) -> Tensor
 #[test]
 fn the_loss_reaches_every_variable_of_the_model() {
     // A tuple: query, 2 positives (nearby windows), 2 negatives, 1 other.
-    every_variable_gets_a_gradient(&[40, 41, 42, 120, 160, 200], |d| {
+    every_variable_gets_a_gradient(ModelConfig::tiny(), &[40, 41, 42, 120, 160, 200], |d| {
         let part = |a, n| d.narrow(0, a, n).unwrap();
         lazy_quadruplet_loss(&part(0, 1), &part(1, 2), &part(3, 2), &part(5, 1), 0.2, 0.1).unwrap()
     });
@@ -204,15 +208,20 @@ fn the_loss_reaches_every_variable_of_the_model() {
 
 #[test]
 fn the_in_batch_loss_reaches_every_variable_of_the_model() {
-    // Three places, each a query and a nearby positive window.
-    every_variable_gets_a_gradient(&[40, 120, 200, 42, 122, 202], |d| {
-        in_batch_loss(
-            &d.narrow(0, 0, 3).unwrap(),
-            &d.narrow(0, 3, 3).unwrap(),
-            0.1,
-        )
-        .unwrap()
-    });
+    // Three places, each a query and a nearby positive window; the model
+    // as it ships, then with its pyramid's levels aligned.
+    let mut levels = ModelConfig::tiny();
+    levels.align_levels = true;
+    for cfg in [ModelConfig::tiny(), levels] {
+        every_variable_gets_a_gradient(cfg, &[40, 120, 200, 42, 122, 202], |d| {
+            in_batch_loss(
+                &d.narrow(0, 0, 3).unwrap(),
+                &d.narrow(0, 3, 3).unwrap(),
+                0.1,
+            )
+            .unwrap()
+        });
+    }
 }
 
 #[test]
@@ -297,6 +306,46 @@ fn the_cached_pyramid_path_equals_the_exact_one_where_it_should() {
     );
     // A window of the wrong length is an error.
     assert!(full.describe_cached(&levels[..2], &motions[..2]).is_err());
+    // A moving car: the pyramid of aligned maps is not the aligned
+    // pyramid, so the cached path only approximates the shipped model's;
+    // with `align_levels` the cached path is the model's own. Random
+    // initialisation (the identity one gives the coarser levels no say).
+    let mut random = ModelConfig::tiny();
+    random.stpdfa.identity_init = false;
+    let (_vars, shipped) = net(random.clone());
+    let window = &fronts[0][40..43];
+    let approx = vec(shipped
+        .describe_cached(&levels_of(&shipped, window), &motions_of(window))
+        .unwrap());
+    let moving = vec(shipped.describe(&[window], None).unwrap());
+    let off = max_diff(&moving, &approx);
+    assert!(off > 1e-3, "the approximation's error {off}");
+    random.align_levels = true;
+    let (_vars, levelled) = net(random);
+    let exact =
+        tdfa::describe_frames(&levelled, &fronts, &frames, 4, &mut tdfa::NoProgress).unwrap();
+    let cached =
+        tdfa::describe_frames_cached(&levelled, &fronts, &frames, &mut tdfa::NoProgress).unwrap();
+    assert!(
+        max_diff(&exact, &cached) < 1e-5,
+        "{}",
+        max_diff(&exact, &cached)
+    );
+    let mut rotating = ModelConfig::tiny();
+    rotating.align_levels = true;
+    rotating.align.use_yaw_rate = true;
+    assert!(rotating.validate().is_err());
+}
+
+fn levels_of(net: &TdfaNet, window: &[FrontEnd]) -> Vec<Vec<Tensor>> {
+    window
+        .iter()
+        .map(|f| net.encode_levels(f).unwrap())
+        .collect()
+}
+
+fn motions_of(window: &[FrontEnd]) -> Vec<tdfa::align::MotionSample> {
+    window.iter().map(|f| f.motion).collect()
 }
 
 #[test]
