@@ -6,7 +6,7 @@ use std::collections::HashMap;
 use candle::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
-use tdfa_align::{AlignConfig, Aligner, FrameOffset, Grid, MotionSample};
+use tdfa_align::{AlignConfig, Aligner, FrameOffset, Grid, MotionSample, Trajectory};
 use tdfa_bev::{BevConfig, PillarFeatureNet};
 use tdfa_peers::{AutoPlaceConfig, MinkLoc3dConfig, Peer, PeerConfig, SeqOtConfig};
 use tdfa_radar::{
@@ -39,8 +39,8 @@ pub struct ModelConfig {
     /// the pyramid's levels `l` by the trajectory's offset over `2^l`
     /// instead of the BEV map before the pyramid, so that each scan's
     /// pyramid depends on that scan alone. Streaming's cached pyramid
-    /// ([`TdfaNet::describe_cached`]) is then this model's exact path, and
-    /// the pyramid runs once per scan. Translation only
+    /// ([`TdfaNet::describe_cached`], the pyramid once per scan rather
+    /// than K times) is then this model's exact path. Translation only
     /// (`align.use_yaw_rate` off); without the pyramid it is the map's
     /// alignment. Absent in a config written before it: off (and written
     /// only when on, so that other configs read as before).
@@ -522,7 +522,7 @@ impl TdfaNet {
     /// The trajectory of one window's motion samples, oldest first: where
     /// the alignment samples each older frame (whether or not alignment is
     /// on in the config).
-    pub fn trajectory(&self, motions: &[MotionSample]) -> Result<tdfa_align::Trajectory> {
+    pub fn trajectory(&self, motions: &[MotionSample]) -> Result<Trajectory> {
         Ok(self.aligner.trajectory(motions)?)
     }
 
@@ -634,32 +634,48 @@ impl TdfaNet {
             }
             Body::Tdfa { aggregator, .. } => aggregator,
         };
-        let n_levels = levels[0].len();
-        let offsets = if self.cfg.alignment && k > 1 {
-            Some(self.aligner.trajectory(motions)?.offsets)
+        let trajectory = if self.cfg.alignment && k > 1 {
+            Some(self.trajectory(motions)?)
         } else {
             None
         };
-        let mut per_level = Vec::with_capacity(n_levels);
-        for l in 0..n_levels {
-            let frames = levels
-                .iter()
-                .enumerate()
-                .map(|(f, lv)| {
-                    let t = lv.get(l).ok_or_else(|| {
-                        Error::Model(format!("frame {f} has {} levels, not {n_levels}", lv.len()))
-                    })?;
-                    match &offsets {
-                        Some(o) if f + 1 < k => {
-                            Ok(self.aligner.warp_level(t, &o[f..=f], l as u32)?)
-                        }
-                        _ => Ok(t.clone()),
-                    }
-                })
-                .collect::<Result<Vec<Tensor>>>()?;
-            per_level.push(Tensor::cat(&frames, 0)?);
-        }
+        let per_level = self.join_levels(levels, trajectory.as_slice())?;
         self.finish(aggregator.forward_levels(&per_level, k, None)?, false)
+    }
+
+    /// The levels of K frames joined for the aggregator: `frames[f][l]` is
+    /// frame `f`'s level `l`, `[B, C_l, H_l, W_l]`, oldest first; with
+    /// `trajectories` (window `b`'s at `b`; empty: unaligned) each older
+    /// frame's level `l` is translated by its offset over `2^l`. Returns
+    /// each level's K frames frame-major, `[K B, C_l, H_l, W_l]`.
+    fn join_levels(
+        &self,
+        frames: &[Vec<Tensor>],
+        trajectories: &[Trajectory],
+    ) -> Result<Vec<Tensor>> {
+        let (k, n_levels) = (frames.len(), frames.first().map_or(0, Vec::len));
+        (0..n_levels)
+            .map(|l| {
+                let level = frames
+                    .iter()
+                    .enumerate()
+                    .map(|(f, lv)| {
+                        let t = lv.get(l).ok_or_else(|| {
+                            Error::Model(format!(
+                                "frame {f} has {} levels, not {n_levels}",
+                                lv.len()
+                            ))
+                        })?;
+                        if trajectories.is_empty() || f + 1 == k {
+                            return Ok(t.clone());
+                        }
+                        let offsets = frame_offsets(trajectories, f);
+                        Ok(self.aligner.warp_level(t, &offsets, l as u32)?)
+                    })
+                    .collect::<Result<Vec<Tensor>>>()?;
+                Ok(Tensor::cat(&level, 0)?)
+            })
+            .collect()
     }
 
     /// The second half of [`Self::describe`]: `frames[f]` is frame `f`'s
@@ -687,35 +703,19 @@ impl TdfaNet {
                 .map(|m| self.trajectory(m))
                 .collect::<Result<Vec<_>>>()?;
             if let (true, Body::Tdfa { aggregator, .. }) = (self.cfg.align_levels, &self.body) {
-                // Each scan's levels, then the older frames' translated:
-                // what `describe_cached` computes from cached levels.
+                // Each scan's levels (one BatchNorm batch, as the maps'
+                // pyramid), then the older frames' translated: the
+                // cached path's computation.
                 let levels = aggregator.levels(&Tensor::cat(&frames, 0)?, train)?;
                 let b = motions.len();
-                let mut aligned = Vec::with_capacity(levels.len());
-                for (l, level) in levels.iter().enumerate() {
-                    let mut parts = Vec::with_capacity(k);
-                    for (f, part) in level.chunk(k, 0)?.into_iter().enumerate() {
-                        if part.dim(0)? != b {
-                            return Err(Error::Model(format!(
-                                "level {l} of {:?} for {k} frames of {b} windows",
-                                level.dims()
-                            )));
-                        }
-                        parts.push(if f + 1 < k {
-                            let offsets: Vec<FrameOffset> =
-                                trajectories.iter().map(|t| t.offsets[f]).collect();
-                            self.aligner.warp_level(&part, &offsets, l as u32)?
-                        } else {
-                            part
-                        });
-                    }
-                    aligned.push(Tensor::cat(&parts, 0)?);
-                }
-                return self.finish(aggregator.forward_levels(&aligned, k, rng)?, train);
+                let per_frame = (0..k)
+                    .map(|f| levels.iter().map(|lv| lv.narrow(0, f * b, b)).collect())
+                    .collect::<candle::Result<Vec<Vec<Tensor>>>>()?;
+                let joined = self.join_levels(&per_frame, &trajectories)?;
+                return self.finish(aggregator.forward_levels(&joined, k, rng)?, train);
             }
             for (f, frame) in frames.iter_mut().enumerate().take(k - 1) {
-                let offsets: Vec<FrameOffset> = trajectories.iter().map(|t| t.offsets[f]).collect();
-                *frame = self.aligner.warp(frame, &offsets)?;
+                *frame = self.aligner.warp(frame, &frame_offsets(&trajectories, f))?;
             }
         }
         match &self.body {
@@ -723,6 +723,12 @@ impl TdfaNet {
             Body::Tdfa { aggregator, .. } => self.finish(aggregator.forward(&frames, rng)?, train),
         }
     }
+}
+
+/// Frame `f`'s offset in each window's trajectory (window-major, as a
+/// frame's batch holds the windows).
+fn frame_offsets(trajectories: &[Trajectory], f: usize) -> Vec<FrameOffset> {
+    trajectories.iter().map(|t| t.offsets[f]).collect()
 }
 
 /// The lazy quadruplet loss (paper eq. 12, PointNetVLAD's form) of one

@@ -291,12 +291,9 @@ fn the_cached_pyramid_path_equals_the_exact_one_where_it_should() {
     for f in &mut still {
         f.motion.velocity_mps = [0.0; 3];
     }
-    let levels: Vec<Vec<candle::Tensor>> = still
-        .iter()
-        .map(|f| full.encode_levels(f).unwrap())
-        .collect();
+    let levels = levels_of(&full, &still);
     assert_eq!(levels[0].len(), 4);
-    let motions: Vec<_> = still.iter().map(|f| f.motion).collect();
+    let motions = motions_of(&still);
     let cached = vec(full.describe_cached(&levels, &motions).unwrap());
     let exact = vec(full.describe(&[&still[..]], None).unwrap());
     assert!(
