@@ -85,21 +85,28 @@ fn all_row(report: &Report) -> (f64, f64, f64, usize) {
 }
 
 /// The held-out check's world: the same preset with another seed and
-/// stronger appearance change (twice the vegetation change, the moved
-/// parked cars and the temporary objects, up to all of them, and twice
-/// the traffic).
+/// stronger appearance change ([`held_out_world`]).
 fn held_out_config(world: &str, seed: u64) -> Result<SimConfig> {
     let Some(mut cfg) = SimConfig::preset(world) else {
         bail!("unknown world `{world}` (tiny, demo, paper)");
     };
-    cfg.seed = cfg.seed.wrapping_add(seed).wrapping_add(1_000_003);
+    cfg.seed = cfg.seed.wrapping_add(seed);
+    Ok(held_out_world(cfg))
+}
+
+/// `cfg` made the held-out check's world (also `tdfa simulate
+/// --held-out`): its seed moved by 1 000 003, twice the vegetation
+/// change, the moved parked cars and the temporary objects (up to all of
+/// them), and twice the traffic.
+pub(crate) fn held_out_world(mut cfg: SimConfig) -> SimConfig {
+    cfg.seed = cfg.seed.wrapping_add(1_000_003);
     cfg.world.vegetation_change = (2.0 * cfg.world.vegetation_change).min(1.0);
     cfg.world.parked_car_change = (2.0 * cfg.world.parked_car_change).min(1.0);
     cfg.world.temporary_objects = (2.0 * cfg.world.temporary_objects).min(1.0);
     cfg.traffic.cars_per_km *= 2.0;
     cfg.traffic.cyclists_per_km *= 2.0;
     cfg.traffic.pedestrians_per_km *= 2.0;
-    Ok(cfg)
+    cfg
 }
 
 /// The dataset in `dir`, simulated from `world` when `dir` holds none.

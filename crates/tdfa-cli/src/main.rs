@@ -61,6 +61,19 @@ enum Command {
         /// Override the preset's seed.
         #[arg(long)]
         seed: Option<u64>,
+        /// Override how far ahead a road user in the ego's lane is not
+        /// seen (`traffic.ego_clearance_m`, m). 0 turns the rule off: the
+        /// presets' worlds as simulated before it (d30f207), which the
+        /// rule changes only by hiding road users (no random draw).
+        #[arg(long, value_name = "M")]
+        ego_clearance_m: Option<f64>,
+        /// Simulate the held-out world of `tdfa experiment --held-out`
+        /// instead: the seed (the preset's or `--seed`) moved by
+        /// 1 000 003, twice the appearance change and the traffic. With
+        /// `--seed` the preset's plus S, the held-out world of
+        /// `--seed S`.
+        #[arg(long)]
+        held_out: bool,
     },
     /// Render a top view of a sequence: its points as a map, the route, and
     /// one scan coloured by Doppler.
@@ -309,6 +322,8 @@ fn run(command: Command) -> Result<()> {
             towns,
             out,
             seed,
+            ego_clearance_m,
+            held_out,
         } => {
             let Some(mut cfg) = SimConfig::preset(&preset) else {
                 bail!("unknown preset `{preset}` (tiny, demo, paper, train, validation)");
@@ -326,6 +341,12 @@ fn run(command: Command) -> Result<()> {
             }
             if let Some(seed) = seed {
                 cfg.seed = seed;
+            }
+            if let Some(m) = ego_clearance_m {
+                cfg.traffic.ego_clearance_m = m;
+            }
+            if held_out {
+                cfg = experiment::held_out_world(cfg);
             }
             let started = Instant::now();
             let ds = tdfa::write_simulated_dataset(&cfg, &out)

@@ -89,6 +89,56 @@ fn simulate_then_render_writes_a_dataset_and_a_png() {
 }
 
 #[test]
+fn simulate_overrides_the_ego_clearance_and_writes_the_held_out_world() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let exe = env!("CARGO_BIN_EXE_tdfa");
+    let simulate = |name: &str, extra: &[&str]| {
+        let out_dir = dir.path().join(name);
+        let out = Command::new(exe)
+            .args(["simulate", "--preset", "tiny", "--out"])
+            .arg(&out_dir)
+            .args(extra)
+            .output()
+            .expect("run");
+        (out, out_dir)
+    };
+    let scans =
+        |d: &std::path::Path| std::fs::read(d.join("sequences/1-1/scans.bin")).expect("scans");
+    let (out, plain) = simulate("plain", &[]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // The held-out world is another world: other scans.
+    let (out, held) = simulate("held", &["--held-out"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_ne!(scans(&plain), scans(&held));
+    // The same seed as the held-out world's, without its changes: other
+    // scans again (the appearance change and traffic are applied).
+    let (out, same_seed) = simulate("seed", &["--seed", &(tiny_seed() + 1_000_003).to_string()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_ne!(scans(&same_seed), scans(&held));
+    // A clearance is checked, and the error names its key.
+    let (out, _) = simulate("bad", &["--ego-clearance-m=-1"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("traffic.ego_clearance_m"));
+}
+
+/// The `tiny` preset's seed.
+fn tiny_seed() -> u64 {
+    tdfa::sim::SimConfig::preset("tiny").expect("tiny").seed
+}
+
+#[test]
 fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
     let dir = tempfile::tempdir().expect("temp dir");
     let data = dir.path().join("tiny");
