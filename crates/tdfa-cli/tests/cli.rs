@@ -127,6 +127,28 @@ fn simulate_overrides_the_ego_clearance_and_writes_the_held_out_world() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert_ne!(scans(&same_seed), scans(&held));
+    // The clearance reaches the simulator: with the rule off, 1-1 of
+    // the demo world (where it hides a road user ahead of the ego in 84
+    // scans) is other scans.
+    let demo = |name: &str, extra: &[&str]| {
+        let out_dir = dir.path().join(name);
+        let out = Command::new(exe)
+            .args(["simulate", "--preset", "demo", "--out"])
+            .arg(&out_dir)
+            .args(extra)
+            .output()
+            .expect("run");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        scans(&out_dir)
+    };
+    assert_ne!(
+        demo("demo", &[]),
+        demo("demo-0", &["--ego-clearance-m", "0"])
+    );
     // A clearance is checked, and the error names its key.
     let (out, _) = simulate("bad", &["--ego-clearance-m=-1"]);
     assert!(!out.status.success());
