@@ -62,9 +62,9 @@ enum Command {
         #[arg(long)]
         seed: Option<u64>,
         /// Override how far ahead a road user in the ego's lane is not
-        /// seen (`traffic.ego_clearance_m`, m). 0 turns the rule off: the
-        /// presets' worlds as simulated before it (d30f207), which the
-        /// rule changes only by hiding road users (no random draw).
+        /// seen (`traffic.ego_clearance_m`, m). 0 turns the rule off (its
+        /// check is then false for every road user): the presets' worlds
+        /// as simulated before it (d30f207).
         #[arg(long, value_name = "M")]
         ego_clearance_m: Option<f64>,
         /// Simulate the held-out world of `tdfa experiment --held-out`

@@ -92,65 +92,43 @@ fn simulate_then_render_writes_a_dataset_and_a_png() {
 fn simulate_overrides_the_ego_clearance_and_writes_the_held_out_world() {
     let dir = tempfile::tempdir().expect("temp dir");
     let exe = env!("CARGO_BIN_EXE_tdfa");
-    let simulate = |name: &str, extra: &[&str]| {
+    let simulate = |preset: &str, name: &str, extra: &[&str]| {
         let out_dir = dir.path().join(name);
         let out = Command::new(exe)
-            .args(["simulate", "--preset", "tiny", "--out"])
+            .args(["simulate", "--preset", preset, "--out"])
             .arg(&out_dir)
             .args(extra)
             .output()
             .expect("run");
         (out, out_dir)
     };
-    let scans =
-        |d: &std::path::Path| std::fs::read(d.join("sequences/1-1/scans.bin")).expect("scans");
-    let (out, plain) = simulate("plain", &[]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    // The held-out world is another world: other scans.
-    let (out, held) = simulate("held", &["--held-out"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert_ne!(scans(&plain), scans(&held));
-    // The same seed as the held-out world's, without its changes: other
-    // scans again (the appearance change and traffic are applied).
-    let (out, same_seed) = simulate("seed", &["--seed", &(tiny_seed() + 1_000_003).to_string()]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert_ne!(scans(&same_seed), scans(&held));
-    // The clearance reaches the simulator: with the rule off, 1-1 of
-    // the demo world (where it hides a road user ahead of the ego in 84
-    // scans) is other scans.
-    let demo = |name: &str, extra: &[&str]| {
-        let out_dir = dir.path().join(name);
-        let out = Command::new(exe)
-            .args(["simulate", "--preset", "demo", "--out"])
-            .arg(&out_dir)
-            .args(extra)
-            .output()
-            .expect("run");
+    // The first sequence's scans of a run that must succeed.
+    let scans = |(out, dir): (std::process::Output, std::path::PathBuf)| {
         assert!(
             out.status.success(),
             "{}",
             String::from_utf8_lossy(&out.stderr)
         );
-        scans(&out_dir)
+        std::fs::read(dir.join("sequences/1-1/scans.bin")).expect("scans")
     };
+    let plain = scans(simulate("tiny", "plain", &[]));
+    // The held-out world is another world: other scans.
+    let held = scans(simulate("tiny", "held", &["--held-out"]));
+    assert_ne!(plain, held);
+    // The same seed as the held-out world's, without its changes: other
+    // scans again (the appearance change and traffic are applied).
+    let seed = (tiny_seed() + 1_000_003).to_string();
+    let same_seed = scans(simulate("tiny", "seed", &["--seed", &seed]));
+    assert_ne!(same_seed, held);
+    // The clearance reaches the simulator: with the rule off, 1-1 of
+    // the demo world (whose road users it hides near the ego's bumper,
+    // d30f207) is other scans.
     assert_ne!(
-        demo("demo", &[]),
-        demo("demo-0", &["--ego-clearance-m", "0"])
+        scans(simulate("demo", "demo", &[])),
+        scans(simulate("demo", "demo-0", &["--ego-clearance-m", "0"]))
     );
     // A clearance is checked, and the error names its key.
-    let (out, _) = simulate("bad", &["--ego-clearance-m=-1"]);
+    let (out, _) = simulate("tiny", "bad", &["--ego-clearance-m=-1"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("traffic.ego_clearance_m"));
 }

@@ -654,6 +654,14 @@ impl TdfaNet {
         trajectories: &[Trajectory],
     ) -> Result<Vec<Tensor>> {
         let (k, n_levels) = (frames.len(), frames.first().map_or(0, Vec::len));
+        // Each older frame's offsets, once for all its levels.
+        let offsets: Vec<Vec<FrameOffset>> = if trajectories.is_empty() {
+            Vec::new()
+        } else {
+            (0..k.saturating_sub(1))
+                .map(|f| frame_offsets(trajectories, f))
+                .collect()
+        };
         (0..n_levels)
             .map(|l| {
                 let level = frames
@@ -666,11 +674,10 @@ impl TdfaNet {
                                 lv.len()
                             ))
                         })?;
-                        if trajectories.is_empty() || f + 1 == k {
-                            return Ok(t.clone());
+                        match offsets.get(f) {
+                            Some(o) => Ok(self.aligner.warp_level(t, o, l as u32)?),
+                            None => Ok(t.clone()),
                         }
-                        let offsets = frame_offsets(trajectories, f);
-                        Ok(self.aligner.warp_level(t, &offsets, l as u32)?)
                     })
                     .collect::<Result<Vec<Tensor>>>()?;
                 Ok(Tensor::cat(&level, 0)?)
