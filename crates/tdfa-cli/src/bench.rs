@@ -218,24 +218,26 @@ pub(crate) fn all(presets: &[String], runs: usize, out: &Path) -> Result<()> {
             .with_context(|| format!("the output of case {preset} {what}"))?;
         rows.push(line);
     }
-    println!("| preset | case | median | peak RSS | parameters |\n|---|---|---|---|---|");
+    crate::emit(format_args!(
+        "| preset | case | median | peak RSS | parameters |\n|---|---|---|---|---|"
+    ))?;
     for r in &rows {
         let rss = r["peak_rss_bytes"]
             .as_f64()
             .map_or("-".to_string(), |b| format!("{:.2} GB", b / 1e9));
-        println!(
+        crate::emit(format_args!(
             "| {} | {} | {:.1} {} | {rss} | {} |",
             r["preset"].as_str().unwrap_or("?"),
             r["case"].as_str().unwrap_or("?"),
             r["median_ms"].as_f64().unwrap_or(f64::NAN),
             r["unit"].as_str().unwrap_or(""),
             r["parameters"].as_u64().unwrap_or(0),
-        );
+        ))?;
     }
     let text: String = rows.iter().map(|r| format!("{r}\n")).collect();
     tdfa::data::fsutil::write_atomic(out, text.as_bytes())
         .with_context(|| format!("writing {}", out.display()))?;
-    println!("JSON lines: {}", out.display());
+    crate::emit(format_args!("JSON lines: {}", out.display()))?;
     Ok(())
 }
 

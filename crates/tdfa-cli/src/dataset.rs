@@ -93,16 +93,16 @@ pub(crate) fn check_cmd(a: &CheckArgs) -> Result<()> {
     };
     let report = check(&ds, opts);
     let m = ds.manifest();
-    println!(
+    crate::emit(format_args!(
         "dataset {} ({}): {} sequences, sensor `{}`",
         ds.root().display(),
         m.name,
         m.sequences.len(),
         m.sensor.name
-    );
-    print!("{}", report.table());
+    ))?;
+    crate::emit_text(format_args!("{}", report.table()))?;
     for n in &report.notes {
-        println!("note: {n}");
+        crate::emit(format_args!("note: {n}"))?;
     }
     for p in &report.problems {
         eprintln!("problem: {p}");
@@ -116,7 +116,9 @@ pub(crate) fn check_cmd(a: &CheckArgs) -> Result<()> {
             report.problems[0]
         );
     }
-    println!("ok: every rule of the format and the protocol holds");
+    crate::emit(format_args!(
+        "ok: every rule of the format and the protocol holds"
+    ))?;
     Ok(())
 }
 
@@ -133,19 +135,27 @@ pub(crate) fn merge_cmd(a: &MergeArgs) -> Result<()> {
     let merged = merge(&a.out, &inputs, &opts)
         .with_context(|| format!("merging into {}", a.out.display()))?;
     for (dir, old, new) in &merged.renumbered {
-        println!("{}: scenario {old} is now {new}", dir.display());
+        crate::emit(format_args!(
+            "{}: scenario {old} is now {new}",
+            dir.display()
+        ))?;
     }
     for (dir, old, new) in &merged.renamed {
-        println!("{}: sequence {old} is now {new}", dir.display());
+        crate::emit(format_args!(
+            "{}: sequence {old} is now {new}",
+            dir.display()
+        ))?;
     }
     for s in &merged.shared_scenarios {
-        println!("scenario {s} holds sequences of several inputs (the same place)");
+        crate::emit(format_args!(
+            "scenario {s} holds sequences of several inputs (the same place)"
+        ))?;
     }
     for n in &merged.notes {
-        println!("note: {n}");
+        crate::emit(format_args!("note: {n}"))?;
     }
     let m = merged.dataset.manifest();
-    println!(
+    crate::emit(format_args!(
         "wrote {}: {} sequences ({}), {} scans; train: [{}], validation: [{}], reverse: [{}], train-only scenarios: {:?}",
         a.out.display(),
         m.sequences.len(),
@@ -159,7 +169,7 @@ pub(crate) fn merge_cmd(a: &MergeArgs) -> Result<()> {
         m.validation.join(", "),
         m.reverse.join(", "),
         m.train_only_scenarios
-    );
+    ))?;
     Ok(())
 }
 

@@ -129,20 +129,20 @@ fn simulated(dir: &Path, world: &str, cfg: &SimConfig) -> Result<()> {
                 ds.manifest().name
             );
         }
-        println!("world: reusing {}", dir.display());
+        crate::emit(format_args!("world: reusing {}", dir.display()))?;
         return Ok(());
     }
     let started = Instant::now();
     let ds = tdfa::write_simulated_dataset(cfg, dir)
         .with_context(|| format!("writing {}", dir.display()))?;
     let scans: usize = ds.manifest().sequences.iter().map(|s| s.scans).sum();
-    println!(
+    crate::emit(format_args!(
         "world: simulated `{world}` (seed {}) into {} ({} sequences, {scans} scans) in {:.1} s",
         cfg.seed,
         dir.display(),
         ds.manifest().sequences.len(),
         started.elapsed().as_secs_f64()
-    );
+    ))?;
     Ok(())
 }
 
@@ -305,13 +305,13 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
     let train = training(&ds)?;
     let train_only = ds.manifest().train_only_scenarios.clone();
     let plan = EvalPlan::test_sets(&seqs, ds.manifest(), Radii::default(), a.query_stride);
-    println!(
+    crate::emit(format_args!(
         "protocol: {} sets, {} queries (every {} of each set), {} frames described per model",
         plan.sets.len(),
         plan.queries(),
         a.query_stride.max(1),
         plan.frames.len()
-    );
+    ))?;
     let full = model_config(&a.model)?;
     // A preset's name, or a config file's stem.
     let label = Path::new(&a.model)
@@ -340,10 +340,10 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
             let statics = static_scans(&seqs, a.seed)?;
             let sc = scancontext_report(&method, &plan, &statics, &ScanContextConfig::default())?;
             let (r1, r5, r10, _) = all_row(&sc);
-            println!(
+            crate::emit(format_args!(
                 "{method}: evaluated in {:.0} s; All: R@1 {r1:.1}, R@5 {r5:.1}, R@10 {r10:.1}",
                 t.elapsed().as_secs_f64()
-            );
+            ))?;
             if let Some((hseqs, hplan)) = &held {
                 let t = Instant::now();
                 let statics = static_scans(hseqs, a.seed)?;
@@ -370,12 +370,12 @@ pub(crate) fn run(experiment: Experiment, a: &DemoArgs) -> Result<()> {
         trainer.fit(a.epochs, &dir, &data, &mut log, &mut bars)?;
         let report = trainer.evaluate_plan(&plan, &method, &mut bars)?;
         let (r1, r5, r10, _) = all_row(&report);
-        println!(
+        crate::emit(format_args!(
             "{method}: {} steps ({} in this run), trained and evaluated in {:.0} s; All: R@1 {r1:.1}, R@5 {r5:.1}, R@10 {r10:.1}",
             trainer.steps(),
             trainer.steps() - before,
             t.elapsed().as_secs_f64()
-        );
+        ))?;
         if let Some(h) = &held {
             let model = Describer::from_checkpoint(&dir, "latest")?;
             held_reports.push(held_out(&model, h, &method, a.seed, &mut bars)?);
@@ -456,9 +456,9 @@ fn rcs_reranked_rows(
     let Some(validation) =
         EvalPlan::validation_sets(w.seqs, w.manifest, Radii::default(), query_stride)
     else {
-        println!(
+        crate::emit(format_args!(
             "{method} + RCS re-ranking: the dataset has no validation split to pick alpha on: skipped"
-        );
+        ))?;
         return Ok(None);
     };
     let dim = model.net().config().descriptor_dim();
@@ -494,19 +494,19 @@ fn rcs_reranked_rows(
         };
     let report = score(w.seqs, w.plan, bars)?;
     let (r1, r5, r10, _) = all_row(&report);
-    println!(
+    crate::emit(format_args!(
         "{name}: alpha picked on the validation split (All R@1 {:.1} there) in {:.0} s; All: R@1 {r1:.1}, R@5 {r5:.1}, R@10 {r10:.1}",
         best.0,
         t.elapsed().as_secs_f64()
-    );
+    ))?;
     let held = match w.held {
         Some((hseqs, hplan)) => {
             let t = Instant::now();
             let report = score(hseqs, hplan, bars)?;
-            println!(
+            crate::emit(format_args!(
                 "{name} on the held-out world: All R@1 {:.1}",
                 all_row(&report).0
-            );
+            ))?;
             Some((name.clone(), report, t.elapsed().as_secs_f64()))
         }
         None => None,
@@ -526,7 +526,9 @@ fn held_out(
     let t = Instant::now();
     let report = model.evaluate(seqs, plan, method, seed, DescribePath::Exact, bars)?;
     let (r1, _, _, _) = all_row(&report);
-    println!("{method} on the held-out world: All R@1 {r1:.1}");
+    crate::emit(format_args!(
+        "{method} on the held-out world: All R@1 {r1:.1}"
+    ))?;
     Ok((method.to_string(), report, t.elapsed().as_secs_f64()))
 }
 
@@ -537,10 +539,10 @@ fn load_shipped(a: &DemoArgs) -> Result<Option<(Describer, usize)>> {
     // Absent, it is skipped; there but unreadable (corrupt, or written by
     // a newer build), it is an error, not a silent gap in the table.
     if !a.shipped.join("best.json").is_file() {
-        println!(
+        crate::emit(format_args!(
             "shipped model: no `best` checkpoint in {} (run from the repository root, or give --shipped DIR): skipped",
             a.shipped.display()
-        );
+        ))?;
         return Ok(None);
     }
     let meta = checkpoint::read_meta(&a.shipped, "best")
@@ -566,11 +568,11 @@ fn shipped(
     let mut bars = Bars::new(&method);
     let report = model.evaluate(seqs, plan, &method, a.seed, DescribePath::Exact, &mut bars)?;
     let (r1, r5, r10, _) = all_row(&report);
-    println!(
+    crate::emit(format_args!(
         "{method}: {} evaluated in {:.0} s; All: R@1 {r1:.1}, R@5 {r5:.1}, R@10 {r10:.1}",
         a.shipped.display(),
         t.elapsed().as_secs_f64()
-    );
+    ))?;
     if let Some(h) = held {
         held_reports.insert(0, held_out(&model, h, &method, a.seed, &mut bars)?);
     }
@@ -627,7 +629,7 @@ fn write_outputs(
             "queries": queries,
         }));
     }
-    println!("\n{table}");
+    crate::emit(format_args!("\n{table}"))?;
     let mut md = format!(
         "# tdfa {}\n\nWorld `{}`, model `{}`, recipe `{}`, {} epochs of {} steps, seed {}, every {} query; {:.0} s in all.\n\n{table}\n",
         format!("{experiment:?}").to_lowercase(),
@@ -664,10 +666,10 @@ fn write_outputs(
     let text = serde_json::to_string_pretty(&summary)?;
     tdfa::data::fsutil::write_atomic(&summary_path, text.as_bytes())
         .with_context(|| format!("writing {}", summary_path.display()))?;
-    println!(
+    crate::emit(format_args!(
         "report: {} (summary.json beside it); {secs:.0} s in all",
         report_path.display()
-    );
+    ))?;
     Ok(())
 }
 

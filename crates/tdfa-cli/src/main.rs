@@ -280,8 +280,14 @@ fn is_broken_pipe(e: &anyhow::Error) -> bool {
 
 /// Writes one line to stdout, an error (not a panic) when stdout is gone.
 pub(crate) fn emit(line: impl std::fmt::Display) -> Result<()> {
+    emit_text(format_args!("{line}\n"))
+}
+
+/// Writes `text` to stdout as it is, an error (not `print!`'s panic) when
+/// stdout is gone: `tdfa simulate ... | head` exits quietly.
+pub(crate) fn emit_text(text: impl std::fmt::Display) -> Result<()> {
     use std::io::Write as _;
-    writeln!(std::io::stdout().lock(), "{line}")?;
+    write!(std::io::stdout().lock(), "{text}")?;
     Ok(())
 }
 
@@ -353,14 +359,14 @@ fn run(command: Command) -> Result<()> {
                 .with_context(|| format!("writing {}", out.display()))?;
             let m = ds.manifest();
             let scans: usize = m.sequences.iter().map(|s| s.scans).sum();
-            println!(
+            crate::emit(format_args!(
                 "wrote {}: preset {preset}, {} sequences, {scans} scans in {:.1} s",
                 out.display(),
                 m.sequences.len(),
                 started.elapsed().as_secs_f64()
-            );
+            ))?;
             for s in &m.sequences {
-                println!("  {}: {} scans", s.name, s.scans);
+                crate::emit(format_args!("  {}: {} scans", s.name, s.scans))?;
             }
             Ok(())
         }
@@ -377,14 +383,14 @@ fn run(command: Command) -> Result<()> {
             if let Some(file) = closures {
                 let queries = render::read_closures(&file)?;
                 let c = render::closures_view(&seq, &queries, &out, size.clamp(300, 8000))?;
-                println!(
+                crate::emit(format_args!(
                     "wrote {}: {} queries of {sequence}, {} closures accepted and right, {} accepted and false, {} rejected",
                     out.display(),
                     queries.len(),
                     c.right,
                     c.wrong,
                     c.rejected
-                );
+                ))?;
                 return Ok(());
             }
             let k = scan.unwrap_or(seq.scans.len() / 2);
@@ -397,12 +403,12 @@ fn run(command: Command) -> Result<()> {
             let size = size.clamp(200, 8000);
             let img = render::top_view(&seq, k, size);
             render::write_png(&out, &img, size)?;
-            println!(
+            crate::emit(format_args!(
                 "wrote {}: sequence {sequence}, scan {k} of {} ({} points)",
                 out.display(),
                 seq.scans.len(),
                 seq.scans[k].len()
-            );
+            ))?;
             Ok(())
         }
     }

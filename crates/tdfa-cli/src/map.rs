@@ -145,12 +145,12 @@ pub(crate) fn describe(src: &Source, out: &Path) -> Result<()> {
         .context("serialising the descriptors")?;
     tdfa::data::fsutil::write_atomic(out, &bytes)
         .with_context(|| format!("writing {}", out.display()))?;
-    println!(
+    crate::emit(format_args!(
         "wrote {}: {n} descriptors of {dim} from {} sequences ({})",
         out.display(),
         seqs.len(),
         listing.join(", ")
-    );
+    ))?;
     Ok(())
 }
 
@@ -272,7 +272,7 @@ pub(crate) fn build(src: &Source, verify: &VerifyArgs, out: &Path) -> Result<()>
     let path = out.join(META_FILE);
     tdfa::data::fsutil::write_atomic(&path, serde_json::to_string(&meta)?.as_bytes())
         .with_context(|| format!("writing {}", path.display()))?;
-    println!(
+    crate::emit(format_args!(
         "wrote the map {}: {} places from {} sequences, checkpoint `{}` (step {}) of {}",
         out.display(),
         meta.places.len(),
@@ -280,12 +280,12 @@ pub(crate) fn build(src: &Source, verify: &VerifyArgs, out: &Path) -> Result<()>
         meta.checkpoint,
         meta.checkpoint_step,
         meta.run.display()
-    );
+    ))?;
     if let Some(v) = &meta.verification {
-        println!(
+        crate::emit(format_args!(
             "  with verification: top {}, threshold {:.4} ({})",
             v.top_k, v.min_score, v.calibration
-        );
+        ))?;
     }
     Ok(())
 }

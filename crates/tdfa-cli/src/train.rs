@@ -334,14 +334,14 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
     let mut bars = crate::progress::Bars::new("tdfa train");
     let best = trainer.fit(a.epochs, &a.out, &data, &mut log, &mut bars)?;
     log.flush()?;
-    println!(
+    crate::emit(format_args!(
         "trained to step {} (epoch {}) in {:.1} s; best Recall@1 {}; checkpoints and train.jsonl in {}",
         trainer.steps(),
         trainer.epoch(),
         started.elapsed().as_secs_f64(),
         best.map_or("not validated".to_string(), |b| format!("{b:.1}")),
         a.out.display()
-    );
+    ))?;
     Ok(())
 }
 
@@ -488,7 +488,7 @@ fn print_report(report: &tdfa::retrieval::Report, json: bool) -> Result<()> {
             crate::emit(line)?;
         }
     } else {
-        print!("{}", report.to_markdown());
+        crate::emit_text(format_args!("{}", report.to_markdown()))?;
     }
     Ok(())
 }
@@ -646,16 +646,20 @@ fn eval_verified(
             }))?;
         }
     } else {
-        println!("calibration: {calibration}\n");
-        print!("{}\n{}", plain.to_markdown(), verified.to_markdown());
-        println!(
+        crate::emit(format_args!("calibration: {calibration}\n"))?;
+        crate::emit_text(format_args!(
+            "{}\n{}",
+            plain.to_markdown(),
+            verified.to_markdown()
+        ))?;
+        crate::emit(format_args!(
             "\n| set | accepted | within 5 m | pose wrong | translation error median / p95 (m) | yaw error median / p95 (deg) |"
-        );
-        println!("|---|---|---|---|---|---|");
+        ))?;
+        crate::emit(format_args!("|---|---|---|---|---|---|"))?;
         let f = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |x| format!("{x:.3}"));
         for s in &sets {
             let q = tdfa::eval::SetClosures::quantile;
-            println!(
+            crate::emit(format_args!(
                 "| {} | {} | {} | {} | {} / {} | {} / {} |",
                 s.name,
                 s.accepted,
@@ -665,7 +669,7 @@ fn eval_verified(
                 f(q(&s.translation_error_m, 0.95)),
                 f(q(&s.yaw_error_deg, 0.5)),
                 f(q(&s.yaw_error_deg, 0.95)),
-            );
+            ))?;
         }
     }
     Ok(())
@@ -710,12 +714,12 @@ pub(crate) fn whiten(a: &WhitenArgs) -> Result<()> {
     let mut bars = crate::progress::Bars::new("tdfa whiten");
     trainer.fit_whitening(a.shrinkage, &mut bars)?;
     let path = trainer.save_weights_only(run, &save_as, meta.metrics)?;
-    println!(
+    crate::emit(format_args!(
         "whitened checkpoint `{name}` (step {}) on {} training frames: {}",
         meta.step,
         trainer.training_frame_count(),
         path.display()
-    );
+    ))?;
     Ok(())
 }
 
@@ -758,13 +762,13 @@ pub(crate) fn export(a: &ExportArgs) -> Result<()> {
         .with_context(|| format!("exporting checkpoint `{name}` of {}", a.run.display()))?;
     let meta = tdfa::checkpoint::read_meta(&out, &save_as)?;
     let after = tdfa::checkpoint::weights_bytes(&out, &save_as)?;
-    println!(
+    crate::emit(format_args!(
         "exported `{name}` (step {}) of {} as `{save_as}`, weights and whitening only: {:.1} MB, was {:.1} MB: {}",
         meta.step,
         a.run.display(),
         after as f64 / 1e6,
         before as f64 / 1e6,
         path.display()
-    );
+    ))?;
     Ok(())
 }

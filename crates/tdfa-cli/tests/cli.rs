@@ -133,6 +133,43 @@ fn simulate_overrides_the_ego_clearance_and_writes_the_held_out_world() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("traffic.ego_clearance_m"));
 }
 
+#[test]
+fn a_closed_stdout_ends_a_command_quietly_after_its_work() {
+    // `tdfa simulate ... | head -0`: a pipe whose reader is gone before
+    // the first line (closed before the start, so no race with it).
+    let closed_stdout = || {
+        let (reader, writer) = std::io::pipe().expect("pipe");
+        drop(reader);
+        std::process::Stdio::from(writer)
+    };
+    let dir = tempfile::tempdir().expect("temp dir");
+    let world = dir.path().join("world");
+    let exe = env!("CARGO_BIN_EXE_tdfa");
+    let runs: [Vec<&std::ffi::OsStr>; 2] = [
+        vec![
+            "simulate".as_ref(),
+            "--preset".as_ref(),
+            "tiny".as_ref(),
+            "--out".as_ref(),
+            world.as_os_str(),
+        ],
+        vec!["dataset".as_ref(), "check".as_ref(), world.as_os_str()],
+    ];
+    for args in runs {
+        let out = Command::new(exe)
+            .args(&args)
+            .stdout(closed_stdout())
+            .output()
+            .expect("run");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{args:?}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+    }
+    // The work was done: the world the first command wrote is whole.
+    let (ok, _, err) = tdfa(&["dataset", "check", world.to_str().expect("utf-8")]);
+    assert!(ok, "{err}");
+}
+
 /// The `tiny` preset's seed.
 fn tiny_seed() -> u64 {
     tdfa::sim::SimConfig::preset("tiny").expect("tiny").seed
