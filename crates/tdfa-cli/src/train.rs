@@ -689,7 +689,17 @@ pub(crate) struct WhitenArgs {
     /// The eigenvalues' shrinkage towards the largest.
     #[arg(long, default_value_t = 1e-3)]
     pub(crate) shrinkage: f64,
+    /// Beyond the paper: first set every BatchNorm's running statistics
+    /// to their mean over this many training windows (PreciseBN, 16
+    /// windows a batch) in place of training's moving average, then fit
+    /// the whitening on what that model describes.
+    #[arg(long, value_name = "WINDOWS")]
+    pub(crate) precise_bn: Option<usize>,
 }
+
+/// Windows a forward of `tdfa whiten --precise-bn`: twice a training
+/// step's 4 places' query and positive.
+const PRECISE_BN_BATCH: usize = 16;
 
 pub(crate) fn whiten(a: &WhitenArgs) -> Result<()> {
     let (run, name) = (&a.on.run, a.on.checkpoint.as_str());
@@ -712,6 +722,12 @@ pub(crate) fn whiten(a: &WhitenArgs) -> Result<()> {
     let mut trainer = Trainer::from_weights(run, name, cfg, &seqs, &train)
         .with_context(|| format!("loading checkpoint `{name}` of {}", run.display()))?;
     let mut bars = crate::progress::Bars::new("tdfa whiten");
+    if let Some(windows) = a.precise_bn {
+        let used = trainer.recalibrate_batch_norm(windows, PRECISE_BN_BATCH, &mut bars)?;
+        crate::emit(format_args!(
+            "BatchNorm statistics of checkpoint `{name}` recalibrated on {used} training windows"
+        ))?;
+    }
     trainer.fit_whitening(a.shrinkage, &mut bars)?;
     let path = trainer.save_weights_only(run, &save_as, meta.metrics)?;
     crate::emit(format_args!(

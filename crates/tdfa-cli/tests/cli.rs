@@ -384,6 +384,24 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
     let out = whiten(&["--as", "latest"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("would overwrite"));
+    // With precise BatchNorm statistics first (on a few windows), under
+    // its own name; no windows is an error.
+    let out = whiten(&["--precise-bn", "8", "--as", "precise"]);
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && runs.join("precise.json").exists(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        said.contains("recalibrated on 8 training windows"),
+        "{said}"
+    );
+    assert!(
+        !whiten(&["--precise-bn", "0", "--as", "none"])
+            .status
+            .success()
+    );
 
     // `tdfa export` writes a checkpoint again without its moments:
     // smaller, scored the same; never over the `latest` a run resumes.

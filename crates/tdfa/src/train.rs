@@ -491,6 +491,56 @@ impl Trainer {
         self.set_whitening_fitted_on(&descriptors, shrinkage)
     }
 
+    /// Precise BatchNorm statistics (beyond the paper; Wu and Johnson,
+    /// "Rethinking 'Batch' in BatchNorm", 2021): every BatchNorm's running
+    /// mean and variance (the pillar net's and the pyramid's) set to the
+    /// average of its batch statistics over at most `max_windows` training
+    /// windows (evenly spread, then shuffled from the run's seed so that a
+    /// batch mixes places), `batch` windows a forward with the current
+    /// weights, instead of the moving average that training leaves, which
+    /// the last few dozen batches weigh most. Set on the describing model
+    /// and saved with the weights; the whitening, fitted on descriptors of
+    /// the old statistics, is dropped (fit it again after). Returns the
+    /// windows used. TDFANet only: a peer's network is refused.
+    pub fn recalibrate_batch_norm(
+        &mut self,
+        max_windows: usize,
+        batch: usize,
+        progress: &mut dyn Progress,
+    ) -> Result<usize> {
+        if self.model_cfg.peer().is_some() || max_windows == 0 || batch == 0 {
+            return Err(Error::Config(format!(
+                "recalibrating BatchNorm takes a TDFANet model and windows and a batch above zero (peer {:?}, {max_windows} windows, batch {batch})",
+                self.model_cfg.network()
+            )));
+        }
+        self.frozen.set_whitening(None)?;
+        let mut frames = spread(self.training_frames(), max_windows);
+        let mut rng = scan_rng(self.cfg.seed, usize::MAX - 1);
+        for i in (1..frames.len()).rev() {
+            frames.swap(i, uniform_index(&mut rng, i + 1));
+        }
+        progress.start("recalibrating", 0, frames.len());
+        for (i, chunk) in frames.chunks(batch).enumerate() {
+            // The new batch's weight 1 / (i + 1): after batch i the running
+            // statistics are the mean of batches 0..=i.
+            let mut cfg = self.model_cfg.clone();
+            cfg.bev.bn_momentum = 1.0 / (i + 1) as f64;
+            cfg.stpdfa.bn_momentum = cfg.bev.bn_momentum;
+            // Detached weights, BatchNorm's statistics the variables
+            // themselves: a training-mode forward moves them, no graph.
+            let net = TdfaNet::frozen(cfg, &self.vars)?;
+            let windows = chunk
+                .iter()
+                .map(|f| window(&self.fronts, self.model_cfg.frames, *f))
+                .collect::<Result<Vec<&[FrontEnd]>>>()?;
+            net.describe(&windows, Some(&mut rng))?;
+            progress.advance(i * batch + chunk.len(), "");
+        }
+        progress.finish();
+        Ok(frames.len())
+    }
+
     /// Sets on the describing model the whitening fitted on `descriptors`
     /// (unwhitened, `[n, d]` row-major).
     fn set_whitening_fitted_on(&mut self, descriptors: &[f32], shrinkage: f64) -> Result<()> {

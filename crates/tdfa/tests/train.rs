@@ -613,3 +613,83 @@ fn a_mined_whitened_run_resumed_at_an_epoch_end_takes_the_cache_made_there() {
         whole.weights_hash().unwrap()
     );
 }
+
+/// Every BatchNorm statistic of `trainer`'s variables, by name.
+fn batch_norm_stats(trainer: &Trainer) -> BTreeMap<String, Vec<f32>> {
+    let data = trainer.vars().data().lock().unwrap();
+    data.iter()
+        .filter(|(k, _)| k.contains("running_"))
+        .map(|(k, v)| (k.clone(), v.as_tensor().to_vec1::<f32>().unwrap()))
+        .collect()
+}
+
+#[test]
+fn precise_batch_norm_statistics_forget_the_moving_average_and_change_the_descriptors() {
+    let seqs = sequences();
+    let trained = || {
+        let mut t = Trainer::new(small_model(), train_cfg(), &seqs, &[0]).unwrap();
+        for _ in 0..2 {
+            t.step().unwrap();
+        }
+        t
+    };
+    let (mut a, mut b) = (trained(), trained());
+    let before = batch_norm_stats(&a);
+    assert!(before.keys().any(|k| k.starts_with("bev.")));
+    assert!(before.keys().any(|k| k.contains("pyramid")));
+    // b's moving averages are spoilt: the recalibration must not read them.
+    for (k, v) in b.vars().data().lock().unwrap().iter() {
+        if k.contains("running_") {
+            v.set(&v.as_tensor().affine(3.0, 7.0).unwrap()).unwrap();
+        }
+    }
+    let frames = tdfa::data::FrameRef {
+        sequence: 0,
+        scan: 20,
+    };
+    let describe = |t: &Trainer| {
+        let w = tdfa::window(t.front_ends(), small_model().frames, frames).unwrap();
+        t.net_for_describing()
+            .describe(&[w], None)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    let old = describe(&a);
+    for t in [&mut a, &mut b] {
+        let used = t
+            .recalibrate_batch_norm(12, 5, &mut tdfa::NoProgress)
+            .unwrap();
+        assert_eq!(used, 12);
+    }
+    let (after, spoilt) = (batch_norm_stats(&a), batch_norm_stats(&b));
+    for (k, v) in &after {
+        let worst = v
+            .iter()
+            .zip(&spoilt[k])
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "{k}: {worst} apart after recalibrating");
+        if k.ends_with("running_var") {
+            assert!(v.iter().all(|&x| x.is_finite() && x >= 0.0), "{k}: {v:?}");
+        }
+    }
+    assert_ne!(before, after);
+    // The describing model follows the new statistics.
+    assert!(
+        old.iter()
+            .zip(&describe(&a))
+            .any(|(x, y)| (x - y).abs() > 1e-4)
+    );
+    // Nothing to average over is an error, not a silent no-op.
+    assert!(
+        a.recalibrate_batch_norm(0, 5, &mut tdfa::NoProgress)
+            .is_err()
+    );
+    assert!(
+        a.recalibrate_batch_norm(5, 0, &mut tdfa::NoProgress)
+            .is_err()
+    );
+}
