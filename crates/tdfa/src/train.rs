@@ -498,7 +498,7 @@ impl Trainer {
     /// windows (evenly spread, then shuffled from the run's seed so that a
     /// batch mixes places), `batch` windows a forward with the current
     /// weights, instead of the moving average that training leaves, which
-    /// the last few dozen batches weigh most. Set on the describing model
+    /// the last batches weigh most (momentum 0.1: about ten). Set on the describing model
     /// and saved with the weights; the whitening, fitted on descriptors of
     /// the old statistics, is dropped (fit it again after). Returns the
     /// windows used. TDFANet only: a peer's network is refused.
@@ -508,10 +508,15 @@ impl Trainer {
         batch: usize,
         progress: &mut dyn Progress,
     ) -> Result<usize> {
-        if self.model_cfg.peer().is_some() || max_windows == 0 || batch == 0 {
+        if self.model_cfg.peer().is_some() {
             return Err(Error::Config(format!(
-                "recalibrating BatchNorm takes a TDFANet model and windows and a batch above zero (peer {:?}, {max_windows} windows, batch {batch})",
-                self.model_cfg.network()
+                "recalibrating BatchNorm takes a TDFANet model, not {}",
+                self.model_cfg.method()
+            )));
+        }
+        if max_windows == 0 || batch == 0 {
+            return Err(Error::Config(format!(
+                "recalibrating BatchNorm needs windows and a batch above zero ({max_windows} windows, batch {batch})"
             )));
         }
         self.frozen.set_whitening(None)?;
