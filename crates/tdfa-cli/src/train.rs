@@ -187,6 +187,13 @@ pub(crate) struct TrainArgs {
     /// Continue the run in `--out` from its `latest` checkpoint.
     #[arg(long)]
     pub(crate) resume: bool,
+    /// Beyond the paper: from the resumed step on, translate each pyramid
+    /// level instead of the BEV map (the config's `align_levels`), so that
+    /// a run trained with the paper's alignment is fine-tuned on the path
+    /// whose cached streaming is exact. A fresh run takes it from its
+    /// config file.
+    #[arg(long, requires = "resume")]
+    pub(crate) align_levels: bool,
     /// Skip the validation after each epoch.
     #[arg(long)]
     pub(crate) no_validate: bool,
@@ -323,6 +330,20 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
     let cfg = a.recipe.train_config(a.steps_per_epoch, a.seed);
     let model = || network_config(&a.config, &a.model);
     let (mut trainer, mut log) = open_run(&a.out, a.resume, model, cfg, &seqs, &train)?;
+    if a.align_levels && !trainer.net().config().align_levels {
+        trainer.set_align_levels(true).context("--align-levels")?;
+        // The log says from which step the run describes another way.
+        writeln!(
+            log,
+            "{}",
+            serde_json::json!({"kind": "align_levels", "step": trainer.steps()})
+        )?;
+        eprintln!(
+            "{}: from step {} on, each pyramid level is aligned instead of the BEV map",
+            a.out.display(),
+            trainer.steps() + 1
+        );
+    }
     let data = FitData {
         sequences: &seqs,
         train_only_scenarios: &ds.manifest().train_only_scenarios,

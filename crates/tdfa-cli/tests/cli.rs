@@ -1553,7 +1553,7 @@ fn a_resumed_run_logs_each_step_once() {
     assert!(ok, "{err}");
     let run = dir.path().join("run");
     let run_s = run.to_str().expect("utf-8");
-    let train = |epochs: &str, resume: bool| {
+    let train_with = |epochs: &str, resume: bool, extra: &[&str]| {
         let mut args = vec![
             "train",
             "--dataset",
@@ -1569,8 +1569,10 @@ fn a_resumed_run_logs_each_step_once() {
         if resume {
             args.push("--resume");
         }
+        args.extend_from_slice(extra);
         tdfa(&args)
     };
+    let train = |epochs: &str, resume: bool| train_with(epochs, resume, &[]);
     let (ok, _, err) = train("1", false);
     assert!(ok, "{err}");
     // A run killed after its checkpoint (step 2) had logged steps 3 and 4
@@ -1600,6 +1602,27 @@ fn a_resumed_run_logs_each_step_once() {
         .filter(|l| l.contains("\"kind\":\"epoch\""))
         .count();
     assert_eq!(epochs, 2, "{text}");
+    // Switched to per-level alignment from step 5 on: a fresh run takes it
+    // from its config; the resumed one logs the switch once and saves it.
+    let (ok, _, err) = train_with("3", false, &["--align-levels"]);
+    assert!(!ok && err.contains("--resume"), "{err}");
+    let (ok, _, err) = train_with("3", true, &["--align-levels"]);
+    assert!(ok, "{err}");
+    assert!(err.contains("from step 5 on"), "{err}");
+    let latest = std::fs::read_to_string(run.join("latest.json")).expect("sidecar");
+    assert!(latest.contains("align_levels = true"), "{latest}");
+    let (ok, _, err) = train_with("4", true, &["--align-levels"]);
+    assert!(ok, "{err}");
+    let text = std::fs::read_to_string(&log).expect("log");
+    let switches: Vec<&str> = text
+        .lines()
+        .filter(|l| l.contains("\"kind\":\"align_levels\""))
+        .collect();
+    assert_eq!(
+        switches,
+        ["{\"kind\":\"align_levels\",\"step\":4}"],
+        "{text}"
+    );
 }
 
 /// Trains peer `model` 2 steps on `data` into `dir/model` by `tdfa train

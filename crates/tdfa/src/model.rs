@@ -482,6 +482,27 @@ impl TdfaNet {
         &self.cfg
     }
 
+    /// Switches where the alignment translates the older frames: the BEV
+    /// map before the pyramid (the paper's) or each pyramid level
+    /// ([`ModelConfig::align_levels`], the cached streaming path's). The
+    /// weights are the same, the computation another, so that a model
+    /// trained on one path can be evaluated or trained on the other. The
+    /// whitening, fitted on the other path's descriptors, is kept: fit it
+    /// again. A peer, which has no pyramid, is refused.
+    pub fn set_align_levels(&mut self, on: bool) -> Result<()> {
+        if let Body::Peer(_) = self.body {
+            return Err(Error::Config(format!(
+                "`align_levels` translates TDFANet's pyramid levels, and this is {}",
+                self.cfg.method()
+            )));
+        }
+        let mut cfg = self.cfg.clone();
+        cfg.align_levels = on;
+        cfg.validate()?;
+        self.cfg = cfg;
+        Ok(())
+    }
+
     /// The device the model runs on.
     pub fn device(&self) -> &Device {
         &self.device

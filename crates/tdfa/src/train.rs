@@ -491,6 +491,19 @@ impl Trainer {
         self.set_whitening_fitted_on(&descriptors, shrinkage)
     }
 
+    /// Switches the run's alignment path ([`TdfaNet::set_align_levels`])
+    /// for the steps after this one, so that a run trained with the
+    /// paper's map alignment can be fine-tuned on the per-level one, whose
+    /// cached streaming path is exact. The checkpoints saved after it record
+    /// it in their config; the whitening and the mining cache stay as they
+    /// are until the epoch's end refits them.
+    pub fn set_align_levels(&mut self, on: bool) -> Result<()> {
+        self.net.set_align_levels(on)?;
+        self.frozen.set_align_levels(on)?;
+        self.model_cfg.align_levels = on;
+        Ok(())
+    }
+
     /// Precise BatchNorm statistics (beyond the paper; Wu and Johnson,
     /// "Rethinking 'Batch' in BatchNorm", 2021): every BatchNorm's running
     /// mean and variance (the pillar net's and the pyramid's) set to the

@@ -317,6 +317,20 @@ fn the_cached_pyramid_path_equals_the_exact_one_where_it_should() {
     let moving = vec(shipped.describe(&[window], None).unwrap());
     let off = max_diff(&moving, &approx);
     assert!(off > 1e-3, "the approximation's error {off}");
+    // The same weights switched to per-level alignment describe as their
+    // cached path, and switched back as before.
+    let mut switched = shipped.clone();
+    switched.set_align_levels(true).unwrap();
+    assert!(switched.config().align_levels);
+    let on = vec(switched.describe(&[window], None).unwrap());
+    assert!(max_diff(&on, &approx) < 1e-5, "{}", max_diff(&on, &approx));
+    switched.set_align_levels(false).unwrap();
+    let back = vec(switched.describe(&[window], None).unwrap());
+    assert!(
+        max_diff(&back, &moving) < 1e-6,
+        "{}",
+        max_diff(&back, &moving)
+    );
     random.align_levels = true;
     let (_vars, levelled) = net(random);
     let exact =
@@ -332,6 +346,11 @@ fn the_cached_pyramid_path_equals_the_exact_one_where_it_should() {
     rotating.align_levels = true;
     rotating.align.use_yaw_rate = true;
     assert!(rotating.validate().is_err());
+    // Nor can a model that rotates its frames be switched to it.
+    rotating.align_levels = false;
+    let (_vars, mut yawing) = net(rotating);
+    assert!(yawing.set_align_levels(true).is_err());
+    assert!(!yawing.config().align_levels);
 }
 
 fn levels_of(net: &TdfaNet, window: &[FrontEnd]) -> Vec<Vec<Tensor>> {

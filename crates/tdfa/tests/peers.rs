@@ -44,6 +44,13 @@ fn the_autoplace_config_round_trips_and_refuses_what_it_cannot_run() {
     other_k.frames = 4;
     let err = other_k.validate().unwrap_err();
     assert!(err.to_string().contains("`autoplace.frames` = 3"), "{err}");
+    // Per-level alignment is TDFANet's pyramid's: a peer refuses the switch.
+    let vars = candle_nn::VarMap::new();
+    let vb = candle_nn::VarBuilder::from_varmap(&vars, candle::DType::F32, &candle::Device::Cpu);
+    let mut net = tdfa::TdfaNet::new(cfg, vb).unwrap();
+    let err = net.set_align_levels(true).unwrap_err();
+    assert!(err.to_string().contains("AutoPlace*"), "{err}");
+    assert!(!net.config().align_levels);
 }
 
 #[test]
