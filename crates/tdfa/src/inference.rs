@@ -43,6 +43,15 @@ pub fn window(fronts: &[Vec<FrontEnd>], k: usize, f: FrameRef) -> Result<&[Front
         .ok_or_else(|| Error::Model(format!("sequence {} is shorter than a window", f.sequence)))
 }
 
+/// The windows of `k` front ends ending at each of `frames` ([`window`]).
+pub(crate) fn windows<'a>(
+    fronts: &'a [Vec<FrontEnd>],
+    k: usize,
+    frames: &[FrameRef],
+) -> Result<Vec<&'a [FrontEnd]>> {
+    frames.iter().map(|f| window(fronts, k, *f)).collect()
+}
+
 /// The descriptors `[n, d]` (row-major) of the windows ending at
 /// `frames`, `batch` windows at a time, in evaluation mode; each batch is
 /// reported to `progress` (phase `"describing"`, in frames).
@@ -58,11 +67,7 @@ pub fn describe_frames(
     let mut out = Vec::with_capacity(frames.len() * net.config().descriptor_dim());
     progress.start("describing", 0, frames.len());
     for (i, chunk) in frames.chunks(batch).enumerate() {
-        let windows = chunk
-            .iter()
-            .map(|f| window(fronts, k, *f))
-            .collect::<Result<Vec<&[FrontEnd]>>>()?;
-        let d = net.describe(&windows, None)?;
+        let d = net.describe(&windows(fronts, k, chunk)?, None)?;
         out.extend(d.flatten_all()?.to_vec1::<f32>()?);
         progress.advance(i * batch + chunk.len(), "");
     }

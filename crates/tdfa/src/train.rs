@@ -14,7 +14,7 @@ use tdfa_retrieval::{Report, Whitening};
 
 use crate::checkpoint::{self, CheckpointMeta, RngState, ValidationSplit};
 use crate::eval::{EvalPlan, descriptor_report};
-use crate::inference::{describe_frames, front_ends, window};
+use crate::inference::{describe_frames, front_ends, windows};
 use crate::init::seeded_var_builder;
 use crate::model::{FrontEnd, ModelConfig, TdfaNet, in_batch_loss, lazy_quadruplet_loss};
 use crate::optim::{Adam, AdamConfig};
@@ -500,7 +500,7 @@ impl Trainer {
     pub fn set_align_levels(&mut self, on: bool) -> Result<()> {
         self.net.set_align_levels(on)?;
         self.frozen.set_align_levels(on)?;
-        self.model_cfg.align_levels = on;
+        self.model_cfg = self.net.config().clone();
         Ok(())
     }
 
@@ -548,11 +548,10 @@ impl Trainer {
             // Detached weights, BatchNorm's statistics the variables
             // themselves: a training-mode forward moves them, no graph.
             let net = TdfaNet::frozen(cfg, &self.vars)?;
-            let windows = chunk
-                .iter()
-                .map(|f| window(&self.fronts, self.model_cfg.frames, *f))
-                .collect::<Result<Vec<&[FrontEnd]>>>()?;
-            net.describe(&windows, Some(&mut rng))?;
+            net.describe(
+                &windows(&self.fronts, self.model_cfg.frames, chunk)?,
+                Some(&mut rng),
+            )?;
             progress.advance(i * batch + chunk.len(), "");
         }
         progress.finish();
@@ -642,15 +641,12 @@ impl Trainer {
     /// The training descriptors `[frames, d]` of `frames`' windows, each
     /// augmented when augmentation is on.
     fn describe_training(&mut self, frames: &[tdfa_data::FrameRef]) -> Result<candle::Tensor> {
-        let windows = frames
-            .iter()
-            .map(|f| window(&self.fronts, self.model_cfg.frames, *f))
-            .collect::<Result<Vec<&[FrontEnd]>>>()?;
+        let picked = windows(&self.fronts, self.model_cfg.frames, frames)?;
         if self.cfg.augment.is_off() {
-            return self.net.describe(&windows, Some(&mut self.rng));
+            return self.net.describe(&picked, Some(&mut self.rng));
         }
         let augment = self.cfg.augment;
-        let turned = windows
+        let turned = picked
             .iter()
             .map(|w| augment.apply(w, &mut self.rng))
             .collect::<Result<Vec<_>>>()?;
