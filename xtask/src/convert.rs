@@ -893,9 +893,10 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         remove_written();
         return Err(e);
     }
-    for c in &converted {
-        for line in &c.log {
-            println!("{line}");
+    for line in converted.iter().flat_map(|c| &c.log) {
+        if let Err(e) = crate::say(line) {
+            remove_written();
+            return Err(e);
         }
     }
     // One sensor for the dataset: the format's (or a guess), with the
@@ -967,11 +968,11 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         manifest
             .validate(&job.source)
             .with_context(|| "the dataset it would write")?;
-        println!(
+        crate::say(format_args!(
             "dry run: {} sequences, {scans} scans; nothing written",
             converted.len()
-        );
-        println!("{}", describe_sensor(&sensor, &source));
+        ))?;
+        crate::say(describe_sensor(&sensor, &source))?;
         return Ok(());
     };
     let ds = match Dataset::commit(root, manifest) {
@@ -1015,13 +1016,13 @@ fn frame_rate(scans: &[RadarScan]) -> Option<f64> {
 fn summarize(ds: &Dataset, converted: &[Converted], sensor: &str, append: bool) -> Result<()> {
     let m = ds.manifest();
     for c in converted {
-        println!(
+        crate::say(format_args!(
             "wrote {}: sequence {} with {} scans at {:.1} Hz",
             ds.root().display(),
             c.info.name,
             c.scans,
             c.frame_rate_hz
-        );
+        ))?;
     }
     let list = |v: &[String]| {
         if v.is_empty() {
@@ -1030,7 +1031,7 @@ fn summarize(ds: &Dataset, converted: &[Converted], sensor: &str, append: bool) 
             v.join(", ")
         }
     };
-    println!(
+    crate::say(format_args!(
         "dataset {} ({}): {} sequences{}, {} scans; train: {}; validation: {}; reverse: {}; train-only scenarios: {}",
         ds.root().display(),
         m.name,
@@ -1053,7 +1054,6 @@ fn summarize(ds: &Dataset, converted: &[Converted], sensor: &str, append: bool) 
                 .collect::<Vec<_>>()
                 .join(", ")
         }
-    );
-    println!("{sensor}");
-    Ok(())
+    ))?;
+    crate::say(sensor)
 }

@@ -20,6 +20,18 @@ enum Command {
     Convert(convert::Args),
 }
 
+/// Writes one line of what a command did to stdout. A reader that has
+/// gone (`cargo xtask convert ... | head`) is not an error: the work goes
+/// on and ends as it would have, only unseen (`println!` would panic there
+/// and leave a conversion half written). Any other failure to write is.
+pub(crate) fn say(line: impl std::fmt::Display) -> Result<()> {
+    use std::io::Write as _;
+    match writeln!(std::io::stdout().lock(), "{line}") {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => Ok(r?),
+    }
+}
+
 fn main() -> std::process::ExitCode {
     let result: Result<()> = match Cli::parse().command {
         Command::Convert(args) => convert::run(&args),

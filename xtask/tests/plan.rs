@@ -205,6 +205,36 @@ fn a_recording_tree_converts_trains_and_evaluates_in_one_command_each() {
     assert!(!text.contains(r#""queries":0"#), "{text}");
 }
 
+#[test]
+fn a_closed_stdout_still_converts_the_whole_set() {
+    // `cargo xtask convert --plan ... | head -0`: the reader is gone before
+    // the first line (closed before the start, so no race with it).
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = tmp.path().join("rec");
+    let world = world();
+    write_tree(&rec, &world);
+    let plan = rec.join("plan.toml");
+    std::fs::write(&plan, plan_text()).unwrap();
+    let out = tmp.path().join("dataset");
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let run = Command::new(env!("CARGO_BIN_EXE_xtask"))
+        .args(["convert", "--plan", plan.to_str().unwrap()])
+        .args(["--out", out.to_str().unwrap()])
+        .stdout(writer)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let ds = Dataset::open(&out).unwrap();
+    assert_eq!(ds.manifest().sequences.len(), world.len());
+    for sim in &world {
+        let seq = ds.read_sequence(&sim.name).unwrap();
+        assert_eq!(seq.scans.len(), sim.scans.len(), "{}", sim.name);
+    }
+}
+
 /// The tree, a plan for it and the output folder, for the error cases.
 struct Case {
     _tmp: tempfile::TempDir,
