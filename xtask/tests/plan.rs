@@ -106,8 +106,14 @@ fn plan_text() -> String {
     doc[start..start + len].to_string()
 }
 
-#[test]
-fn a_recording_tree_converts_trains_and_evaluates_in_one_command_each() {
+/// The worked example on disk: (its folder, the world, the plan's path,
+/// the dataset's path, not yet written).
+fn worked_example() -> (
+    tempfile::TempDir,
+    Vec<tdfa_sim::SimSequence>,
+    PathBuf,
+    PathBuf,
+) {
     let tmp = tempfile::tempdir().unwrap();
     let rec = tmp.path().join("rec");
     let world = world();
@@ -115,6 +121,12 @@ fn a_recording_tree_converts_trains_and_evaluates_in_one_command_each() {
     let plan = rec.join("plan.toml");
     std::fs::write(&plan, plan_text()).unwrap();
     let out = tmp.path().join("dataset");
+    (tmp, world, plan, out)
+}
+
+#[test]
+fn a_recording_tree_converts_trains_and_evaluates_in_one_command_each() {
+    let (tmp, world, plan, out) = worked_example();
     let (ok, text) = convert(&[
         "--plan",
         plan.to_str().unwrap(),
@@ -209,13 +221,7 @@ fn a_recording_tree_converts_trains_and_evaluates_in_one_command_each() {
 fn a_closed_stdout_still_converts_the_whole_set() {
     // `cargo xtask convert --plan ... | head -0`: the reader is gone before
     // the first line (closed before the start, so no race with it).
-    let tmp = tempfile::tempdir().unwrap();
-    let rec = tmp.path().join("rec");
-    let world = world();
-    write_tree(&rec, &world);
-    let plan = rec.join("plan.toml");
-    std::fs::write(&plan, plan_text()).unwrap();
-    let out = tmp.path().join("dataset");
+    let (_tmp, world, plan, out) = worked_example();
     let (reader, writer) = std::io::pipe().unwrap();
     drop(reader);
     let run = Command::new(env!("CARGO_BIN_EXE_xtask"))
