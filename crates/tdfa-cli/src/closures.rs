@@ -69,13 +69,15 @@ impl Settings {
 impl VerifyArgs {
     /// The settings: the given threshold, or one calibrated with `model`
     /// on the calibration split of `ds` (its sequences `seqs`, every
-    /// `stride`-th query).
+    /// `stride`-th query, the front end seeded by `seed`).
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn settings(
         &self,
         model: &Describer,
         ds: &Dataset,
         seqs: &[Sequence],
         stride: usize,
+        seed: u64,
         path: DescribePath,
         bars: &mut crate::progress::Bars,
     ) -> Result<Settings> {
@@ -107,7 +109,7 @@ impl VerifyArgs {
                     seqs,
                     &cal,
                     "calibration",
-                    0,
+                    seed,
                     path,
                     &verify,
                     &closures,

@@ -250,6 +250,7 @@ pub(crate) fn build(src: &Source, verify: &VerifyArgs, out: &Path) -> Result<()>
             &ds,
             &all,
             1,
+            src.seed,
             tdfa::DescribePath::Exact,
             &mut Bars::new("tdfa calibration"),
         )?)

@@ -421,6 +421,12 @@ pub(crate) struct EvalArgs {
     /// descriptor distance. For AutoPlace* runs (any model takes it).
     #[arg(long, value_name = "ALPHA", conflicts_with_all = ["verify", "misses"])]
     pub(crate) rcs_rerank: Option<f64>,
+    /// The front end's seed (the RANSAC ego-velocity's draws), as a run of
+    /// this seed seeds it: `tdfa experiment --seed S` scores its runs with
+    /// seed S's, so `--seed S` gives its figures again. The draws move a
+    /// row's Recall@1 by about a point (docs/results.md, Table II).
+    #[arg(long, default_value_t = 0)]
+    pub(crate) seed: u64,
 }
 
 pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
@@ -461,7 +467,6 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
         model.net().config().method(),
         dataset.display()
     );
-    // The front end seeded as a run of seed 0 seeds it.
     let mut bars = crate::progress::Bars::new("tdfa eval");
     if a.verify.verify {
         return eval_verified(a, &model, &ds, &seqs, &plan, &title, path, &mut bars);
@@ -472,16 +477,16 @@ pub(crate) fn eval(a: &EvalArgs) -> Result<()> {
             ..Default::default()
         };
         cfg.validate().context("--rcs-rerank")?;
-        let (fronts, d) = model.describe_plan(&seqs, &plan, 0, path, &mut bars)?;
+        let (fronts, d) = model.describe_plan(&seqs, &plan, a.seed, path, &mut bars)?;
         let title = format!("{title}, RCS re-ranked (alpha {alpha})");
         let dim = model.net().config().descriptor_dim();
         let report = tdfa::eval::rcs_reranked_report(&title, &plan, &d, dim, &fronts, &cfg)?;
         return print_report(&report, a.json);
     }
     let report = match &a.misses {
-        None => model.evaluate(&seqs, &plan, &title, 0, path, &mut bars)?,
+        None => model.evaluate(&seqs, &plan, &title, a.seed, path, &mut bars)?,
         Some(out) => {
-            let (fronts, d) = model.describe_plan(&seqs, &plan, 0, path, &mut bars)?;
+            let (fronts, d) = model.describe_plan(&seqs, &plan, a.seed, path, &mut bars)?;
             let dim = model.net().config().descriptor_dim();
             let poses: Vec<&[tdfa::data::Pose]> = seqs.iter().map(|s| s.poses.as_slice()).collect();
             let (report, misses) =
@@ -631,11 +636,11 @@ fn eval_verified(
 ) -> Result<()> {
     let settings = a
         .verify
-        .settings(model, ds, seqs, a.query_stride, path, bars)?;
+        .settings(model, ds, seqs, a.query_stride, a.seed, path, bars)?;
     let (verify, closures) = (settings.verify(), settings.closures());
     let calibration = &settings.calibration;
     let (plain, verified, sets) =
-        model.evaluate_verified(seqs, plan, title, 0, path, &verify, &closures, bars)?;
+        model.evaluate_verified(seqs, plan, title, a.seed, path, &verify, &closures, bars)?;
     let errors = |s: &tdfa::eval::SetClosures| {
         let q = tdfa::eval::SetClosures::quantile;
         serde_json::json!({

@@ -1322,6 +1322,83 @@ fn the_experiments_train_and_score_every_variant_of_both_tables() {
 }
 
 #[test]
+fn eval_with_an_experiments_seed_scores_its_runs_as_the_experiment_did() {
+    // An experiment at seed 3 scores its runs with seed 3's front end
+    // (the RANSAC draws); `tdfa eval --seed 3` on the same run gives the
+    // same figures, so a table's row can be checked from its checkpoint.
+    let dir = tempfile::tempdir().expect("temp dir");
+    let model = small_config(dir.path());
+    let out_dir = dir.path().join("tables");
+    let s = |p: &std::path::Path| p.to_str().expect("utf-8").to_string();
+    let (ok, _, err) = tdfa(&[
+        "experiment",
+        "ablation",
+        "--world",
+        "tiny",
+        "--epochs",
+        "1",
+        "--steps-per-epoch",
+        "1",
+        "--query-stride",
+        "16",
+        "--seed",
+        "3",
+        "--model",
+        &s(&model),
+        "--out",
+        &s(&out_dir),
+    ]);
+    assert!(ok, "{err}");
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out_dir.join("ablation/reports/tdfanet-dpr.json"))
+            .expect("the -DPR row's report"),
+    )
+    .expect("JSON");
+    let want: Vec<(String, [f64; 3])> = report["sets"]
+        .as_array()
+        .expect("sets")
+        .iter()
+        .map(|set| {
+            let r = &set["evaluation"]["recall"];
+            let at = |n: usize| r[n - 1].as_f64().expect("recall");
+            (
+                set["name"].as_str().expect("name").to_string(),
+                [at(1), at(5), at(10)],
+            )
+        })
+        .collect();
+    assert!(want.len() >= 2, "{report}");
+    let (dataset, run) = (s(&out_dir.join("dataset")), s(&out_dir.join("runs/dpr")));
+    let eval_args = |extra: &[&'static str]| {
+        let mut args = vec!["eval", "--dataset", &dataset, "--run", &run];
+        args.extend(["--checkpoint", "latest", "--query-stride", "16", "--json"]);
+        args.extend(extra);
+        args
+    };
+    let (ok, stdout, err) = tdfa(&eval_args(&["--seed", "3"]));
+    assert!(ok, "{err}");
+    let sets = |stdout: &str| -> Vec<(String, [f64; 3])> {
+        stdout
+            .lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).expect("a JSON line");
+                let at = |n: &str| v["recall"][n].as_f64().expect("recall");
+                (
+                    v["set"].as_str().expect("set").to_string(),
+                    [at("1"), at("5"), at("10")],
+                )
+            })
+            .collect()
+    };
+    assert_eq!(sets(&stdout), want);
+    // The draws matter on this world (71.4 against 78.6 R@1 when this
+    // test was written), so the equality above is the seed's doing.
+    let (ok, stdout, err) = tdfa(&eval_args(&[]));
+    assert!(ok, "{err}");
+    assert_ne!(sets(&stdout), want, "seed 0 scored as seed 3 did");
+}
+
+#[test]
 fn a_bench_case_prints_its_median_and_peak_memory() {
     let exe = env!("CARGO_BIN_EXE_tdfa");
     let out = Command::new(exe)
