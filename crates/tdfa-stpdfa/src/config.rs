@@ -11,8 +11,15 @@ pub const LEVELS: usize = 4;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StpdfaConfig {
-    /// Channels `C` of the BEV maps; level `l` has `2^l C`.
+    /// Channels `C` of the BEV maps; level `l` has `level_growth^l C`.
     pub channels: usize,
+    /// How the channels grow from one pyramid level to the next: level
+    /// `l` has `level_growth^l C` channels. 2 is the paper's `2^l C`
+    /// (at `tiny` the three stride-2 stages then hold most of the
+    /// model's parameters); 1 keeps every level at `C`. Beyond the
+    /// paper; absent in a config written before it: 2.
+    #[serde(default = "paper_growth")]
+    pub level_growth: usize,
     /// Attention heads; must divide `C`.
     pub heads: usize,
     /// Sampling points per head.
@@ -76,6 +83,7 @@ impl StpdfaConfig {
     pub fn paper() -> Self {
         Self {
             channels: 64,
+            level_growth: paper_growth(),
             heads: 8,
             points: 4,
             ffn_ratio: 4,
@@ -121,9 +129,10 @@ impl StpdfaConfig {
         self.gem_regions[0] * self.gem_regions[1]
     }
 
-    /// Channels of level `l`.
+    /// Channels of level `l` (`level_growth^l C`; [`Self::validate`]
+    /// keeps every level of the pyramid in range).
     pub fn level_channels(&self, l: usize) -> usize {
-        self.channels << l
+        self.channels * self.level_growth.pow(l as u32)
     }
 
     /// Checks every value.
@@ -138,6 +147,29 @@ impl StpdfaConfig {
                 format!(
                     "{} heads do not divide {} channels",
                     self.heads, self.channels
+                ),
+            );
+        }
+        if self.level_growth == 0 || self.level_growth > MAX_LEVEL_GROWTH {
+            return bad(
+                "level_growth",
+                format!("{} is not in 1..={MAX_LEVEL_GROWTH}", self.level_growth),
+            );
+        }
+        // The coarsest level's channels, its FFN's width: bounded, so
+        // that no size overflows and a config cannot ask for an absurd
+        // allocation.
+        let coarsest = (self.level_growth as u128).pow(LEVELS as u32 - 1)
+            * self.channels as u128
+            * self.ffn_ratio.max(1) as u128;
+        if coarsest > MAX_LEVEL_WIDTH as u128 {
+            return bad(
+                "level_growth",
+                format!(
+                    "level {} would be {coarsest} wide (channels x level_growth^{} x ffn_ratio), \
+                     more than {MAX_LEVEL_WIDTH}",
+                    LEVELS - 1,
+                    LEVELS - 1
                 ),
             );
         }
@@ -180,6 +212,18 @@ impl StpdfaConfig {
         }
         Ok(())
     }
+}
+
+/// The largest `level_growth`.
+pub const MAX_LEVEL_GROWTH: usize = 4;
+
+/// The widest the coarsest level's FFN may be (channels x
+/// `level_growth^3` x `ffn_ratio`).
+pub const MAX_LEVEL_WIDTH: usize = 1 << 20;
+
+/// `level_growth`'s default: the paper's doubling.
+fn paper_growth() -> usize {
+    2
 }
 
 /// `gem_regions`' default: one GeM over the whole grid.

@@ -53,7 +53,7 @@ mod transpose;
 mod upsample;
 
 pub use aggregator::Stpdfa;
-pub use config::{LEVELS, StpdfaConfig};
+pub use config::{LEVELS, MAX_LEVEL_GROWTH, MAX_LEVEL_WIDTH, StpdfaConfig};
 pub use conv::Conv;
 pub use dfa::{DeformableAttention, DfaLayer, reference_points};
 pub use dropout::dropout;

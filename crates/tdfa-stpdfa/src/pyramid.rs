@@ -120,7 +120,7 @@ fn bn_affine(bn: &BatchNorm) -> Result<Option<(Tensor, Tensor)>> {
 }
 
 /// The pyramid: level 0 is the input, level `l` the output of stage `l`,
-/// with `2^l C` channels at `1 / 2^l` of the resolution.
+/// with `level_growth^l C` channels (`2^l C`, the paper's, by default) at `1 / 2^l` of the resolution.
 #[derive(Debug, Clone)]
 pub struct Pyramid {
     stages: Vec<BasicBlock>,

@@ -41,6 +41,19 @@ fn bad_configs_name_the_key() {
     assert!(msg(&nested).contains("hedas"), "{}", msg(&nested));
     let mismatch = text.replace("channels = 16\n# Deformable", "channels = 32\n# Deformable");
     assert!(msg(&mismatch).contains("channels"), "{}", msg(&mismatch));
+    let growth = text.replace("level_growth = 2", "level_growth = 0");
+    let err = ModelConfig::from_toml(&growth).unwrap_err().to_string();
+    assert!(err.contains("level_growth"), "{err}");
+}
+
+#[test]
+fn a_config_written_before_level_growth_has_the_papers_doubling() {
+    let text = std::fs::read_to_string(repo("configs/tiny.toml")).unwrap();
+    let older = text.replace("level_growth = 2\n", "");
+    assert_ne!(older, text);
+    let cfg = ModelConfig::from_toml(&older).unwrap();
+    assert_eq!(cfg, ModelConfig::tiny());
+    assert_eq!(cfg.stpdfa.level_channels(3), 128);
 }
 
 fn net(cfg: ModelConfig) -> (VarMap, TdfaNet) {

@@ -40,14 +40,16 @@ fn window(b: usize, c: usize, h: usize, w: usize, seed: u64) -> Vec<Tensor> {
 
 #[test]
 fn every_trainable_variable_gets_a_gradient() {
-    for (pyramid, deformable, occupied, identity, regions) in [
-        (true, true, false, false, [1, 1]),
-        (false, true, false, false, [1, 1]),
-        (true, false, false, false, [1, 1]),
-        (true, true, true, false, [1, 1]),
-        (true, true, true, true, [1, 1]),
-        (true, true, true, true, [2, 2]),
-        (true, true, false, false, [1, 2]),
+    for (pyramid, deformable, occupied, identity, regions, growth) in [
+        (true, true, false, false, [1, 1], 2),
+        (false, true, false, false, [1, 1], 2),
+        (true, false, false, false, [1, 1], 2),
+        (true, true, true, false, [1, 1], 2),
+        (true, true, true, true, [1, 1], 2),
+        (true, true, true, true, [2, 2], 2),
+        (true, true, false, false, [1, 2], 2),
+        (true, true, true, true, [1, 1], 1),
+        (true, false, true, true, [1, 1], 1),
     ] {
         let cfg = StpdfaConfig {
             pyramid,
@@ -55,6 +57,7 @@ fn every_trainable_variable_gets_a_gradient() {
             gem_occupied_only: occupied,
             identity_init: identity,
             gem_regions: regions,
+            level_growth: growth,
             ..StpdfaConfig::tiny()
         };
         let (vars, net) = build(cfg);
@@ -656,6 +659,80 @@ fn gem_per_region_tells_a_window_from_its_mirror_image() {
             max_diff(&d, &swapped)
         );
         assert!(max_diff(&d, &m) > 1e-3, "{regions:?}: the halves are alike");
+    }
+}
+
+/// Trainable parameters (the BatchNorm statistics left out).
+fn parameters(vars: &VarMap) -> usize {
+    trainable(vars).iter().map(|v| v.elem_count()).sum()
+}
+
+#[test]
+fn level_growth_one_keeps_every_level_at_c_channels() {
+    let grown = StpdfaConfig::tiny();
+    let flat = StpdfaConfig {
+        level_growth: 1,
+        ..StpdfaConfig::tiny()
+    };
+    let widths = |cfg: &StpdfaConfig| (0..4).map(|l| cfg.level_channels(l)).collect::<Vec<_>>();
+    assert_eq!(widths(&grown), [16, 32, 64, 128]);
+    assert_eq!(widths(&flat), [16; 4]);
+    let (grown_vars, _) = build(grown);
+    let (flat_vars, net) = build(flat);
+    let frames = window(2, 16, 24, 20, 4);
+    let levels = net
+        .levels(&Tensor::cat(&frames, 0).unwrap(), false)
+        .unwrap();
+    let dims: Vec<_> = levels.iter().map(|l| l.dims().to_vec()).collect();
+    assert_eq!(
+        dims,
+        [
+            [6, 16, 24, 20],
+            [6, 16, 12, 10],
+            [6, 16, 6, 5],
+            [6, 16, 3, 3]
+        ]
+    );
+    assert_unit_and_per_window(&net, &frames);
+    // Each stage of the flat pyramid: two 3x3 convolutions and a 1x1
+    // shortcut of 16 -> 16 channels (no biases) and three BatchNorms'
+    // scale and shift. The grown pyramid's stages are 16 -> 32 -> 64 ->
+    // 128 wide; the DFA layers and FFNs shrink with them.
+    let stage = 16 * 16 * (9 + 9 + 1) + 3 * 2 * 16;
+    let pyramid = |vars: &VarMap| {
+        let data = vars.data().lock().unwrap();
+        data.iter()
+            .filter(|(name, _)| name.starts_with("pyramid.") && !is_buffer(name))
+            .map(|(_, v)| v.elem_count())
+            .sum::<usize>()
+    };
+    assert_eq!(pyramid(&flat_vars), 3 * stage);
+    let grown_stages: usize = [(16, 32), (32, 64), (64, 128)]
+        .iter()
+        .map(|&(i, o)| i * o * 9 + o * o * 9 + i * o + 3 * 2 * o)
+        .sum();
+    assert_eq!(pyramid(&grown_vars), grown_stages);
+    assert!(parameters(&flat_vars) * 4 < parameters(&grown_vars));
+}
+
+#[test]
+fn level_growth_is_bounded() {
+    for (growth, channels) in [(0, 16), (5, 16), (4, 1 << 13)] {
+        let cfg = StpdfaConfig {
+            level_growth: growth,
+            channels,
+            heads: 4,
+            ..StpdfaConfig::tiny()
+        };
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("level_growth"), "{growth}, {channels}: {err}");
+    }
+    for growth in 1..=4 {
+        let cfg = StpdfaConfig {
+            level_growth: growth,
+            ..StpdfaConfig::paper()
+        };
+        assert!(cfg.validate().is_ok(), "{growth}");
     }
 }
 
