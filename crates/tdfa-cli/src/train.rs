@@ -251,6 +251,11 @@ pub(crate) struct RecipeArgs {
     /// the recipe's decay); the default is every table's.
     #[arg(long, default_value_t = TrainConfig::default().lr)]
     pub(crate) lr: f64,
+    /// The deformable attention's sampling offsets learn at this times
+    /// `--lr` (Deformable DETR's 0.1; 0 freezes them at their
+    /// initialisation); the default 1 is every table's.
+    #[arg(long, default_value_t = TrainConfig::default().offsets_lr_scale)]
+    pub(crate) offsets_lr_scale: f64,
 }
 
 /// `--loss`.
@@ -290,6 +295,7 @@ impl RecipeArgs {
             },
             loss: self.loss(),
             lr: self.lr,
+            offsets_lr_scale: self.offsets_lr_scale,
             ..Default::default()
         }
     }
@@ -308,6 +314,9 @@ impl RecipeArgs {
         }
         if self.lr != TrainConfig::default().lr {
             parts.push(format!("lr{}", self.lr));
+        }
+        if self.offsets_lr_scale != TrainConfig::default().offsets_lr_scale {
+            parts.push(format!("offsets-lr{}", self.offsets_lr_scale));
         }
         if self.augment_yaw_deg != 0.0 || self.augment_shift_m != 0.0 || self.augment_drop != 0.0 {
             parts.push(format!(

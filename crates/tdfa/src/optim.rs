@@ -44,6 +44,9 @@ struct Slot {
     var: Var,
     m: Tensor,
     v: Tensor,
+    /// This variable's learning rate over the optimiser's (1 unless
+    /// [`Adam::scale_lr`] set it).
+    lr_scale: f64,
 }
 
 /// Adam over named variables, visited in name order.
@@ -61,7 +64,15 @@ impl Adam {
         for (name, var) in vars {
             let m = var.as_tensor().zeros_like()?;
             let v = var.as_tensor().zeros_like()?;
-            slots.insert(name, Slot { var, m, v });
+            slots.insert(
+                name,
+                Slot {
+                    var,
+                    m,
+                    v,
+                    lr_scale: 1.0,
+                },
+            );
         }
         Ok(Self {
             slots,
@@ -85,6 +96,23 @@ impl Adam {
         self.cfg.lr = lr;
     }
 
+    /// Scales the learning rate (and so the decoupled weight decay) of the
+    /// variables whose names `matches` by `scale`, as a PyTorch parameter
+    /// group with its own `lr` (Deformable DETR's `lr_linear_proj_mult`
+    /// on the sampling offsets). 0 freezes them; their moments still
+    /// follow the gradients. Returns how many variables it scaled. The
+    /// scales are settings, not state: a resumed run sets them again.
+    pub fn scale_lr(&mut self, matches: impl Fn(&str) -> bool, scale: f64) -> usize {
+        let mut n = 0;
+        for (name, slot) in &mut self.slots {
+            if matches(name) {
+                slot.lr_scale = scale;
+                n += 1;
+            }
+        }
+        n
+    }
+
     /// One update from `grads`; variables without a gradient are left as
     /// they are (their moments too).
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
@@ -106,6 +134,9 @@ impl Adam {
             let v = ((&slot.v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
             let m_hat = (&m * scale_m)?;
             let v_hat = (&v * scale_v)?;
+            // `lr * 1.0` is `lr` exactly: unscaled variables update as
+            // before.
+            let lr = lr * slot.lr_scale;
             let theta = (slot.var.as_tensor() * (1.0 - lr * weight_decay))?;
             let adjusted = (m_hat / (v_hat.sqrt()? + eps)?)?;
             slot.var.set(&(theta - (adjusted * lr)?)?)?;

@@ -61,6 +61,12 @@ pub struct TrainConfig {
     /// What a step optimises: the paper's loss on one tuple (the
     /// default), or the in-batch loss on several places.
     pub loss: Loss,
+    /// The learning rate of the deformable attention's sampling-offset
+    /// projections (`*.attention.offsets.*`) over `lr`: Deformable
+    /// DETR's `lr_linear_proj_mult` (0.1 there; the paper is silent). 1
+    /// (the default) trains them as every other variable, 0 freezes
+    /// them at their initialisation.
+    pub offsets_lr_scale: f64,
 }
 
 /// The loss a training step optimises.
@@ -171,6 +177,12 @@ impl Augment {
     }
 }
 
+/// A deformable attention's sampling-offset projection (its weight or
+/// bias), by variable name.
+pub fn is_sampling_offset(name: &str) -> bool {
+    name.contains(".attention.offsets.")
+}
+
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
@@ -185,6 +197,7 @@ impl Default for TrainConfig {
             mining_windows: 4096,
             augment: Augment::default(),
             loss: Loss::default(),
+            offsets_lr_scale: 1.0,
         }
     }
 }
@@ -340,6 +353,12 @@ impl Trainer {
                 "training needs steps_per_epoch, lr and lr_decay above zero: {cfg:?}"
             )));
         }
+        if !(cfg.offsets_lr_scale.is_finite() && cfg.offsets_lr_scale >= 0.0) {
+            return Err(Error::Config(format!(
+                "the sampling offsets' learning-rate scale {} must be at least 0",
+                cfg.offsets_lr_scale
+            )));
+        }
         cfg.augment.validate()?;
         if let Loss::InBatch {
             places,
@@ -366,13 +385,14 @@ impl Trainer {
                 .map(|(k, v)| (k.clone(), v.clone()))
                 .collect()
         };
-        let adam = Adam::new(
+        let mut adam = Adam::new(
             named,
             AdamConfig {
                 lr: cfg.lr,
                 ..Default::default()
             },
         )?;
+        adam.scale_lr(is_sampling_offset, cfg.offsets_lr_scale);
         let fronts: Vec<Vec<FrontEnd>> = sequences
             .iter()
             .enumerate()

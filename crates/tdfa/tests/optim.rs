@@ -141,3 +141,45 @@ fn a_run_resumed_from_saved_state_ends_where_an_uninterrupted_one_does() {
     let err = second.load_state(3, &partial).unwrap_err().to_string();
     assert!(err.contains("v.w"), "{err}");
 }
+
+#[test]
+fn a_scaled_learning_rate_is_a_parameter_group_of_its_own() {
+    let (x, y) = problem();
+    let cfg = AdamConfig {
+        lr: 0.01,
+        weight_decay: 0.01,
+        ..Default::default()
+    };
+    // w at half the rate, b frozen.
+    let (w1, b1) = vars();
+    let mut scaled = Adam::new(
+        [("w".to_string(), w1.clone()), ("b".to_string(), b1.clone())],
+        cfg,
+    )
+    .unwrap();
+    assert_eq!(scaled.scale_lr(|name| name == "w", 0.5), 1);
+    assert_eq!(scaled.scale_lr(|name| name == "b", 0.0), 1);
+    assert_eq!(scaled.scale_lr(|name| name == "none", 3.0), 0);
+    // The same as an optimiser of w alone at half the rate (its weight
+    // decay with it), b left out.
+    let (w2, b2) = vars();
+    let mut alone = Adam::new(
+        [("w".to_string(), w2.clone())],
+        AdamConfig { lr: 0.005, ..cfg },
+    )
+    .unwrap();
+    for _ in 0..20 {
+        scaled
+            .step(&loss(&w1, &b1, &x, &y).backward().unwrap())
+            .unwrap();
+        alone
+            .step(&loss(&w2, &b2, &x, &y).backward().unwrap())
+            .unwrap();
+    }
+    assert_eq!(bits(&w1), bits(&w2));
+    assert_eq!(bits(&b1), bits(&vars().1), "a frozen variable stays");
+    assert_ne!(bits(&w1), bits(&vars().0), "a scaled one moves");
+    // The frozen variable's moments follow its gradients all the same.
+    let m = scaled.state()["m.b"].to_vec1::<f32>().unwrap();
+    assert!(m.iter().all(|v| *v != 0.0), "{m:?}");
+}

@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 
 use tdfa::data::{Sequence, TupleConfig};
-use tdfa::{Augment, ModelConfig, TrainConfig, Trainer};
+use tdfa::{Augment, ModelConfig, TrainConfig, Trainer, is_sampling_offset};
 
 /// Two traversals of the tiny town (the second after appearance change).
 fn sequences() -> Vec<Sequence> {
@@ -692,4 +692,69 @@ fn precise_batch_norm_statistics_forget_the_moving_average_and_change_the_descri
         a.recalibrate_batch_norm(5, 0, &mut tdfa::NoProgress)
             .is_err()
     );
+}
+
+/// The variables whose names `pick` takes, as bits.
+fn var_bits(trainer: &Trainer, pick: impl Fn(&str) -> bool) -> BTreeMap<String, Vec<u32>> {
+    let data = trainer.vars().data().lock().unwrap();
+    data.iter()
+        .filter(|(name, _)| pick(name))
+        .map(|(name, v)| {
+            let t = v.as_tensor().flatten_all().unwrap();
+            let values = t.to_vec1::<f32>().unwrap();
+            (name.clone(), values.iter().map(|f| f.to_bits()).collect())
+        })
+        .collect()
+}
+
+#[test]
+fn the_sampling_offsets_learn_at_their_own_rate() {
+    let seqs = sequences();
+    let train = [0, 1];
+    let run = |scale: f64| {
+        let cfg = TrainConfig {
+            offsets_lr_scale: scale,
+            ..train_cfg()
+        };
+        let mut trainer = Trainer::new(small_model(), cfg, &seqs, &train).unwrap();
+        let offsets0 = var_bits(&trainer, is_sampling_offset);
+        let others0 = var_bits(&trainer, |n| !is_sampling_offset(n));
+        for _ in 0..3 {
+            trainer.step().unwrap();
+        }
+        let offsets = var_bits(&trainer, is_sampling_offset);
+        let others = var_bits(&trainer, |n| !is_sampling_offset(n));
+        // Every DFA layer's offset projection: weight and bias.
+        assert_eq!(offsets.len(), 8, "{:?}", offsets.keys());
+        (
+            offsets0 == offsets,
+            others0 == others,
+            trainer.weights_hash().unwrap(),
+        )
+    };
+    let (offsets_kept, others_kept, frozen) = run(0.0);
+    assert!(offsets_kept, "a scale of 0 freezes the offsets");
+    assert!(!others_kept, "and trains the rest");
+    let (offsets_kept, _, slow) = run(0.1);
+    assert!(!offsets_kept, "a scale of 0.1 moves them");
+    let (offsets_kept, _, full) = run(1.0);
+    assert!(!offsets_kept);
+    assert_ne!(frozen, slow);
+    assert_ne!(slow, full);
+    // The default is 1: today's training.
+    let mut default = Trainer::new(small_model(), train_cfg(), &seqs, &train).unwrap();
+    for _ in 0..3 {
+        default.step().unwrap();
+    }
+    assert_eq!(default.weights_hash().unwrap(), full);
+    for bad in [-0.1, f64::NAN, f64::INFINITY] {
+        let cfg = TrainConfig {
+            offsets_lr_scale: bad,
+            ..train_cfg()
+        };
+        let Err(err) = Trainer::new(small_model(), cfg, &seqs, &train) else {
+            panic!("{bad} was taken");
+        };
+        assert!(err.to_string().contains("offsets"), "{bad}: {err}");
+    }
 }
