@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use tdfa::data::{Dataset, Sequence, TupleConfig};
-use tdfa::{Augment, DescribePath, Describer, FitData, Loss, ModelConfig, TrainConfig, Trainer};
+use tdfa::{
+    Augment, DescribePath, Describer, FitData, Loss, LrScale, ModelConfig, TrainConfig, Trainer,
+};
 
 /// The dataset's sequences, in manifest order.
 pub(crate) fn load(dataset: &Path) -> Result<(Dataset, Vec<Sequence>)> {
@@ -251,11 +253,30 @@ pub(crate) struct RecipeArgs {
     /// the recipe's decay); the default is every table's.
     #[arg(long, default_value_t = TrainConfig::default().lr)]
     pub(crate) lr: f64,
-    /// The deformable attention's sampling offsets learn at this times
-    /// `--lr` (Deformable DETR's 0.1; 0 freezes them at their
-    /// initialisation); the default 1 is every table's.
-    #[arg(long, default_value_t = TrainConfig::default().offsets_lr_scale)]
-    pub(crate) offsets_lr_scale: f64,
+    /// `PATTERN=SCALE`: the variables whose names contain PATTERN learn at
+    /// SCALE times `--lr` (0 freezes them); repeatable, a later one wins
+    /// where two match. `.attention.offsets.=0.1` is Deformable DETR's
+    /// rate for the sampling offsets. None (the default) is every table's.
+    #[arg(long = "lr-scale", value_name = "PATTERN=SCALE", value_parser = parse_lr_scale)]
+    pub(crate) lr_scales: Vec<LrScale>,
+}
+
+/// `--lr-scale`'s `PATTERN=SCALE` (the pattern may hold `=`: the last
+/// one splits).
+fn parse_lr_scale(arg: &str) -> std::result::Result<LrScale, String> {
+    let (pattern, scale) = arg
+        .rsplit_once('=')
+        .ok_or_else(|| format!("`{arg}` is not PATTERN=SCALE"))?;
+    let scale: f64 = scale
+        .parse()
+        .map_err(|e| format!("`{scale}` in `{arg}` is not a number: {e}"))?;
+    if pattern.is_empty() || !(scale.is_finite() && scale >= 0.0) {
+        return Err(format!("`{arg}` needs a pattern and a scale of at least 0"));
+    }
+    Ok(LrScale {
+        pattern: pattern.to_string(),
+        scale,
+    })
 }
 
 /// `--loss`.
@@ -295,7 +316,7 @@ impl RecipeArgs {
             },
             loss: self.loss(),
             lr: self.lr,
-            offsets_lr_scale: self.offsets_lr_scale,
+            lr_scales: self.lr_scales.clone(),
             ..Default::default()
         }
     }
@@ -315,8 +336,13 @@ impl RecipeArgs {
         if self.lr != TrainConfig::default().lr {
             parts.push(format!("lr{}", self.lr));
         }
-        if self.offsets_lr_scale != TrainConfig::default().offsets_lr_scale {
-            parts.push(format!("offsets-lr{}", self.offsets_lr_scale));
+        for LrScale { pattern, scale } in &self.lr_scales {
+            let name: String = pattern
+                .trim_matches('.')
+                .chars()
+                .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+                .collect();
+            parts.push(format!("lr{scale}-{name}"));
         }
         if self.augment_yaw_deg != 0.0 || self.augment_shift_m != 0.0 || self.augment_drop != 0.0 {
             parts.push(format!(
@@ -822,4 +848,31 @@ pub(crate) fn export(a: &ExportArgs) -> Result<()> {
         path.display()
     ))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::parse_lr_scale;
+
+    #[test]
+    fn lr_scales_parse_and_bad_ones_say_why() {
+        let s = parse_lr_scale(".attention.offsets.=0.1").unwrap();
+        assert_eq!((s.pattern.as_str(), s.scale), (".attention.offsets.", 0.1));
+        // The last `=` splits.
+        let s = parse_lr_scale("a=b=0").unwrap();
+        assert_eq!((s.pattern.as_str(), s.scale), ("a=b", 0.0));
+        for (arg, says) in [
+            ("offsets", "PATTERN=SCALE"),
+            ("offsets=fast", "not a number"),
+            ("=0.5", "a pattern"),
+            ("offsets=-1", "at least 0"),
+            ("offsets=inf", "at least 0"),
+            ("offsets=NaN", "at least 0"),
+        ] {
+            let err = parse_lr_scale(arg).unwrap_err();
+            assert!(err.contains(says), "{arg}: {err}");
+        }
+    }
 }

@@ -65,7 +65,7 @@ pub use tdfa_peers as peers;
 pub use tdfa_retrieval as retrieval;
 pub use tdfa_stpdfa as stpdfa;
 pub use tdfa_verify as verify;
-pub use train::{Augment, FitData, Loss, StepLog, TrainConfig, Trainer, is_sampling_offset};
+pub use train::{Augment, FitData, Loss, LrScale, SAMPLING_OFFSETS, StepLog, TrainConfig, Trainer};
 
 /// Errors of the facade.
 #[derive(Debug, thiserror::Error)]

@@ -61,12 +61,14 @@ pub struct TrainConfig {
     /// What a step optimises: the paper's loss on one tuple (the
     /// default), or the in-batch loss on several places.
     pub loss: Loss,
-    /// The learning rate of the deformable attention's sampling-offset
-    /// projections (`*.attention.offsets.*`) over `lr`: Deformable
-    /// DETR's `lr_linear_proj_mult` (0.1 there; the paper is silent). 1
-    /// (the default) trains them as every other variable, 0 freezes
-    /// them at their initialisation.
-    pub offsets_lr_scale: f64,
+    /// Learning rates of their own: each entry multiplies `lr` (and the
+    /// weight decay with it) for the variables whose names contain its
+    /// pattern, as a PyTorch parameter group with its own `lr`; where
+    /// two entries match a variable the later wins. Empty (the default):
+    /// every variable at `lr`. [`SAMPLING_OFFSETS`] at 0.1 is Deformable
+    /// DETR's `lr_linear_proj_mult` (the paper is silent); a scale of 0
+    /// freezes the variables at their initialisation.
+    pub lr_scales: Vec<LrScale>,
 }
 
 /// The loss a training step optimises.
@@ -177,10 +179,18 @@ impl Augment {
     }
 }
 
-/// A deformable attention's sampling-offset projection (its weight or
-/// bias), by variable name.
-pub fn is_sampling_offset(name: &str) -> bool {
-    name.contains(".attention.offsets.")
+/// The pattern of the deformable attention's sampling-offset projections
+/// (their weights and biases) in the variables' names.
+pub const SAMPLING_OFFSETS: &str = ".attention.offsets.";
+
+/// One entry of [`TrainConfig::lr_scales`]: the variables whose names
+/// contain `pattern` learn at `scale` times the learning rate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LrScale {
+    /// A substring of the variables' names (`stpdfa.dfa0.attention.offsets.weight`).
+    pub pattern: String,
+    /// The factor on the learning rate (at least 0; 0 freezes).
+    pub scale: f64,
 }
 
 impl Default for TrainConfig {
@@ -197,7 +207,7 @@ impl Default for TrainConfig {
             mining_windows: 4096,
             augment: Augment::default(),
             loss: Loss::default(),
-            offsets_lr_scale: 1.0,
+            lr_scales: Vec::new(),
         }
     }
 }
@@ -353,11 +363,12 @@ impl Trainer {
                 "training needs steps_per_epoch, lr and lr_decay above zero: {cfg:?}"
             )));
         }
-        if !(cfg.offsets_lr_scale.is_finite() && cfg.offsets_lr_scale >= 0.0) {
-            return Err(Error::Config(format!(
-                "the sampling offsets' learning-rate scale {} must be at least 0",
-                cfg.offsets_lr_scale
-            )));
+        for LrScale { pattern, scale } in &cfg.lr_scales {
+            if pattern.is_empty() || !(scale.is_finite() && *scale >= 0.0) {
+                return Err(Error::Config(format!(
+                    "a learning-rate scale needs a pattern and a factor of at least 0: `{pattern}` at {scale}"
+                )));
+            }
         }
         cfg.augment.validate()?;
         if let Loss::InBatch {
@@ -392,7 +403,13 @@ impl Trainer {
                 ..Default::default()
             },
         )?;
-        adam.scale_lr(is_sampling_offset, cfg.offsets_lr_scale);
+        for LrScale { pattern, scale } in &cfg.lr_scales {
+            if adam.scale_lr(|name| name.contains(pattern.as_str()), *scale) == 0 {
+                return Err(Error::Config(format!(
+                    "the learning-rate scale's pattern `{pattern}` names no variable of this model"
+                )));
+            }
+        }
         let fronts: Vec<Vec<FrontEnd>> = sequences
             .iter()
             .enumerate()

@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 
 use tdfa::data::{Sequence, TupleConfig};
-use tdfa::{Augment, ModelConfig, TrainConfig, Trainer, is_sampling_offset};
+use tdfa::{Augment, LrScale, ModelConfig, SAMPLING_OFFSETS, TrainConfig, Trainer};
 
 /// Two traversals of the tiny town (the second after appearance change).
 fn sequences() -> Vec<Sequence> {
@@ -707,23 +707,33 @@ fn var_bits(trainer: &Trainer, pick: impl Fn(&str) -> bool) -> BTreeMap<String, 
         .collect()
 }
 
+fn is_offset(name: &str) -> bool {
+    name.contains(SAMPLING_OFFSETS)
+}
+
+fn scaled(pattern: &str, scale: f64) -> TrainConfig {
+    TrainConfig {
+        lr_scales: vec![LrScale {
+            pattern: pattern.into(),
+            scale,
+        }],
+        ..train_cfg()
+    }
+}
+
 #[test]
-fn the_sampling_offsets_learn_at_their_own_rate() {
+fn named_variables_learn_at_their_own_rate() {
     let seqs = sequences();
     let train = [0, 1];
-    let run = |scale: f64| {
-        let cfg = TrainConfig {
-            offsets_lr_scale: scale,
-            ..train_cfg()
-        };
+    let run = |cfg: TrainConfig| {
         let mut trainer = Trainer::new(small_model(), cfg, &seqs, &train).unwrap();
-        let offsets0 = var_bits(&trainer, is_sampling_offset);
-        let others0 = var_bits(&trainer, |n| !is_sampling_offset(n));
+        let offsets0 = var_bits(&trainer, is_offset);
+        let others0 = var_bits(&trainer, |n| !is_offset(n));
         for _ in 0..3 {
             trainer.step().unwrap();
         }
-        let offsets = var_bits(&trainer, is_sampling_offset);
-        let others = var_bits(&trainer, |n| !is_sampling_offset(n));
+        let offsets = var_bits(&trainer, is_offset);
+        let others = var_bits(&trainer, |n| !is_offset(n));
         // Every DFA layer's offset projection: weight and bias.
         assert_eq!(offsets.len(), 8, "{:?}", offsets.keys());
         (
@@ -732,29 +742,35 @@ fn the_sampling_offsets_learn_at_their_own_rate() {
             trainer.weights_hash().unwrap(),
         )
     };
-    let (offsets_kept, others_kept, frozen) = run(0.0);
+    let (offsets_kept, others_kept, frozen) = run(scaled(SAMPLING_OFFSETS, 0.0));
     assert!(offsets_kept, "a scale of 0 freezes the offsets");
     assert!(!others_kept, "and trains the rest");
-    let (offsets_kept, _, slow) = run(0.1);
+    let (offsets_kept, _, slow) = run(scaled(SAMPLING_OFFSETS, 0.1));
     assert!(!offsets_kept, "a scale of 0.1 moves them");
-    let (offsets_kept, _, full) = run(1.0);
+    let (offsets_kept, _, full) = run(train_cfg());
     assert!(!offsets_kept);
     assert_ne!(frozen, slow);
     assert_ne!(slow, full);
-    // The default is 1: today's training.
-    let mut default = Trainer::new(small_model(), train_cfg(), &seqs, &train).unwrap();
-    for _ in 0..3 {
-        default.step().unwrap();
-    }
-    assert_eq!(default.weights_hash().unwrap(), full);
-    for bad in [-0.1, f64::NAN, f64::INFINITY] {
-        let cfg = TrainConfig {
-            offsets_lr_scale: bad,
-            ..train_cfg()
+    // A scale of 1 is today's training, to the bit.
+    assert_eq!(run(scaled(SAMPLING_OFFSETS, 1.0)).2, full);
+    // A later entry wins: the offsets at 0.1 after the whole attention at 0.
+    let mut both = scaled(".attention.", 0.0);
+    both.lr_scales.push(LrScale {
+        pattern: SAMPLING_OFFSETS.into(),
+        scale: 0.1,
+    });
+    let (offsets_kept, _, _) = run(both);
+    assert!(!offsets_kept);
+    for (pattern, scale, says) in [
+        (SAMPLING_OFFSETS, -0.1, "at least 0"),
+        (SAMPLING_OFFSETS, f64::NAN, "at least 0"),
+        (SAMPLING_OFFSETS, f64::INFINITY, "at least 0"),
+        ("", 0.5, "a pattern"),
+        ("attention.ofsets", 0.5, "names no variable"),
+    ] {
+        let Err(err) = Trainer::new(small_model(), scaled(pattern, scale), &seqs, &train) else {
+            panic!("`{pattern}` at {scale} was taken");
         };
-        let Err(err) = Trainer::new(small_model(), cfg, &seqs, &train) else {
-            panic!("{bad} was taken");
-        };
-        assert!(err.to_string().contains("offsets"), "{bad}: {err}");
+        assert!(err.to_string().contains(says), "{pattern} {scale}: {err}");
     }
 }
