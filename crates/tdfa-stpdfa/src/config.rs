@@ -64,6 +64,17 @@ pub struct StpdfaConfig {
     /// Beyond the paper; absent in a config written before it: off.
     #[serde(default)]
     pub identity_init: bool,
+    /// With `identity_init`: how far (in cells) the fresh sampling points
+    /// reach from the query's cell, head `h`'s point `p` at `(p + 1) /
+    /// points` of it along the head's direction. 0.5 (the default) was
+    /// every model's before the key: the older frames then start
+    /// sampled 0.125 to 0.5 cells off their own cell, each head's
+    /// channels shifted a mean 0.31 cells its own way (a blur of a sparse
+    /// map); near 0 the layer starts as the aligned sum exactly. Only
+    /// initialisation. Beyond the paper; absent in a config written
+    /// before it: 0.5.
+    #[serde(default = "half_a_cell")]
+    pub identity_reach: f64,
     /// LayerNorm epsilon.
     pub ln_eps: f64,
     /// BatchNorm epsilon of the pyramid.
@@ -94,6 +105,7 @@ impl StpdfaConfig {
             gem_occupied_only: false,
             gem_regions: one_region(),
             identity_init: false,
+            identity_reach: half_a_cell(),
             ln_eps: 1e-5,
             bn_eps: 1e-5,
             bn_momentum: 0.1,
@@ -194,6 +206,17 @@ impl StpdfaConfig {
         if !(0.0..1.0).contains(&self.dropout) {
             return bad("dropout", format!("{} is not in [0, 1)", self.dropout));
         }
+        if !(self.identity_reach.is_finite()
+            && (0.0..=self.points as f64).contains(&self.identity_reach))
+        {
+            return bad(
+                "identity_reach",
+                format!(
+                    "{} is not in [0, points = {}] cells",
+                    self.identity_reach, self.points
+                ),
+            );
+        }
         for (key, v) in [
             ("gem_p", self.gem_p),
             ("gem_eps", self.gem_eps),
@@ -220,6 +243,11 @@ pub const MAX_LEVEL_GROWTH: usize = 4;
 /// The widest the coarsest level's FFN may be (channels x
 /// `level_growth^3` x `ffn_ratio`).
 pub const MAX_LEVEL_WIDTH: usize = 1 << 20;
+
+/// `identity_reach`'s default: within half a cell.
+fn half_a_cell() -> f64 {
+    0.5
+}
 
 /// `level_growth`'s default: the paper's doubling.
 fn paper_growth() -> usize {

@@ -55,8 +55,10 @@ impl DeformableAttention {
     /// weight projections with zero weights, the offsets' bias the ring of
     /// directions, the weights' bias zero (uniform attention); Xavier value
     /// and output projections. With `identity_init` the value and output
-    /// projections start as the identity and the ring within half a cell,
-    /// so that the layer starts as a sum of the frames' own cells.
+    /// projections start as the identity and the ring within
+    /// `identity_reach` cells (half a cell by default), so that the layer
+    /// starts near the sum of the frames' own cells (at it for a reach of
+    /// 0).
     pub fn new(channels: usize, cfg: &StpdfaConfig, vb: VarBuilder<'_>) -> Result<Self> {
         let (heads, points) = (cfg.heads, cfg.points);
         let zero = |out: usize, vb: VarBuilder<'_>| -> Result<(Tensor, Tensor)> {
@@ -66,7 +68,7 @@ impl DeformableAttention {
             ))
         };
         let reach = if cfg.identity_init {
-            0.5
+            cfg.identity_reach
         } else {
             points as f64
         };

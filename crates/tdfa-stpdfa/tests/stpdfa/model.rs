@@ -737,6 +737,44 @@ fn level_growth_is_bounded() {
 }
 
 #[test]
+fn the_identity_reach_sets_the_fresh_ring_and_is_bounded() {
+    let cfg = |reach: f64| StpdfaConfig {
+        identity_reach: reach,
+        ..StpdfaConfig::tiny()
+    };
+    let ring = |reach: f64| {
+        let (vars, _) = build(cfg(reach));
+        let data = vars.data().lock().unwrap();
+        values(data["dfa0.attention.offsets.bias"].as_tensor())
+    };
+    // Head 0 looks along +row: its points at 1/4 .. 4/4 of the reach.
+    let (half, tenth) = (ring(0.5), ring(0.1));
+    let head0 = |r: &[f64]| (0..4).map(|p| r[2 * p]).collect::<Vec<_>>();
+    for (got, want) in head0(&half).iter().zip([0.125, 0.25, 0.375, 0.5]) {
+        assert!((got - want).abs() < 1e-6, "{:?}", head0(&half));
+    }
+    for (got, want) in head0(&tenth).iter().zip([0.025, 0.05, 0.075, 0.1]) {
+        assert!((got - want).abs() < 1e-6, "{:?}", head0(&tenth));
+    }
+    assert!(ring(0.0).iter().all(|v| *v == 0.0));
+    // The paper's initialisation ignores it.
+    let paper = |reach: f64| {
+        let (vars, _) = build(StpdfaConfig {
+            identity_init: false,
+            ..cfg(reach)
+        });
+        let data = vars.data().lock().unwrap();
+        values(data["dfa0.attention.offsets.bias"].as_tensor())
+    };
+    assert_eq!(paper(0.1), paper(0.5));
+    for bad in [-0.1, 4.5, f64::NAN, f64::INFINITY] {
+        let err = cfg(bad).validate().unwrap_err().to_string();
+        assert!(err.contains("identity_reach"), "{bad}: {err}");
+    }
+    assert!(cfg(4.0).validate().is_ok());
+}
+
+#[test]
 fn gem_regions_must_divide_the_descriptor() {
     for regions in [[0, 1], [3, 1], [1, 0]] {
         let cfg = StpdfaConfig {
@@ -798,6 +836,24 @@ fn the_identity_initialisation_starts_as_the_aligned_sum() {
     };
     let (vars, full) = build(cfg.clone());
     let fresh = values(&full.forward(&frames, None).unwrap());
+    // A fresh model of reach 0 starts at the cell itself: the sum on its
+    // own variables.
+    let zero_cfg = StpdfaConfig {
+        identity_reach: 0.0,
+        ..cfg.clone()
+    };
+    let (zero_vars, at_zero) = build(zero_cfg.clone());
+    let at_zero = values(&at_zero.forward(&frames, None).unwrap());
+    let zero_sum = Stpdfa::new(
+        StpdfaConfig {
+            pyramid: false,
+            deformable: false,
+            ..zero_cfg
+        },
+        VarBuilder::from_varmap(&zero_vars, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let zero_sum = values(&zero_sum.forward(&frames, None).unwrap());
     set_var(&vars, "dfa0.attention.offsets.bias", |t| {
         t.zeros_like().unwrap()
     });
@@ -814,6 +870,8 @@ fn the_identity_initialisation_starts_as_the_aligned_sum() {
     let sum = values(&summed.forward(&frames, None).unwrap());
     let d = max_diff(&at_the_cell, &sum);
     assert!(d < 1e-5, "identity start against the sum: {d}");
+    let d = max_diff(&at_zero, &zero_sum);
+    assert!(d < 1e-5, "reach 0 against the sum: {d}");
     // Within half a cell of it, the fresh model is near the sum too...
     let near = max_diff(&fresh, &sum);
     assert!(near > 0.0 && near < 0.1, "fresh against the sum: {near}");
