@@ -54,9 +54,11 @@ pub struct StpdfaConfig {
     /// A fresh model starts as the aligned sum: each DFA layer's query
     /// projection as the identity on `F_{t,l}` and zero on the coarser
     /// output, the attention's value and output projections as the
-    /// identity, its sampling points within half a cell of the query's
-    /// cell. So at the first step the level-0 layer sums the aligned maps
-    /// as the -DPR-FA variant does, and the pyramid and the attention
+    /// identity, its sampling points within `identity_reach` cells of the
+    /// query's cell. So at the first step the level-0 layer sums the
+    /// aligned maps as the -DPR-FA variant does (exactly at reach 0; at
+    /// the default half a cell, each read up to that far off its cell),
+    /// and the pyramid and the attention
     /// grow from there (zero-initialised residual branches, as in
     /// Fixup or ReZero). Off: the paper's Deformable DETR initialisation
     /// (a random query projection, points on a ring 1 to `points` cells
