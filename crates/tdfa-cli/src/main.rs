@@ -11,6 +11,7 @@ mod closures;
 mod dataset;
 mod ego;
 mod experiment;
+mod inspect;
 mod map;
 mod progress;
 mod render;
@@ -187,6 +188,15 @@ enum Command {
     ///
     /// Example: tdfa export --run models/tiny-towns --checkpoint best
     Export(train::ExportArgs),
+    /// Where a trained checkpoint's deformable attention samples against
+    /// its initialisation: per DFA layer the offsets' bias's move from the
+    /// fresh ring (median, max, the mean shift common to the points) and
+    /// how far the points move with the query, in cells of each level;
+    /// with the run's train.jsonl, the learning rates summed (about the
+    /// most Adam can move a bias).
+    ///
+    /// Example: tdfa inspect --run models/tiny-towns --checkpoint latest
+    Inspect(inspect::InspectArgs),
     /// Check a dataset before training, or merge datasets converted apart.
     ///
     /// Example: tdfa dataset check target/demo
@@ -297,6 +307,7 @@ fn run(command: Command) -> Result<()> {
         Command::Eval(a) => train::eval(&a),
         Command::Whiten(a) => train::whiten(&a),
         Command::Export(a) => train::export(&a),
+        Command::Inspect(a) => inspect::inspect(&a),
         Command::EgoVelocity(a) => ego::ego_velocity(&a),
         Command::Describe { source, out } => map::describe(&source, &out),
         Command::Map { command } => match command {

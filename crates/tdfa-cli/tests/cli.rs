@@ -444,6 +444,62 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
         "{stderr}"
     );
 
+    // `tdfa inspect`: every DFA layer's points against the fresh ring,
+    // within what Adam's two steps can move them (about lr a coordinate
+    // a step), and the learning rates summed from the log.
+    let (ok, said, stderr) = tdfa(&["inspect", "--run", runs_s, "--json"]);
+    assert!(ok, "{stderr}");
+    let r: serde_json::Value = serde_json::from_str(&said).expect("one JSON object");
+    assert_eq!(
+        (r["checkpoint"].as_str(), r["step"].as_u64()),
+        (Some("latest"), Some(2))
+    );
+    assert_eq!(r["initial_reach"].as_f64(), Some(0.5));
+    let layers = r["layers"].as_array().expect("layers");
+    let names: Vec<&str> = layers.iter().filter_map(|l| l["layer"].as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "stpdfa.dfa0.attention",
+            "stpdfa.dfa1.attention",
+            "stpdfa.dfa2.attention",
+            "stpdfa.dfa3.attention"
+        ]
+    );
+    let lr_sum = r["lr_sum"]["sum"].as_f64().expect("lr sum");
+    assert_eq!(r["lr_sum"]["steps"].as_u64(), Some(2));
+    let log_lrs: f64 = log
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| v["lr"].as_f64())
+        .sum();
+    assert!((lr_sum - log_lrs).abs() < 1e-12, "{lr_sum} {log_lrs}");
+    let drift_max = r["drift_max"].as_f64().expect("drift");
+    assert!(
+        drift_max > 0.0 && drift_max <= 1.5 * std::f64::consts::SQRT_2 * lr_sum,
+        "{drift_max} against the learning rates' sum {lr_sum}"
+    );
+    let points = r["per_point"].as_array().expect("points");
+    assert!(
+        points
+            .iter()
+            .all(|l| l.as_array().map(Vec::len) == Some(16))
+    );
+    // Head 0 looks along +row, its points at 1/4 .. 4/4 of the reach.
+    let p3 = &points[0][3];
+    assert_eq!(
+        (p3["head"].as_u64(), p3["point"].as_u64()),
+        (Some(0), Some(3))
+    );
+    assert_eq!(p3["initial"][0].as_f64(), Some(0.5));
+    let (ok, table, _) = tdfa(&["inspect", "--run", runs_s]);
+    assert!(
+        ok && table.contains("| stpdfa.dfa3.attention |") && table.contains("| all 64 points |"),
+        "{table}"
+    );
+    let (ok, _, stderr) = tdfa(&["inspect", "--run", runs_s, "--checkpoint", "nine"]);
+    assert!(!ok && stderr.contains("`nine`"), "{stderr}");
+
     // Descriptors of a sequence, a map of it, and the other looked up in it.
     let desc = dir.path().join("1-1.safetensors");
     let ok = |out: &std::process::Output| {
@@ -1766,6 +1822,12 @@ fn train_model_autoplace_trains_the_peer_and_eval_names_it() {
             alpha,
         ])
     };
+    // A peer's network has no deformable attention to inspect.
+    let (ok, _, err) = tdfa(&["inspect", "--run", run]);
+    assert!(
+        !ok && err.contains("no deformable attention (a peer's network)"),
+        "{err}"
+    );
     let (ok, out, err) = eval_rerank("0.1");
     assert!(ok, "{out}{err}");
     assert!(out.contains("RCS re-ranked (alpha 0.1)"), "{out}");

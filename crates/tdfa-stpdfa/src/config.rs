@@ -149,6 +149,17 @@ impl StpdfaConfig {
         self.channels * self.level_growth.pow(l as u32)
     }
 
+    /// How far a fresh deformable attention's sampling points reach, in
+    /// cells of its level: `identity_reach` with the identity
+    /// initialisation, Deformable DETR's `points` without.
+    pub fn initial_reach(&self) -> f64 {
+        if self.identity_init {
+            self.identity_reach
+        } else {
+            self.points as f64
+        }
+    }
+
     /// Checks every value.
     pub fn validate(&self) -> Result<()> {
         let bad = |key, reason: String| Err(Error::InvalidConfig { key, reason });

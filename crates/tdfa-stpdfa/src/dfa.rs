@@ -6,7 +6,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::config::StpdfaConfig;
 use crate::dropout::dropout_add;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::ffn::ffn_residual;
 use crate::nn::{
     LayerNorm, apply_linear, init_if_fresh, linear_identity, linear_part, linear_part_onto,
@@ -50,6 +50,84 @@ fn ring(heads: usize, points: usize, reach: f64) -> Vec<f32> {
     v
 }
 
+/// The sampling offsets that a fresh [`DeformableAttention`] of `cfg`
+/// starts with (its offsets' bias, the ring of directions): `heads x
+/// points` pairs, `(row, column)` in cells of the layer's level.
+pub fn initial_offsets(cfg: &StpdfaConfig) -> Vec<f32> {
+    ring(cfg.heads, cfg.points, cfg.initial_reach())
+}
+
+/// Where one sampling point of a trained [`DeformableAttention`] stands
+/// against its initialisation, in cells of its level.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointDrift {
+    /// The head.
+    pub head: usize,
+    /// The point within the head.
+    pub point: usize,
+    /// Its initial offset, `(row, column)` ([`initial_offsets`]).
+    pub initial: [f32; 2],
+    /// The offsets' bias now: where it samples for a zero query.
+    pub bias: [f32; 2],
+    /// How far the bias has moved: `|bias - initial|`.
+    pub drift: f32,
+    /// The Frobenius norm of the point's two rows of the offsets' weight:
+    /// the rms of its move with the query, for a query of unit rms per
+    /// channel in no preferred direction (`E|W q|^2 = |W|_F^2` where
+    /// `E[q q^T] = I`). Zero at the initialisation.
+    pub query_gain: f32,
+}
+
+/// Every sampling point's [`PointDrift`] from a layer's offsets projection
+/// (`weight` `[heads points 2, channels]`, `bias` `[heads points 2]`, as
+/// a checkpoint holds `...attention.offsets.{weight,bias}`), against the
+/// initialisation of `cfg`. Errors when the shapes are not `cfg`'s.
+pub fn sampling_drift(
+    weight: &Tensor,
+    bias: &Tensor,
+    cfg: &StpdfaConfig,
+) -> Result<Vec<PointDrift>> {
+    let (heads, points) = (cfg.heads, cfg.points);
+    let rows = heads * points * 2;
+    let (w_rows, channels) = weight.dims2().map_err(|_| {
+        Error::Mismatch(format!(
+            "an offsets weight is {:?}, not [rows, channels]",
+            weight.dims()
+        ))
+    })?;
+    if w_rows != rows || bias.dims() != [rows] {
+        return Err(Error::Mismatch(format!(
+            "offsets weight {:?} and bias {:?}: {heads} heads of {points} points need [{rows}, channels] and [{rows}]",
+            weight.dims(),
+            bias.dims()
+        )));
+    }
+    let w: Vec<f32> = weight
+        .to_dtype(candle::DType::F32)?
+        .flatten_all()?
+        .to_vec1()?;
+    let b: Vec<f32> = bias.to_dtype(candle::DType::F32)?.to_vec1()?;
+    let init = initial_offsets(cfg);
+    Ok((0..heads * points)
+        .map(|k| {
+            let at = |v: &[f32]| [v[2 * k], v[2 * k + 1]];
+            let (bias, initial) = (at(&b), at(&init));
+            let gain2: f32 = w[2 * k * channels..(2 * k + 2) * channels]
+                .iter()
+                .map(|x| x * x)
+                .sum();
+            PointDrift {
+                head: k / points,
+                point: k % points,
+                initial,
+                bias,
+                drift: (bias[0] - initial[0]).hypot(bias[1] - initial[1]),
+                query_gain: gain2.sqrt(),
+            }
+        })
+        .collect())
+}
+
 impl DeformableAttention {
     /// The layer for `channels`, initialised as Deformable DETR: offset and
     /// weight projections with zero weights, the offsets' bias the ring of
@@ -67,14 +145,9 @@ impl DeformableAttention {
                 vb.get_with_hints(out, "bias", Init::Const(0.0))?,
             ))
         };
-        let reach = if cfg.identity_init {
-            cfg.identity_reach
-        } else {
-            points as f64
-        };
         let (ow, ob) = zero(heads * points * 2, vb.pp("offsets"))?;
         // Fresh variables get the ring; loaded ones keep theirs.
-        init_if_fresh(&ob, ring(heads, points, reach))?;
+        init_if_fresh(&ob, initial_offsets(cfg))?;
         let (ww, wb) = zero(heads * points, vb.pp("weights"))?;
         let projection = |vb: VarBuilder<'_>| {
             if cfg.identity_init {

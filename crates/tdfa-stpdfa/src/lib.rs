@@ -55,7 +55,9 @@ mod upsample;
 pub use aggregator::Stpdfa;
 pub use config::{LEVELS, MAX_LEVEL_GROWTH, MAX_LEVEL_WIDTH, StpdfaConfig};
 pub use conv::Conv;
-pub use dfa::{DeformableAttention, DfaLayer, reference_points};
+pub use dfa::{
+    DeformableAttention, DfaLayer, PointDrift, initial_offsets, reference_points, sampling_drift,
+};
 pub use dropout::dropout;
 
 pub use error::{Error, Result};

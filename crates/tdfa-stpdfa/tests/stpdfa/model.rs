@@ -902,3 +902,75 @@ fn the_identity_initialisation_starts_as_the_aligned_sum() {
     let after = values(&paper.forward(&frames, None).unwrap());
     assert!(max_diff(&before, &after) > 1e-3);
 }
+
+#[test]
+fn sampling_drift_is_zero_at_the_start_and_measures_a_move() {
+    let cfg = StpdfaConfig::tiny();
+    let (heads, points) = (cfg.heads, cfg.points);
+    let (vars, _) = build(cfg.clone());
+    let (w, b) = {
+        let data = vars.data().lock().unwrap();
+        (
+            data["dfa1.attention.offsets.weight"].as_tensor().clone(),
+            data["dfa1.attention.offsets.bias"].as_tensor().clone(),
+        )
+    };
+    let ring = tdfa_stpdfa::initial_offsets(&cfg);
+    assert_eq!(
+        values(&b),
+        ring.iter().map(|v| f64::from(*v)).collect::<Vec<_>>()
+    );
+    let fresh = tdfa_stpdfa::sampling_drift(&w, &b, &cfg).unwrap();
+    assert_eq!(fresh.len(), heads * points);
+    for (k, p) in fresh.iter().enumerate() {
+        assert_eq!((p.head, p.point), (k / points, k % points));
+        assert_eq!(p.bias, p.initial);
+        assert_eq!((p.drift, p.query_gain), (0.0, 0.0));
+    }
+    // Point 2 of head 1: its bias moved by (0.3, -0.4), its two weight
+    // rows given a 3 and a 4.
+    let k = points + 2;
+    let channels = w.dims()[1];
+    let mut bv: Vec<f32> = b.to_vec1().unwrap();
+    bv[2 * k] += 0.3;
+    bv[2 * k + 1] -= 0.4;
+    let mut wv = vec![0f32; w.elem_count()];
+    wv[2 * k * channels] = 3.0;
+    wv[(2 * k + 1) * channels + 5] = 4.0;
+    let moved = tdfa_stpdfa::sampling_drift(
+        &Tensor::from_vec(wv, w.dims(), &Device::Cpu).unwrap(),
+        &Tensor::new(bv, &Device::Cpu).unwrap(),
+        &cfg,
+    )
+    .unwrap();
+    for (j, p) in moved.iter().enumerate() {
+        if j == k {
+            assert!((p.drift - 0.5).abs() < 1e-6, "{p:?}");
+            assert!((p.query_gain - 5.0).abs() < 1e-6, "{p:?}");
+            assert_eq!(p.initial, fresh[k].initial);
+        } else {
+            assert_eq!((p.drift, p.query_gain), (0.0, 0.0), "{j}");
+        }
+    }
+    // Another layout than the config's is an error, not a misreading.
+    let err = tdfa_stpdfa::sampling_drift(&w.narrow(0, 0, 30).unwrap(), &b, &cfg)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("4 heads of 4 points"), "{err}");
+    let err = tdfa_stpdfa::sampling_drift(&b, &b, &cfg)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("not [rows, channels]"), "{err}");
+    // The paper's initialisation: Deformable DETR's ring, 1 to `points`
+    // cells out.
+    let paper = StpdfaConfig {
+        identity_init: false,
+        ..cfg.clone()
+    };
+    assert_eq!(paper.initial_reach(), points as f64);
+    assert_eq!(
+        tdfa_stpdfa::initial_offsets(&paper)[2 * (points - 1)],
+        points as f32
+    );
+    assert_eq!(cfg.initial_reach(), 0.5);
+}
