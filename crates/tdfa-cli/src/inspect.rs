@@ -9,7 +9,7 @@ use tdfa::candle::Device;
 use tdfa::stpdfa::{PointDrift, sampling_drift};
 
 use crate::bench::median;
-use crate::train::RUN_FOLDER;
+use crate::train::{RUN_FOLDER, read_log};
 
 /// What `tdfa inspect` takes.
 #[derive(clap::Args)]
@@ -25,7 +25,7 @@ pub(crate) struct InspectArgs {
     pub(crate) json: bool,
 }
 
-/// One attention layer's points, summed up.
+/// One attention layer's points, summed up, and the points.
 #[derive(Debug, Serialize)]
 struct LayerSummary {
     /// The layer's variables' prefix, e.g. `stpdfa.dfa0.attention`.
@@ -39,7 +39,7 @@ struct LayerSummary {
     /// Each point's offsets-weight norm ([`PointDrift::query_gain`]).
     query_gain_median: f32,
     query_gain_max: f32,
-    #[serde(skip)]
+    /// Every point, `head * points + point`.
     points: Vec<PointDrift>,
 }
 
@@ -72,18 +72,6 @@ struct Report {
     query_gain_max: f32,
     /// Absent without the run's `train.jsonl`.
     lr_sum: Option<LrSum>,
-    /// Every point, `[layer][head * points + point]`.
-    per_point: Vec<Vec<PointJson>>,
-}
-
-#[derive(Debug, Serialize)]
-struct PointJson {
-    head: usize,
-    point: usize,
-    initial: [f32; 2],
-    bias: [f32; 2],
-    drift: f32,
-    query_gain: f32,
 }
 
 fn med(v: impl Iterator<Item = f32>) -> f32 {
@@ -111,10 +99,8 @@ fn summarise(layer: String, points: Vec<PointDrift>) -> LayerSummary {
 /// The sum of the step records' `lr` in `path` up to `step`; `None` when
 /// the file is absent.
 fn lr_sum(path: &Path, step: usize) -> Result<Option<LrSum>> {
-    let text = match std::fs::read_to_string(path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    let Some(text) = read_log(path)? else {
+        return Ok(None);
     };
     let mut out = LrSum {
         sum: 0.0,
@@ -133,7 +119,7 @@ fn lr_sum(path: &Path, step: usize) -> Result<Option<LrSum>> {
         let lr = record.get("lr").and_then(|l| l.as_f64());
         let (Some(s), Some(lr)) = (s, lr) else {
             bail!(
-                "{} line {}: a step record without `step` and `lr`",
+                "{} line {}: a step record without `step` or `lr`",
                 path.display(),
                 i + 1
             );
@@ -162,11 +148,10 @@ pub(crate) fn inspect(a: &InspectArgs) -> Result<()> {
         .collect();
     biases.sort();
     if biases.is_empty() {
-        let peer = cfg.autoplace.is_some() || cfg.seqot.is_some() || cfg.minkloc3d.is_some();
         bail!(
             "checkpoint `{name}` of {} has no deformable attention ({})",
             a.run.display(),
-            if peer {
+            if cfg.peer().is_some() {
                 "a peer's network".to_string()
             } else {
                 format!("TDFANet with deformable = {}", s.deformable)
@@ -197,22 +182,6 @@ pub(crate) fn inspect(a: &InspectArgs) -> Result<()> {
         query_gain_median: med(all().map(|p| p.query_gain)),
         query_gain_max: max(all().map(|p| p.query_gain)),
         lr_sum: lr_sum(&a.run.join("train.jsonl"), loaded.meta.step)?,
-        per_point: layers
-            .iter()
-            .map(|l| {
-                l.points
-                    .iter()
-                    .map(|p| PointJson {
-                        head: p.head,
-                        point: p.point,
-                        initial: p.initial,
-                        bias: p.bias,
-                        drift: p.drift,
-                        query_gain: p.query_gain,
-                    })
-                    .collect()
-            })
-            .collect(),
         layers,
     };
     if a.json {
@@ -250,7 +219,7 @@ fn print_table(r: &Report) -> Result<()> {
     }
     crate::emit(format_args!(
         "| all {} points | {:.3} | {:.3} | | {:.3} | {:.3} |",
-        r.per_point.iter().map(Vec::len).sum::<usize>(),
+        r.layers.iter().map(|l| l.points.len()).sum::<usize>(),
         r.drift_median,
         r.drift_max,
         r.query_gain_median,
@@ -262,7 +231,7 @@ fn print_table(r: &Report) -> Result<()> {
     match &r.lr_sum {
         Some(l) => {
             crate::emit(format_args!(
-                "train.jsonl's learning rates summed over its {} step records up to step {}: {:.3} (Adam moves a variable about its rate a step at most: at most about that many cells for a bias trained at the run's --lr){}",
+                "train.jsonl's learning rates summed over its {} step records up to step {}: {:.3} (an Adam step moves a variable by about its learning rate at most, up to 3.2 times that only under very sparse gradients, Kingma and Ba sec. 2.1: about the most a bias could have moved, in cells, at the run's --lr){}",
                 l.steps,
                 r.step,
                 l.sum,

@@ -192,8 +192,8 @@ enum Command {
     /// its initialisation: per DFA layer the offsets' bias's move from the
     /// fresh ring (median, max, the mean shift common to the points) and
     /// how far the points move with the query, in cells of each level;
-    /// with the run's train.jsonl, the learning rates summed (about the
-    /// most Adam can move a bias).
+    /// with the run's train.jsonl, the learning rates summed (an Adam step
+    /// moves a variable by about its rate at most).
     ///
     /// Example: tdfa inspect --run models/tiny-towns --checkpoint latest
     Inspect(inspect::InspectArgs),

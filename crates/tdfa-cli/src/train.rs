@@ -76,6 +76,15 @@ pub(crate) fn open_run(
     Ok((trainer, log))
 }
 
+/// A run's `train.jsonl` whole, `None` when there is none.
+pub(crate) fn read_log(path: &Path) -> Result<Option<String>> {
+    match std::fs::read_to_string(path) {
+        Ok(t) => Ok(Some(t)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+    }
+}
+
 /// Keeps the records of `train.jsonl` that the checkpoint at `step` holds:
 /// a run killed after its last checkpoint logged steps (and perhaps half
 /// a line) that the resumed run takes again, so that without this a log
@@ -83,10 +92,8 @@ pub(crate) fn open_run(
 /// epochs not complete by then, and lines that are not a JSON record are
 /// dropped; the file is rewritten atomically. Returns the lines dropped.
 fn trim_log(path: &Path, step: usize) -> Result<usize> {
-    let text = match std::fs::read_to_string(path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
-        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    let Some(text) = read_log(path)? else {
+        return Ok(0);
     };
     let mut kept = String::with_capacity(text.len());
     let mut dropped = 0;

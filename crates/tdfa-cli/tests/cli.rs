@@ -479,7 +479,7 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
         drift_max > 0.0 && drift_max <= 1.5 * std::f64::consts::SQRT_2 * lr_sum,
         "{drift_max} against the learning rates' sum {lr_sum}"
     );
-    let points = r["per_point"].as_array().expect("points");
+    let points: Vec<&serde_json::Value> = layers.iter().map(|l| &l["points"]).collect();
     assert!(
         points
             .iter()

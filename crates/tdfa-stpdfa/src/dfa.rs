@@ -59,7 +59,7 @@ pub fn initial_offsets(cfg: &StpdfaConfig) -> Vec<f32> {
 
 /// Where one sampling point of a trained [`DeformableAttention`] stands
 /// against its initialisation, in cells of its level.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct PointDrift {
     /// The head.
     pub head: usize,
