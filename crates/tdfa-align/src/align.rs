@@ -63,7 +63,10 @@ impl Aligner {
             )));
         }
         if offsets.iter().all(FrameOffset::is_translation) {
-            let shifts: Vec<[f64; 2]> = offsets.iter().map(|o| o.shift_cells).collect();
+            let shifts: Vec<[f64; 2]> = offsets
+                .iter()
+                .map(|o| self.shift(o.shift_cells, 1.0))
+                .collect();
             return translate(maps, &shifts, self.path);
         }
         let coords: Vec<Vec<[f64; 2]>> = offsets
@@ -105,9 +108,21 @@ impl Aligner {
         }
         let shifts: Vec<[f64; 2]> = offsets
             .iter()
-            .map(|o| [o.shift_cells[0] / scale, o.shift_cells[1] / scale])
+            .map(|o| self.shift(o.shift_cells, scale))
             .collect();
         translate(maps, &shifts, self.path)
+    }
+
+    /// A translation in cells of the grid as the warp of a level `scale`
+    /// times coarser applies it: divided by `scale`, and rounded to whole
+    /// cells with [`AlignConfig::whole_cells`].
+    fn shift(&self, cells: [f64; 2], scale: f64) -> [f64; 2] {
+        let s = cells.map(|c| c / scale);
+        if self.cfg.whole_cells {
+            s.map(f64::round)
+        } else {
+            s
+        }
     }
 
     /// Aligns one window: `maps[k]` is frame k's map `[1, C, H, W]` (or a

@@ -14,6 +14,14 @@ pub struct AlignConfig {
     /// Beyond the paper, off by default: rotate by the yaw rate of each
     /// sample as well as translate.
     pub use_yaw_rate: bool,
+    /// Beyond the paper, off by default: round each translation to whole
+    /// cells of the level it moves, so that a cell moves whole (a
+    /// nearest-cell warp, PyTorch's `grid_sample(mode="nearest")` for a
+    /// shift) instead of being resampled bilinearly over four. The paper
+    /// resamples. Translations only: with `use_yaw_rate` an error.
+    /// Absent in a config written before it: off.
+    #[serde(default)]
+    pub whole_cells: bool,
 }
 
 impl Default for AlignConfig {
@@ -21,6 +29,7 @@ impl Default for AlignConfig {
         Self {
             frame_rate_hz: 10.0,
             use_yaw_rate: false,
+            whole_cells: false,
         }
     }
 }
@@ -32,6 +41,14 @@ impl AlignConfig {
             return Err(Error::InvalidConfig {
                 key: "frame_rate_hz",
                 reason: format!("{} must be positive", self.frame_rate_hz),
+            });
+        }
+        if self.whole_cells && self.use_yaw_rate {
+            return Err(Error::InvalidConfig {
+                key: "whole_cells",
+                reason: "rounds translations to whole cells, and `use_yaw_rate` rotates: \
+                         set one of them"
+                    .into(),
             });
         }
         Ok(())

@@ -47,11 +47,13 @@ fn bad_configs_name_the_key() {
 }
 
 #[test]
-fn a_config_written_before_level_growth_and_identity_reach_has_their_defaults() {
+fn a_config_written_before_level_growth_identity_reach_and_whole_cells_has_their_defaults() {
     let text = std::fs::read_to_string(repo("configs/tiny.toml")).unwrap();
     let older = text
         .replace("level_growth = 2\n", "")
-        .replace("identity_reach = 0.5\n", "");
+        .replace("identity_reach = 0.5\n", "")
+        .replace("whole_cells = false\n", "");
+    assert!(!older.contains("whole_cells"));
     assert_ne!(older, text);
     let cfg = ModelConfig::from_toml(&older).unwrap();
     assert_eq!(cfg, ModelConfig::tiny());

@@ -237,3 +237,57 @@ fn a_coarser_level_moves_by_the_shift_over_its_stride() {
     };
     assert!(aligner.warp_level(&level1, &[turning], 1).is_err());
 }
+
+#[test]
+fn whole_cells_moves_a_cell_whole_at_every_level() {
+    let grid = Grid {
+        x_min_m: 0.0,
+        y_min_m: -5.0,
+        cell_m: [1.0, 1.0],
+        rows: 12,
+        cols: 10,
+    };
+    let cfg = AlignConfig {
+        whole_cells: true,
+        ..Default::default()
+    };
+    let whole = Aligner::new(cfg, grid).unwrap();
+    let resampled = Aligner::new(AlignConfig::default(), grid).unwrap();
+    let offset = FrameOffset {
+        shift_m: [2.4, -2.6],
+        shift_cells: [2.4, -2.6],
+        yaw_rad: 0.0,
+    };
+    let map = impulse(12, 10, (5, 6));
+    // Rounded to (2, -3): the impulse lands whole on (3, 9), where the
+    // bilinear warp spreads it over four cells.
+    let out = whole.warp(&map, &[offset]).unwrap();
+    assert_eq!(nonzero(&out, 12, 10), vec![(0, 3, 9, 1.0), (1, 3, 9, 2.0)]);
+    let spread = resampled.warp(&map, &[offset]).unwrap();
+    assert_eq!(nonzero(&spread, 12, 10).len(), 8);
+    // Level 1 rounds the halved shift, (1.2, -1.3) to (1, -1).
+    let level1 = noise_map((1, 2, 6, 5), 5, DType::F64);
+    let got = whole.warp_level(&level1, &[offset], 1).unwrap();
+    let want = translate(&level1, &[[1.0, -1.0]], WarpPath::Auto).unwrap();
+    assert_eq!(values(&got), values(&want));
+    // The gradient moves back whole too: d sum(out) / d map is one on
+    // the cells that land on the grid and zero on the others.
+    let var = Var::from_tensor(&map).unwrap();
+    let grads = whole
+        .warp(var.as_tensor(), &[offset])
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let g = values(grads.get(var.as_tensor()).unwrap());
+    assert!(g.iter().all(|&v| v == 0.0 || v == 1.0), "{g:?}");
+    // Rotating and rounding at once is refused.
+    let both = AlignConfig {
+        whole_cells: true,
+        use_yaw_rate: true,
+        ..Default::default()
+    };
+    let err = Aligner::new(both, grid).unwrap_err().to_string();
+    assert!(err.contains("whole_cells"), "{err}");
+}
