@@ -63,10 +63,7 @@ impl Aligner {
             )));
         }
         if offsets.iter().all(FrameOffset::is_translation) {
-            let shifts: Vec<[f64; 2]> = offsets
-                .iter()
-                .map(|o| self.shift(o.shift_cells, 1.0))
-                .collect();
+            let shifts: Vec<[f64; 2]> = offsets.iter().map(|o| self.applied_shift(o, 0)).collect();
             return translate(maps, &shifts, self.path);
         }
         let coords: Vec<Vec<[f64; 2]>> = offsets
@@ -87,7 +84,6 @@ impl Aligner {
     /// rotates is an error (warp the full-resolution map instead).
     pub fn warp_level(&self, maps: &Tensor, offsets: &[FrameOffset], level: u32) -> Result<Tensor> {
         let (n, _, h, w) = maps.dims4()?;
-        let scale = f64::from(1u32 << level.min(16));
         let expect = (
             self.grid.rows.div_ceil(1 << level.min(16)),
             self.grid.cols.div_ceil(1 << level.min(16)),
@@ -108,16 +104,18 @@ impl Aligner {
         }
         let shifts: Vec<[f64; 2]> = offsets
             .iter()
-            .map(|o| self.shift(o.shift_cells, scale))
+            .map(|o| self.applied_shift(o, level))
             .collect();
         translate(maps, &shifts, self.path)
     }
 
-    /// A translation in cells of the grid as the warp of a level `scale`
-    /// times coarser applies it: divided by `scale`, and rounded to whole
-    /// cells with [`AlignConfig::whole_cells`].
-    fn shift(&self, cells: [f64; 2], scale: f64) -> [f64; 2] {
-        let s = cells.map(|c| c / scale);
+    /// The translation the warp applies for `offset` at pyramid `level`,
+    /// in cells of that level: the offset's cells over `2^level`, rounded
+    /// with [`AlignConfig::whole_cells`]. (What [`Aligner::warp`] and
+    /// [`Aligner::warp_level`] shift by, for checks against the poses.)
+    pub fn applied_shift(&self, offset: &FrameOffset, level: u32) -> [f64; 2] {
+        let scale = f64::from(1u32 << level.min(16));
+        let s = offset.shift_cells.map(|c| c / scale);
         if self.cfg.whole_cells {
             s.map(f64::round)
         } else {

@@ -15,10 +15,8 @@ pub struct AlignConfig {
     /// sample as well as translate.
     pub use_yaw_rate: bool,
     /// Beyond the paper, off by default: round each translation to whole
-    /// cells of the level it moves, so that a cell moves whole (a
-    /// nearest-cell warp, PyTorch's `grid_sample(mode="nearest")` for a
-    /// shift) instead of being resampled bilinearly over four. The paper
-    /// resamples. Translations only: with `use_yaw_rate` an error.
+    /// cells of the level it moves, so that a cell moves whole instead
+    /// of being resampled bilinearly over four (the paper resamples). Translations only: with `use_yaw_rate` an error.
     /// Absent in a config written before it: off.
     #[serde(default)]
     pub whole_cells: bool,

@@ -6,7 +6,8 @@
 //! the BEV encoder sees, in the radar frame) is placed in the oldest frame
 //! three ways and compared with where the poses put it: unaligned (`p`,
 //! what a model without FA sums), by the alignment from the estimated
-//! ego-velocities (`R(yaw) p + shift`, [`tdfa_align::FrameOffset`]), and by
+//! ego-velocities (`R(yaw) p + shift`, the shift as the warp applies it,
+//! [`tdfa_align::Aligner::applied_shift`]), and by
 //! the true translation without the rotation (the floor of a
 //! translation-only warp such as the paper's). A window's residual is the
 //! mean distance over its points; the summaries are over windows, and
@@ -126,6 +127,10 @@ pub fn alignment_check(
         }
         let motions: Vec<_> = window.iter().map(|f| f.motion).collect();
         let offset = net.trajectory(&motions)?.offsets[0];
+        // The translation as the warp applies it (whole cells with
+        // `whole_cells`), in metres.
+        let cells = net.aligner().applied_shift(&offset, 0);
+        let cell_m = net.aligner().grid().cell_m;
         // Where the poses put the newest frame's points in the oldest
         // frame, and the two placements tried against it.
         let truth = planar_pose(&seq.poses[oldest])
@@ -134,8 +139,8 @@ pub fn alignment_check(
         let placements = [
             None,
             Some(Se2 {
-                x: offset.shift_m[0],
-                y: offset.shift_m[1],
+                x: cells[0] * cell_m[0],
+                y: cells[1] * cell_m[1],
                 yaw: offset.yaw_rad,
             }),
             Some(Se2 { yaw: 0.0, ..truth }),

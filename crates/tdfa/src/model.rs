@@ -540,6 +540,12 @@ impl TdfaNet {
         }
     }
 
+    /// The alignment: its configuration and grid, and the shift its warp
+    /// applies for an offset ([`Aligner::applied_shift`]).
+    pub fn aligner(&self) -> &Aligner {
+        &self.aligner
+    }
+
     /// The trajectory of one window's motion samples, oldest first: where
     /// the alignment samples each older frame (whether or not alignment is
     /// on in the config).

@@ -75,6 +75,29 @@ fn a_wrong_velocity_shows_as_residual() {
 }
 
 #[test]
+fn the_check_places_points_by_the_shift_the_warp_applies() {
+    // With whole cells the warp moves by the rounded shift, and the
+    // check measures that: each window's point lands at most half a
+    // cell's diagonal further off than the exact shift would put it.
+    let seq = first_sequence();
+    let exact = alignment_check(&net(ModelConfig::tiny()), &seq, 0, 0).unwrap();
+    let mut cfg = ModelConfig::tiny();
+    cfg.align.whole_cells = true;
+    let whole = alignment_check(&net(cfg), &seq, 0, 0).unwrap();
+    let (a, b) = (exact.all.aligned, whole.all.aligned);
+    assert_eq!(a.windows, b.windows);
+    assert_ne!(a.median_m, b.median_m, "{exact:?} {whole:?}");
+    let half_diagonal = 0.5 * exact.cell_m[0].hypot(exact.cell_m[1]);
+    assert!(
+        b.median_m <= a.median_m + half_diagonal,
+        "{exact:?} {whole:?}"
+    );
+    // The other placements do not depend on the warp.
+    assert_eq!(exact.all.unaligned, whole.all.unaligned);
+    assert_eq!(exact.all.true_translation, whole.all.true_translation);
+}
+
+#[test]
 fn a_one_frame_model_or_missing_poses_are_errors() {
     let seq = first_sequence();
     let cfg = ModelConfig {

@@ -203,15 +203,20 @@ fn bad_warp_inputs_are_errors() {
     assert!(sample_bilinear(&map, &[vec![[0.0, 0.0]; 16]]).is_err());
 }
 
+/// A grid of 1 m cells ahead of the sensor, centred across.
+fn metre_grid(rows: usize, cols: usize) -> Grid {
+    Grid {
+        x_min_m: 0.0,
+        y_min_m: -(cols as f64) / 2.0,
+        cell_m: [1.0, 1.0],
+        rows,
+        cols,
+    }
+}
+
 #[test]
 fn a_coarser_level_moves_by_the_shift_over_its_stride() {
-    let grid = Grid {
-        x_min_m: 0.0,
-        y_min_m: -4.0,
-        cell_m: [1.0, 1.0],
-        rows: 9,
-        cols: 8,
-    };
+    let grid = metre_grid(9, 8);
     let aligner = Aligner::new(AlignConfig::default(), grid).unwrap();
     let offset = FrameOffset {
         shift_m: [3.0, -2.0],
@@ -240,13 +245,7 @@ fn a_coarser_level_moves_by_the_shift_over_its_stride() {
 
 #[test]
 fn whole_cells_moves_a_cell_whole_at_every_level() {
-    let grid = Grid {
-        x_min_m: 0.0,
-        y_min_m: -5.0,
-        cell_m: [1.0, 1.0],
-        rows: 12,
-        cols: 10,
-    };
+    let grid = metre_grid(12, 10);
     let cfg = AlignConfig {
         whole_cells: true,
         ..Default::default()
@@ -261,6 +260,8 @@ fn whole_cells_moves_a_cell_whole_at_every_level() {
     let map = impulse(12, 10, (5, 6));
     // Rounded to (2, -3): the impulse lands whole on (3, 9), where the
     // bilinear warp spreads it over four cells.
+    assert_eq!(whole.applied_shift(&offset, 0), [2.0, -3.0]);
+    assert_eq!(resampled.applied_shift(&offset, 1), [1.2, -1.3]);
     let out = whole.warp(&map, &[offset]).unwrap();
     assert_eq!(nonzero(&out, 12, 10), vec![(0, 3, 9, 1.0), (1, 3, 9, 2.0)]);
     let spread = resampled.warp(&map, &[offset]).unwrap();
