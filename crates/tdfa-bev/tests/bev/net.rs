@@ -322,3 +322,78 @@ fn scatter_refuses_cells_outside_the_batch() {
     let err = scatter_pillars(&f, &[12], 1, (3, 4), ScatterPath::Auto).unwrap_err();
     assert!(matches!(err, Error::Mismatch(_)), "{err}");
 }
+
+#[test]
+fn the_map_gradients_match_finite_differences_in_f64() {
+    // The training forward (the masked BatchNorm on batch statistics, the
+    // ReLU, the max over each pillar's points, the scatter) against
+    // central differences along a random direction per variable, the
+    // variables set from a fixed seed off their initial values.
+    let (vars, net) = net(BevConfig::tiny(), DType::F64);
+    let mut state = 0x2545_F491_4F6C_DD1Du64;
+    let mut uniform = |dims: &[usize], lo: f64, hi: f64| {
+        let n: usize = dims.iter().product();
+        let v: Vec<f64> = (0..n)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                lo + (hi - lo) * ((state >> 11) as f64 / (1u64 << 53) as f64)
+            })
+            .collect();
+        Tensor::from_vec(v, dims, &Device::Cpu).unwrap()
+    };
+    let mut names: Vec<String> = vars
+        .data()
+        .lock()
+        .unwrap()
+        .keys()
+        .filter(|k| !is_buffer(k))
+        .cloned()
+        .collect();
+    names.sort();
+    assert_eq!(names, ["linear.weight", "norm.bias", "norm.weight"]);
+    for name in &names {
+        let v = var(&vars, name);
+        let new = match name.as_str() {
+            "linear.weight" => uniform(v.dims(), -0.5, 0.5),
+            "norm.weight" => (uniform(v.dims(), -0.2, 0.2) + 1.0).unwrap(),
+            _ => uniform(v.dims(), -0.3, 0.3),
+        };
+        vars.data().lock().unwrap()[name].set(&new).unwrap();
+    }
+    let scans = scans();
+    let batch = net.pillarizer().pillarize_batch(&scans).unwrap();
+    let dims = [3, 16, 108, 124];
+    let probe = uniform(&dims, -1.0, 1.0);
+    let loss = || -> Tensor {
+        let map = net.forward(&batch, true).unwrap();
+        assert_eq!(map.dims(), dims);
+        (&map * &probe).unwrap().sum_all().unwrap()
+    };
+    let grads = loss().backward().unwrap();
+    let eps = 1e-7;
+    for name in &names {
+        let v = vars.data().lock().unwrap()[name].clone();
+        let base = v.as_tensor().copy().unwrap();
+        let dir = uniform(base.dims(), -1.0, 1.0);
+        let at = |s: f64| {
+            v.set(&(&base + (&dir * s).unwrap()).unwrap()).unwrap();
+            loss().to_scalar::<f64>().unwrap()
+        };
+        let numeric = (at(eps) - at(-eps)) / (2.0 * eps);
+        v.set(&base).unwrap();
+        let g = grads.get(v.as_tensor()).unwrap();
+        let analytic = (g * &dir)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
+        assert!(
+            (numeric - analytic).abs() < 1e-5 * (1.0 + analytic.abs()),
+            "{name}: finite differences {numeric:e}, backward {analytic:e}"
+        );
+        assert!(analytic.abs() > 1e-3, "{name}: {analytic:e}");
+    }
+}

@@ -974,3 +974,97 @@ fn sampling_drift_is_zero_at_the_start_and_measures_a_move() {
     );
     assert_eq!(cfg.initial_reach(), 0.5);
 }
+
+#[test]
+fn the_aggregators_gradients_match_finite_differences_in_f64() {
+    // The whole training forward (the pyramid's BatchNorms on batch
+    // statistics, dropout from a fixed seed, the upsampling, the DFA
+    // layers, GeM over the occupied cells, the head) against central
+    // differences: for each variable, the derivative along a random
+    // direction. Every variable is first moved off its initialisation,
+    // so that no zero block hides a path.
+    for (pyramid, deformable) in [(true, true), (true, false), (false, true)] {
+        let cfg = StpdfaConfig {
+            pyramid,
+            deformable,
+            ..StpdfaConfig::tiny()
+        };
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, DType::F64, &Device::Cpu);
+        let net = Stpdfa::new(cfg, vb).unwrap();
+        let names: Vec<String> = {
+            let data = vars.data().lock().unwrap();
+            let mut names: Vec<String> = data.keys().filter(|k| !is_buffer(k)).cloned().collect();
+            names.sort();
+            names
+        };
+        // Every variable set from a fixed seed (candle's initialisation
+        // is not seeded), away from the identity start so that no zero
+        // block hides a path: matrices uniform in +-1/sqrt(fan-in), gains
+        // near one, the rest small.
+        for (i, name) in names.iter().enumerate() {
+            set_var(&vars, name, |t| {
+                let dims = t.dims();
+                let s = 1000 + i as u64;
+                if dims.len() > 1 {
+                    let a = 1.0 / (dims[1..].iter().product::<usize>() as f64).sqrt();
+                    uniform(dims, -a, a, s, DType::F64)
+                } else if name.ends_with("gem_p") {
+                    (uniform(dims, -0.5, 0.5, s, DType::F64) + 3.0).unwrap()
+                } else if name.ends_with(".weight") {
+                    (uniform(dims, -0.2, 0.2, s, DType::F64) + 1.0).unwrap()
+                } else {
+                    uniform(dims, -0.3, 0.3, s, DType::F64)
+                }
+            });
+        }
+        let frames: Vec<Tensor> = window(2, 16, 16, 12, 3)
+            .iter()
+            .map(|f| f.to_dtype(DType::F64).unwrap())
+            .collect();
+        let probe = uniform(&[2, 256], -1.0, 1.0, 9, DType::F64);
+        let loss = || -> Tensor {
+            let d = net
+                .forward(&frames, Some(&mut ChaCha8Rng::seed_from_u64(1)))
+                .unwrap();
+            (&d * &probe).unwrap().sum_all().unwrap()
+        };
+        let grads = loss().backward().unwrap();
+        // The values are the seed's, so the check is deterministic. A ReLU
+        // or GeM's clamp can sit within a step of the point (at a step of
+        // 1e-6, four seeds of ten put one of the ~10^5 kinks inside it):
+        // then the central difference straddles the kink, and the
+        // backward equals the one-sided difference on the smooth side.
+        let eps = 1e-7;
+        for (i, name) in names.iter().enumerate() {
+            let var = vars.data().lock().unwrap()[name].clone();
+            let base = var.as_tensor().copy().unwrap();
+            let dir = uniform(base.dims(), -1.0, 1.0, 900 + i as u64, DType::F64);
+            let at = |s: f64| {
+                var.set(&(&base + (&dir * s).unwrap()).unwrap()).unwrap();
+                loss().to_scalar::<f64>().unwrap()
+            };
+            let (minus, zero, plus) = (at(-eps), at(0.0), at(eps));
+            var.set(&base).unwrap();
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no gradient"));
+            let analytic = (g * &dir)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap();
+            let central = (plus - minus) / (2.0 * eps);
+            let sides = [(plus - zero) / eps, (zero - minus) / eps];
+            let close = |x: f64, tol: f64| (x - analytic).abs() < tol * (1.0 + analytic.abs());
+            assert!(
+                close(central, 1e-5) || sides.iter().any(|&d| close(d, 1e-5)),
+                "{name} ({pyramid}, {deformable}): finite differences {central:e} (one-sided {:e}, {:e}), backward {analytic:e}",
+                sides[0],
+                sides[1]
+            );
+            assert!(analytic.abs() > 1e-6, "{name}: {analytic:e}");
+        }
+    }
+}
