@@ -330,15 +330,13 @@ fn the_map_gradients_match_finite_differences_in_f64() {
     // central differences along a random direction per variable, the
     // variables set from a fixed seed off their initial values.
     let (vars, net) = net(BevConfig::tiny(), DType::F64);
-    let mut state = 0x2545_F491_4F6C_DD1Du64;
-    let mut uniform = |dims: &[usize], lo: f64, hi: f64| {
+    // Deterministic values in (lo, hi): a sine hash of the index and a salt.
+    let uniform = |dims: &[usize], lo: f64, hi: f64, salt: f64| {
         let n: usize = dims.iter().product();
         let v: Vec<f64> = (0..n)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                lo + (hi - lo) * ((state >> 11) as f64 / (1u64 << 53) as f64)
+            .map(|i| {
+                let h = ((i as f64 * 12.9898 + salt * 78.233).sin() * 43_758.545).fract();
+                lo + (hi - lo) * (h + 1.0) / 2.0
             })
             .collect();
         Tensor::from_vec(v, dims, &Device::Cpu).unwrap()
@@ -356,16 +354,16 @@ fn the_map_gradients_match_finite_differences_in_f64() {
     for name in &names {
         let v = var(&vars, name);
         let new = match name.as_str() {
-            "linear.weight" => uniform(v.dims(), -0.5, 0.5),
-            "norm.weight" => (uniform(v.dims(), -0.2, 0.2) + 1.0).unwrap(),
-            _ => uniform(v.dims(), -0.3, 0.3),
+            "linear.weight" => uniform(v.dims(), -0.5, 0.5, 1.0),
+            "norm.weight" => (uniform(v.dims(), -0.2, 0.2, 2.0) + 1.0).unwrap(),
+            _ => uniform(v.dims(), -0.3, 0.3, 3.0),
         };
         vars.data().lock().unwrap()[name].set(&new).unwrap();
     }
     let scans = scans();
     let batch = net.pillarizer().pillarize_batch(&scans).unwrap();
     let dims = [3, 16, 108, 124];
-    let probe = uniform(&dims, -1.0, 1.0);
+    let probe = uniform(&dims, -1.0, 1.0, 4.0);
     let loss = || -> Tensor {
         let map = net.forward(&batch, true).unwrap();
         assert_eq!(map.dims(), dims);
@@ -373,10 +371,10 @@ fn the_map_gradients_match_finite_differences_in_f64() {
     };
     let grads = loss().backward().unwrap();
     let eps = 1e-7;
-    for name in &names {
+    for (k, name) in names.iter().enumerate() {
         let v = vars.data().lock().unwrap()[name].clone();
         let base = v.as_tensor().copy().unwrap();
-        let dir = uniform(base.dims(), -1.0, 1.0);
+        let dir = uniform(base.dims(), -1.0, 1.0, 5.0 + k as f64);
         let at = |s: f64| {
             v.set(&(&base + (&dir * s).unwrap()).unwrap()).unwrap();
             loss().to_scalar::<f64>().unwrap()
