@@ -796,10 +796,10 @@ pub(crate) fn whiten(a: &WhitenArgs) -> Result<()> {
             "BatchNorm statistics of checkpoint `{name}` recalibrated on {used} training windows"
         ))?;
     }
-    trainer.fit_whitening(a.shrinkage, &mut bars)?;
+    let fitted = trainer.fit_whitening(a.shrinkage, &mut bars)?;
     let path = trainer.save_weights_only(run, &save_as, meta.metrics)?;
     crate::emit(format_args!(
-        "whitened checkpoint `{name}` (step {}) on {} training frames: {}",
+        "whitened checkpoint `{name}` (step {}) on {fitted} of its {} training frames (`whitening.max_windows`, evenly spread): {}",
         meta.step,
         trainer.training_frame_count(),
         path.display()

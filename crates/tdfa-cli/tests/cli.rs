@@ -381,6 +381,19 @@ fn train_then_eval_on_a_tiny_dataset_and_bad_inputs_are_errors_that_say_what() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // It says how many frames the fit described: at most
+    // `whitening.max_windows` of the training frames, here all of them.
+    let said = String::from_utf8_lossy(&out.stdout);
+    let counts: Vec<usize> = said
+        .split(" on ")
+        .nth(1)
+        .and_then(|rest| rest.split(" training frames").next())
+        .map(|s| s.split(" of its ").filter_map(|n| n.parse().ok()).collect())
+        .unwrap_or_default();
+    assert!(
+        matches!(counts[..], [fitted, all] if fitted > 0 && fitted == all),
+        "{said}"
+    );
     let out = whiten(&["--as", "latest"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("would overwrite"));

@@ -484,7 +484,8 @@ impl Trainer {
         if self.mining_due() {
             return self.fit_whitening_and_mine();
         }
-        self.fit_whitening(self.model_cfg.whitening.shrinkage, &mut NoProgress)
+        self.fit_whitening(self.model_cfg.whitening.shrinkage, &mut NoProgress)?;
+        Ok(())
     }
 
     /// The whitening fitted on the training frames the mining cache of
@@ -520,12 +521,13 @@ impl Trainer {
     /// `whitening.max_windows` of them, evenly spread) and sets it on the
     /// describing model, so that validation and [`Self::save`] use it.
     /// For a run trained without `whitening.fit`, `tdfa whiten` calls it
-    /// once on a resumed checkpoint.
-    pub fn fit_whitening(&mut self, shrinkage: f64, progress: &mut dyn Progress) -> Result<()> {
+    /// once on a resumed checkpoint. Returns how many frames it described.
+    pub fn fit_whitening(&mut self, shrinkage: f64, progress: &mut dyn Progress) -> Result<usize> {
         self.frozen.set_whitening(None)?;
         let frames = spread(self.training_frames(), self.model_cfg.whitening.max_windows);
         let descriptors = describe_frames(&self.frozen, &self.fronts, &frames, 8, progress)?;
-        self.set_whitening_fitted_on(&descriptors, shrinkage)
+        self.set_whitening_fitted_on(&descriptors, shrinkage)?;
+        Ok(frames.len())
     }
 
     /// Switches the run's alignment path ([`TdfaNet::set_align_levels`])
