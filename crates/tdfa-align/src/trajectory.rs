@@ -16,8 +16,9 @@ pub struct AlignConfig {
     pub use_yaw_rate: bool,
     /// Beyond the paper, off by default: round each translation to whole
     /// cells of the level it moves, so that a cell moves whole instead
-    /// of being resampled bilinearly over four (the paper resamples). Translations only: with `use_yaw_rate` an error.
-    /// Absent in a config written before it: off.
+    /// of being resampled bilinearly over four (the paper resamples).
+    /// Translations only: with `use_yaw_rate` an error. Absent in a
+    /// config written before it: off.
     #[serde(default)]
     pub whole_cells: bool,
 }

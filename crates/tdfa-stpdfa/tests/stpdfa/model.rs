@@ -1032,9 +1032,9 @@ fn the_aggregators_gradients_match_finite_differences_in_f64() {
         let grads = loss().backward().unwrap();
         // The values are the seed's, so the check is deterministic. A ReLU
         // or GeM's clamp can sit within a step of the point (at a step of
-        // 1e-6, four seeds of ten put a kink inside it): then the central
-        // difference straddles the kink, and the backward equals the
-        // one-sided difference on the smooth side.
+        // 1e-6 four seeds of ten failed; the one examined agreed at 1e-5
+        // and 1e-7): then the central difference straddles the kink, and
+        // the backward equals the one-sided difference on the smooth side.
         let eps = 1e-7;
         for (i, name) in names.iter().enumerate() {
             let var = vars.data().lock().unwrap()[name].clone();
